@@ -1,0 +1,221 @@
+"""Validated PALM configuration, with the `paper` and `tiny` presets.
+
+Every size is a field with a docstring; presets live in one registry (`PRESETS`) rather than
+being scattered through the model code. A bad value fails at construction with a message that
+names the field.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+
+def _check_heads(width: int, heads: int, where: str) -> None:
+    if width % heads != 0:
+        raise ValueError(f"{where}: width {width} is not divisible by heads {heads}")
+
+
+class VisionConfig(_Strict):
+    """The per-frame image encoder (frozen in serving and in the paper)."""
+
+    kind: Literal["mae_vit", "tiny_vit"] = Field("mae_vit", description="mae_vit: ViT-B/16 with MAE weights; tiny_vit: small ViT pre-trained by us with MAE")
+    image_size: PositiveInt = Field(224, description="square input resolution in pixels")
+    patch_size: PositiveInt = Field(16, description="ViT patch size in pixels")
+    width: PositiveInt = Field(768, description="ViT hidden size")
+    depth: PositiveInt = Field(12, description="ViT transformer blocks")
+    heads: PositiveInt = Field(12, description="ViT attention heads")
+    mlp_ratio: float = Field(4.0, gt=0, description="ViT MLP hidden size / width")
+    frozen: bool = Field(True, description="keep the encoder frozen (the paper does)")
+    weights: str | None = Field(None, description="local path to mae_pretrain_vit_base.pth or to our tiny encoder safetensors")
+
+    @model_validator(mode="after")
+    def _check(self) -> "VisionConfig":
+        _check_heads(self.width, self.heads, "vision")
+        if self.image_size % self.patch_size != 0:
+            raise ValueError(f"vision.image_size: {self.image_size} is not a multiple of vision.patch_size {self.patch_size}")
+        return self
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid * self.grid
+
+
+class TextConfig(_Strict):
+    """The frozen instruction encoder; its embedding is cached per instruction string."""
+
+    kind: Literal["clip", "minilm", "hash"] = Field("clip", description="clip: CLIP ViT-B/32 text tower (projected text_embeds); minilm: all-MiniLM-L6-v2 sentence encoder; hash: deterministic bag-of-words, for tests only")
+    dim: PositiveInt = Field(512, description="embedding size the encoder outputs")
+    path: str | None = Field(None, description="local directory of the text model (clip); minilm finds its package")
+    max_chars: PositiveInt = Field(512, description="longest instruction accepted, in characters")
+
+
+class ResamplerConfig(_Strict):
+    """Perceiver Resampler shared by both camera views: 197 tokens -> `num_latents` latents."""
+
+    width: PositiveInt = Field(768, description="latent width (the vision width in the paper)")
+    depth: PositiveInt = Field(3, description="cross-attention layers")
+    heads: PositiveInt = Field(8, description="attention heads")
+    num_latents: PositiveInt = Field(6, description="latents per view (Seer uses 6)")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ResamplerConfig":
+        _check_heads(self.width, self.heads, "resampler")
+        return self
+
+
+class BackboneConfig(_Strict):
+    """GPT-2-style transformer over the whole history window."""
+
+    width: PositiveInt = Field(384, description="hidden size")
+    depth: PositiveInt = Field(24, description="transformer blocks")
+    heads: PositiveInt = Field(12, description="attention heads")
+    dropout: float = Field(0.0, ge=0, lt=1, description="residual/attention dropout in training")
+
+    @model_validator(mode="after")
+    def _check(self) -> "BackboneConfig":
+        _check_heads(self.width, self.heads, "backbone")
+        return self
+
+
+class AffordanceConfig(_Strict):
+    """The four affordance query groups and their training-only decoders."""
+
+    queries_per_group: PositiveInt = Field(2, description="learned query tokens in each of <Global>, <Local>, <Spatial>, <Dynamic>")
+    decoder_width: PositiveInt = Field(384, description="decoder hidden size")
+    decoder_depth: PositiveInt = Field(2, description="decoder layers (MLP layers or Transformer blocks)")
+    decoder_heads: PositiveInt = Field(16, description="decoder attention heads")
+    map_size: PositiveInt = Field(56, description="side of the predicted masks, heatmaps and future frames, per camera")
+    num_candidates: PositiveInt = Field(8, description="M: candidate placement points predicted per camera")
+    dynamic_latent: PositiveInt = Field(32, description="size of the dynamic head's latent variable z")
+    focal_gamma: float = Field(2.0, ge=0, description="focal loss gamma")
+    focal_alpha: float = Field(0.25, ge=0, le=1, description="focal loss alpha (weight of positives)")
+    kl_beta: float = Field(1e-3, ge=0, description="beta on the dynamic head's KL term")
+
+    @model_validator(mode="after")
+    def _check(self) -> "AffordanceConfig":
+        _check_heads(self.decoder_width, self.decoder_heads, "affordance.decoder")
+        return self
+
+
+class DiTConfig(_Strict):
+    """Diffusion Transformer that denoises the action-progress chunk."""
+
+    width: PositiveInt = Field(384, description="hidden size")
+    depth: PositiveInt = Field(12, description="adaLN-Zero blocks")
+    heads: PositiveInt = Field(12, description="attention heads")
+    train_timesteps: PositiveInt = Field(100, description="diffusion steps of the training schedule")
+    sampling_steps: PositiveInt = Field(10, description="DDIM steps at inference (paper: 10)")
+    schedule: Literal["squaredcos_cap_v2"] = Field("squaredcos_cap_v2", description="cosine noise schedule")
+
+    @model_validator(mode="after")
+    def _check(self) -> "DiTConfig":
+        _check_heads(self.width, self.heads, "dit")
+        if self.sampling_steps > self.train_timesteps:
+            raise ValueError(f"dit.sampling_steps: {self.sampling_steps} exceeds dit.train_timesteps {self.train_timesteps}")
+        return self
+
+
+class LossWeights(_Strict):
+    """Weights of each loss term in the total."""
+
+    action: float = Field(1.0, ge=0, description="epsilon MSE of the DiT")
+    stage: float = Field(0.1, ge=0, description="cross-entropy of the stage head")
+    global_: float = Field(0.1, ge=0, alias="global", description="focal + Dice on the future object mask")
+    local: float = Field(0.1, ge=0, description="focal + KL on the future contact heatmap")
+    spatial: float = Field(0.1, ge=0, description="set-matching on placement points")
+    dynamic: float = Field(0.1, ge=0, description="masked reconstruction NLL + beta KL")
+    frame: float = Field(0.1, ge=0, description="whole-future-frame MSE (pre-training)")
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class PALMConfig(_Strict):
+    """Everything that fixes the architecture of one PALM model."""
+
+    preset: str = Field("paper", description="name of the preset this config came from")
+    cameras: list[str] = Field(default_factory=lambda: ["base", "wrist"], description="camera view names, in token order (eye-on-base, eye-in-hand)")
+    history: PositiveInt = Field(7, description="observation steps in the backbone window")
+    chunk: PositiveInt = Field(3, description="n: action steps predicted per call; affordances are predicted at t+n")
+    action_dim: PositiveInt = Field(7, description="6-D end-effector delta + gripper")
+    pose_dim: PositiveInt = Field(6, description="end-effector pose (xyz + roll pitch yaw) in the state")
+    max_stages: PositiveInt = Field(8, description="stage head classes: the most subtasks one instruction may have")
+    control_hz: float = Field(10.0, gt=0, description="control rate the policy was trained at")
+    vision: VisionConfig = Field(default_factory=VisionConfig)
+    text: TextConfig = Field(default_factory=TextConfig)
+    resampler: ResamplerConfig = Field(default_factory=ResamplerConfig)
+    backbone: BackboneConfig = Field(default_factory=BackboneConfig)
+    affordance: AffordanceConfig = Field(default_factory=AffordanceConfig)
+    dit: DiTConfig = Field(default_factory=DiTConfig)
+    loss: LossWeights = Field(default_factory=LossWeights)
+
+    @field_validator("cameras")
+    @classmethod
+    def _cams(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("cameras: expected at least one camera name")
+        if len(set(v)) != len(v):
+            raise ValueError(f"cameras: names must be unique, got {v}")
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> "PALMConfig":
+        if self.pose_dim >= self.action_dim:
+            raise ValueError(f"pose_dim: {self.pose_dim} must be smaller than action_dim {self.action_dim} (the last action entry is the gripper)")
+        return self
+
+    # token bookkeeping --------------------------------------------------------------------
+    @property
+    def context_tokens(self) -> int:
+        """text + state + per camera (resampler latents + CLS)."""
+        return 2 + len(self.cameras) * (self.resampler.num_latents + 1)
+
+    @property
+    def affordance_tokens(self) -> int:
+        return 4 * self.affordance.queries_per_group
+
+    @property
+    def action_query_tokens(self) -> int:
+        """One action-progress query per predicted step."""
+        return self.chunk
+
+    @property
+    def tokens_per_step(self) -> int:
+        return self.context_tokens + self.affordance_tokens + self.action_query_tokens
+
+
+def paper_config() -> PALMConfig:
+    """Appendix A sizes: MAE ViT-B/16, resampler 768/3/8, GPT-2 384/24/12, decoders 384/2/16, DiT 384/12/12."""
+    return PALMConfig(preset="paper")
+
+
+def tiny_config() -> PALMConfig:
+    """Same architecture, scaled to train on a 2-core CPU at 128x128 (the simulator task)."""
+    return PALMConfig(
+        preset="tiny",
+        vision=VisionConfig(kind="tiny_vit", image_size=128, patch_size=16, width=192, depth=4, heads=3),
+        text=TextConfig(kind="minilm", dim=384),
+        resampler=ResamplerConfig(width=192, depth=1, heads=4, num_latents=4),
+        backbone=BackboneConfig(width=128, depth=4, heads=4),
+        affordance=AffordanceConfig(queries_per_group=2, decoder_width=128, decoder_depth=2, decoder_heads=4, map_size=32, num_candidates=8, dynamic_latent=16),
+        dit=DiTConfig(width=128, depth=4, heads=4, train_timesteps=100, sampling_steps=10),
+    )
+
+
+PRESETS = {"paper": paper_config, "tiny": tiny_config}
+
+
+def preset(name: str) -> PALMConfig:
+    """Build a preset by name; an unknown name names the valid ones."""
+    if name not in PRESETS:
+        raise ValueError(f"preset: unknown preset {name!r}, expected one of {sorted(PRESETS)}")
+    return PRESETS[name]()
