@@ -150,6 +150,7 @@ class PALMConfig(_Strict):
     pose_dim: PositiveInt = Field(6, description="end-effector pose (xyz + roll pitch yaw) in the state")
     max_stages: PositiveInt = Field(8, description="stage head classes: the most subtasks one instruction may have")
     control_hz: float = Field(10.0, gt=0, description="control rate the policy was trained at")
+    predict_progress: bool = Field(True, description="the DiT also predicts one progress value per step (False: the paper's 'no progress' ablation)")
     vision: VisionConfig = Field(default_factory=VisionConfig)
     text: TextConfig = Field(default_factory=TextConfig)
     resampler: ResamplerConfig = Field(default_factory=ResamplerConfig)
@@ -171,6 +172,8 @@ class PALMConfig(_Strict):
     def _check(self) -> "PALMConfig":
         if self.pose_dim >= self.action_dim:
             raise ValueError(f"pose_dim: {self.pose_dim} must be smaller than action_dim {self.action_dim} (the last action entry is the gripper)")
+        if self.affordance.map_size % self.vision.grid != 0:
+            raise ValueError(f"affordance.map_size: {self.affordance.map_size} must be a multiple of the ViT patch grid {self.vision.grid}")
         return self
 
     # token bookkeeping --------------------------------------------------------------------

@@ -1,0 +1,128 @@
+"""Checkpoint directories: `config.json` + `model.safetensors` (+ the frozen encoder files).
+
+Layout of a checkpoint directory:
+
+    config.json              {"format", "model_name", "config": PALMConfig, "encoders": {...},
+                              "train": resolved training config or null}
+    model.safetensors        trainable weights + normalizer buffers (never the training heads)
+    vision_encoder.safetensors   only when the frozen image encoder is ours (the `tiny` preset)
+    heads.safetensors        training-only affordance heads (optional; for resuming training)
+
+`encoders.vision` records where the frozen image encoder comes from and its sha256: either the
+file beside the config (`vision_encoder.safetensors`), the official MAE file by path, or
+`random` for random-init serving. `encoders.text` records the text encoder's files likewise.
+Loading never unpickles: safetensors for ours, `torch.load(weights_only=True)` for MAE.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from palm.config import PALMConfig
+from palm.model.palm import PALM
+from palm.model.text import TextEncoder, build_text_encoder
+from palm.model.vision import load_mae_into
+
+FORMAT = "palm-checkpoint/1"
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+VISION_FILE = "vision_encoder.safetensors"
+HEADS_FILE = "heads.safetensors"
+DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "checkpoints" / "fruit-tiny"
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def default_checkpoint_dir() -> Path:
+    """The trained `tiny` fruit-table checkpoint shipped inside the package."""
+    if not (DEFAULT_CHECKPOINT / CONFIG_FILE).is_file():
+        raise FileNotFoundError(
+            f"no default checkpoint is installed at {DEFAULT_CHECKPOINT}; pass --ckpt DIR, or --preset tiny --random-init to serve random weights"
+        )
+    return DEFAULT_CHECKPOINT
+
+
+def _contiguous(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().contiguous().cpu() for k, v in state.items()}
+
+
+def save_checkpoint(model: PALM, directory: str | Path, text_encoder: TextEncoder | None = None, train_config: dict | None = None,
+                    model_name: str | None = None, vision_source: dict | None = None, with_heads: bool = True) -> Path:
+    """Write a checkpoint directory; returns its path."""
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    save_file(_contiguous(model.serving_state_dict()), str(out / WEIGHTS_FILE))
+    if model.cfg.vision.frozen and vision_source is None:
+        save_file(_contiguous(model.vision.state_dict()), str(out / VISION_FILE))
+        vision_source = {"kind": "file", "file": VISION_FILE, "sha256": file_sha256(out / VISION_FILE)}
+    if with_heads and model.heads is not None:
+        save_file(_contiguous(model.heads.state_dict()), str(out / HEADS_FILE))
+    meta = {
+        "format": FORMAT,
+        "model_name": model_name or f"palm-{model.cfg.preset}",
+        "config": model.cfg.model_dump(by_alias=True),
+        "encoders": {"vision": vision_source or {"kind": "trainable"}, "text": text_encoder.source() if text_encoder else {"kind": model.cfg.text.kind}},
+        "train": train_config,
+    }
+    (out / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+    return out
+
+
+def read_meta(directory: str | Path) -> dict:
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"ckpt: {Path(directory)} is not a PALM checkpoint (no {CONFIG_FILE})")
+    meta = json.loads(path.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"ckpt: {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    return meta
+
+
+def load_checkpoint(directory: str | Path, with_heads: bool = False, vision_weights: str | None = None) -> tuple[PALM, dict]:
+    """Build the model from `config.json`, load its weights; returns (model, meta).
+
+    `vision_weights` overrides where the official MAE file lies on this machine.
+    """
+    directory = Path(directory)
+    meta = read_meta(directory)
+    cfg = PALMConfig.model_validate(meta["config"])
+    model = PALM(cfg, with_heads=with_heads)
+    state = load_file(str(directory / WEIGHTS_FILE))
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    allowed_missing = {k for k in model.state_dict() if k.startswith(("vision.", "heads."))}
+    bad_missing = sorted(set(missing) - allowed_missing)
+    if bad_missing or unexpected:
+        raise ValueError(f"ckpt: {directory / WEIGHTS_FILE} does not match the config: missing {bad_missing[:5]}, unexpected {list(unexpected)[:5]}")
+    src = meta["encoders"]["vision"]
+    if src["kind"] == "file":
+        path = directory / src["file"]
+        if file_sha256(path) != src["sha256"]:
+            raise ValueError(f"ckpt: {path} does not match the sha256 recorded in {CONFIG_FILE}")
+        model.vision.load_state_dict(load_file(str(path)), strict=True)
+    elif src["kind"] == "mae":
+        path = Path(vision_weights or src["path"])
+        if src.get("sha256") and file_sha256(path) != src["sha256"]:
+            raise ValueError(f"vision.weights: {path} does not match the sha256 recorded in {directory / CONFIG_FILE}")
+        load_mae_into(model.vision, path)
+    if with_heads and (directory / HEADS_FILE).is_file():
+        model.heads.load_state_dict(load_file(str(directory / HEADS_FILE)), strict=True)
+    return model.eval(), meta
+
+
+def weights_hash(directory: str | Path) -> str:
+    return file_sha256(Path(directory) / WEIGHTS_FILE)
+
+
+def load_text_encoder(cfg: PALMConfig) -> TextEncoder:
+    return build_text_encoder(cfg.text)

@@ -1,0 +1,188 @@
+"""The window sampler: 7-step histories with 3-step action/progress targets, as numpy dicts.
+
+Every step t of every episode is one sample: the window of `history` steps ending at t. The
+padding rules (documented in palm/data/README.md, and matched by inference in `palm.policy`):
+
+- window start: steps before 0 repeat step 0 (left pad) and are marked `valid = False`;
+- action chunk: for window step s, actions s..s+chunk-1; past the episode end, the last action
+  with zero motion (zero deltas, the last gripper target);
+- progress chunk: progress of the same steps; past the end, or in a later subtask than step s,
+  progress is 1 (the subtask of step s is complete);
+- affordance targets of window step s are the labels of step min(s + chunk, T - 1) (t+n).
+
+torch is not imported here; `palm.data.torch_dataset.WindowDataset` wraps this for a DataLoader.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+
+from palm.data.format import EpisodeDataset, EpisodeFile
+from palm.data.labels import normalize_points, resize_image, resize_map
+
+InstructionMode = Literal["subtask", "task"]
+
+
+class WindowSampler:
+    """Random access to training windows of an `EpisodeDataset`.
+
+    Args:
+        dataset: an `EpisodeDataset` or the path of one.
+        history: H, observation steps per window (7 in the paper).
+        chunk: n, action steps per prediction (3); affordances are targets at t+n.
+        map_size: S, side of the affordance maps and future frames returned (nearest/area resize
+            from the stored resolution; 32 for the `tiny` model).
+        max_points: P, spatial placement points per camera, padded with `spatial_valid = False`.
+        cameras: the camera views to return, in token order (default: the dataset's).
+        image_size: resize window images to this side (default: as stored).
+        load_images: False skips window images (when the trainer uses cached encoder features,
+            looked up by `episode` and `frame_index`).
+        instruction_mode: "subtask" returns the instruction of step t's subtask (the server
+            switches to it when progress crosses the threshold); "task" the whole-task instruction
+            (the no-progress ablation, which never switches).
+    """
+
+    def __init__(
+        self,
+        dataset: EpisodeDataset | str,
+        history: int = 7,
+        chunk: int = 3,
+        map_size: int = 32,
+        max_points: int = 8,
+        cameras: Sequence[str] | None = None,
+        image_size: int | None = None,
+        load_images: bool = True,
+        instruction_mode: InstructionMode = "subtask",
+    ):
+        self.ds = dataset if isinstance(dataset, EpisodeDataset) else EpisodeDataset(dataset)
+        for name, v in (("history", history), ("chunk", chunk), ("map_size", map_size), ("max_points", max_points)):
+            if int(v) < 1:
+                raise ValueError(f"{name}: expected a positive int, got {v}")
+        if instruction_mode not in ("subtask", "task"):
+            raise ValueError(f"instruction_mode: expected 'subtask' or 'task', got {instruction_mode!r}")
+        self.history, self.chunk, self.map_size, self.max_points = int(history), int(chunk), int(map_size), int(max_points)
+        self.cameras = list(cameras) if cameras is not None else self.ds.cameras
+        if not self.cameras:
+            raise ValueError("cameras: the dataset lists no cameras; pass cameras=[...]")
+        self.image_size = image_size
+        self.load_images = load_images
+        self.instruction_mode = instruction_mode
+        self._offsets = np.concatenate([[0], np.cumsum(self.ds.lengths)])
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """Global sample index -> (episode, step t)."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"index: expected [0, {len(self) - 1}], got {i}")
+        e = int(np.searchsorted(self._offsets, i, side="right") - 1)
+        return e, int(i - self._offsets[e])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.window(*self.locate(int(i)))
+
+    def batch(self, indices: Sequence[int]) -> dict[str, Any]:
+        """Samples stacked along a new first axis (strings become lists)."""
+        return stack([self[int(i)] for i in indices])
+
+    # ------------------------------------------------------------------------------------------
+    def window(self, episode: int, t: int) -> dict[str, Any]:
+        """The sample whose window ends at step t of `episode`."""
+        f = self.ds.episode(episode)
+        T, H, n, S = f.num_steps, self.history, self.chunk, self.map_size
+        if not 0 <= t < T:
+            raise IndexError(f"t: expected a step in [0, {T - 1}] of episode {episode}, got {t}")
+        raw = np.arange(t - H + 1, t + 1)
+        steps = np.clip(raw, 0, None)  # (H,) left pad repeats step 0
+        valid = raw >= 0
+        future = np.minimum(steps + n, T - 1)  # (H,) affordance targets at t+n
+        ahead = steps[:, None] + np.arange(n)[None, :]  # (H, n)
+        inside = ahead < T
+        ahead_c = np.minimum(ahead, T - 1)
+
+        actions = f.action[ahead_c].astype(np.float32)  # (H, n, 7)
+        actions[~inside, :-1] = 0.0  # past the end: zero motion, keep the last gripper target
+        stage = f.stage[steps]  # (H,)
+        progress = f.progress[ahead_c].astype(np.float32)  # (H, n)
+        progress[~inside | (f.stage[ahead_c] > stage[:, None])] = 1.0
+
+        out: dict[str, Any] = {
+            "state": f.state[steps].astype(np.float32),
+            "valid": valid,
+            "actions": actions,
+            "progress": progress,
+            "stage": stage.astype(np.int64),
+            "instruction": f.subtask_instruction(t) if self.instruction_mode == "subtask" else f.instruction,
+            "task_instruction": f.instruction,
+            "subtask_instruction": f.subtask_instruction(t),
+            "episode": int(episode),
+            "frame_index": steps.astype(np.int64),
+            "future_index": future.astype(np.int64),
+            "has_labels": bool(f.has_labels),
+        }
+        if self.load_images:
+            out["images"] = {c: self._images(f, c, steps) for c in self.cameras}
+        out.update(self._targets(f, future))
+        return out
+
+    def _images(self, f: EpisodeFile, cam: str, steps: np.ndarray) -> np.ndarray:
+        imgs = f.images(cam, steps)
+        if self.image_size is None:
+            return imgs
+        return np.stack([resize_image(im, self.image_size) for im in imgs])
+
+    def _cam_index(self, f: EpisodeFile) -> list[int]:
+        missing = [c for c in self.cameras if c not in f.cameras]
+        if missing:
+            raise KeyError(f"cameras: {missing} not in episode file {f.path} (has {f.cameras})")
+        return [f.cameras.index(c) for c in self.cameras]
+
+    def _targets(self, f: EpisodeFile, future: np.ndarray) -> dict[str, np.ndarray]:
+        H, C, S, P = len(future), len(self.cameras), self.map_size, self.max_points
+        out = {
+            "global_mask": np.zeros((H, C, S, S), np.float32),
+            "local_heatmap": np.zeros((H, C, S, S), np.float32),
+            "dynamic_mask": np.zeros((H, C, S, S), np.float32),
+            "spatial_points": np.zeros((H, C, P, 2), np.float32),
+            "spatial_valid": np.zeros((H, C, P), bool),
+            "future_frame": np.zeros((H, C, S, S, 3), np.uint8),
+        }
+        for j, c in enumerate(self.cameras):
+            out["future_frame"][:, j] = np.stack([resize_image(im, S) for im in f.images(c, future)])
+        if not f.has_labels:
+            return out
+        cams = self._cam_index(f)
+        names = set(f.label_names())
+        for name in ("global_mask", "local_heatmap", "dynamic_mask"):
+            if name in names:
+                rows = f.label(name, future)  # (H, C_stored, h, w)
+                for j, c in enumerate(cams):
+                    out[name][:, j] = np.stack([resize_map(m, S) for m in rows[:, c]])
+        if "spatial_points" in names:
+            pts = f.label("spatial_points", future)[:, cams]  # (H, C, K, 2) pixels
+            ok = f.label("spatial_valid", future)[:, cams]
+            K = pts.shape[2]
+            if K > P and ok[..., P:].any():
+                raise ValueError(f"max_points: episode {f.path} has up to {K} spatial points per camera; pass max_points >= {K}")
+            k = min(K, P)
+            out["spatial_points"][:, :, :k] = np.where(ok[..., :k, None], normalize_points(pts[:, :, :k], f.image_size), 0.0)
+            out["spatial_valid"][:, :, :k] = ok[..., :k]
+        return out
+
+
+def stack(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Stack a list of sample dicts (nested dicts recurse; strings and ints become lists/arrays)."""
+    out: dict[str, Any] = {}
+    for k, v in samples[0].items():
+        vals = [s[k] for s in samples]
+        if isinstance(v, dict):
+            out[k] = stack(vals)
+        elif isinstance(v, str):
+            out[k] = vals
+        else:
+            out[k] = np.stack([np.asarray(x) for x in vals])
+    return out

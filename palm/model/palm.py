@@ -1,0 +1,242 @@
+"""The PALM module: per-frame encoders, token assembly, structured backbone, heads, DiT.
+
+Data flow of one window of T = history steps (shapes for one sample):
+
+    images (C views, H, W, 3) --ViT (frozen)--> (C, 1 + P, Dv) --resampler + proj--> (C*(L+1), D)
+    state (7,) --pose Linear | one-hot gripper Linear | MLP--> (D,)
+    instruction --text encoder (frozen, cached)--> (Dt,) --Linear--> (D,)
+    per step: [text, state, view tokens] + [<Global> <Local> <Spatial> <Dynamic>] + [action-progress]
+    + one learned embedding per window position --GPT-2 backbone, structured mask--> outputs
+    affordance outputs of step t --stage head--> stage probabilities --> stage embedding
+    action-progress outputs of step t + stage embedding --DiT (DDIM, 10 steps)--> (chunk, 7 + 1)
+
+The text encoder is not part of this module: it is frozen, loaded from its own files, and its
+embedding is cached per instruction by the caller (`palm.policy`, the trainer).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from palm.config import PALMConfig
+from palm.model.affordance import AffordanceHeads
+from palm.model.backbone import GROUPS, Backbone, StepLayout, structured_attention_mask
+from palm.model.diffusion import ChunkDiffusion
+from palm.model.dit import DiT
+from palm.model.layers import MLP
+from palm.model.normalizer import Normalizer
+from palm.model.resampler import PerceiverResampler
+from palm.model.vision import ViTEncoder
+
+
+@dataclass
+class WindowOutputs:
+    """Backbone outputs split by role, for every step of the window."""
+
+    affordance: torch.Tensor  # (b, T, 4 * q, D)
+    action: torch.Tensor  # (b, T, chunk, D)
+
+    def group(self, g: int, per_group: int) -> torch.Tensor:
+        return self.affordance[:, :, g * per_group : (g + 1) * per_group]  # (b, T, q, D)
+
+
+class PALM(nn.Module):
+    def __init__(self, cfg: PALMConfig, with_heads: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.backbone.width
+        n_cams = len(cfg.cameras)
+        self.layout = StepLayout(cfg.context_tokens, cfg.affordance.queries_per_group, cfg.action_query_tokens)
+        self.y_dim = cfg.action_dim + (1 if cfg.predict_progress else 0)
+
+        # encoders ----------------------------------------------------------------------------
+        self.vision = ViTEncoder(cfg.vision)
+        if cfg.vision.frozen:
+            self.vision.requires_grad_(False)
+        self.resampler = PerceiverResampler(cfg.resampler, cfg.vision.width)
+        self.latent_proj = nn.Linear(cfg.resampler.width, d)
+        self.cls_proj = nn.Linear(cfg.vision.width, d)
+        self.view_embed = nn.Parameter(torch.randn(n_cams, 1, d) * 0.02)
+        self.text_proj = nn.Linear(cfg.text.dim, d)
+        self.pose_proj = nn.Linear(cfg.pose_dim, d // 2)
+        self.gripper_proj = nn.Linear(2, d - d // 2)
+        self.state_mlp = MLP(d, d, d)
+
+        # backbone ------------------------------------------------------------------------------
+        self.step_embed = nn.Parameter(torch.randn(cfg.history, d) * 0.02)
+        self.affordance_queries = nn.Parameter(torch.randn(cfg.affordance_tokens, d) * 0.02)
+        self.action_queries = nn.Parameter(torch.randn(cfg.action_query_tokens, d) * 0.02)
+        self.backbone = Backbone(cfg.backbone)
+        self.register_buffer("attn_mask", structured_attention_mask(cfg.history, self.layout), persistent=False)
+
+        # stage and action-progress decoder -----------------------------------------------------
+        self.stage_head = nn.Sequential(nn.Linear(cfg.affordance_tokens * d, d), nn.GELU(), nn.Linear(d, cfg.max_stages))
+        self.stage_embed = nn.Embedding(cfg.max_stages, cfg.dit.width)
+        self.dit = DiT(cfg.dit, self.y_dim, cfg.chunk, d)
+        self.diffusion = ChunkDiffusion(cfg.dit)
+        self.normalizer = Normalizer(cfg.action_dim, cfg.pose_dim)
+
+        # training-only heads -------------------------------------------------------------------
+        self.heads = AffordanceHeads(cfg.affordance, d, n_cams, cfg.vision.grid) if with_heads else None
+
+    # ------------------------------------------------------------------------------------------
+    # per-frame encoding (cacheable)
+    # ------------------------------------------------------------------------------------------
+    def vision_features(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (b, C, H, W, 3) -> frozen ViT tokens (b, C, 1 + P, Dv)."""
+        b, c = images.shape[:2]
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.vision.frozen):
+            tokens = self.vision(images.flatten(0, 1))  # (b*C, 1 + P, Dv)
+        return tokens.view(b, c, *tokens.shape[1:])
+
+    def frame_tokens(self, feats: torch.Tensor) -> torch.Tensor:
+        """ViT tokens (..., C, 1 + P, Dv) -> context tokens of the views (..., C * (L + 1), D)."""
+        lead = feats.shape[:-3]
+        c, n, dv = feats.shape[-3:]
+        flat = feats.reshape(-1, n, dv).to(self.latent_proj.weight.dtype)  # (m*C, 1 + P, Dv)
+        latents = self.latent_proj(self.resampler(flat))  # (m*C, L, D)
+        cls = self.cls_proj(flat[:, :1])  # (m*C, 1, D)
+        view = torch.cat([latents, cls], dim=1).view(-1, c, latents.shape[1] + 1, latents.shape[2])  # (m, C, L+1, D)
+        view = view + self.view_embed
+        return view.reshape(*lead, c * view.shape[2], view.shape[3])
+
+    def state_token(self, state: torch.Tensor) -> torch.Tensor:
+        """(..., 7) -> (..., D): normalized pose Linear | one-hot gripper Linear, concatenated, MLP."""
+        pose = self.normalizer.normalize_pose(state[..., : self.cfg.pose_dim])
+        grip = F.one_hot((state[..., self.cfg.pose_dim] > 0.5).long(), 2).to(pose.dtype)
+        return self.state_mlp(torch.cat([self.pose_proj(pose), self.gripper_proj(grip)], dim=-1))
+
+    def text_token(self, text_emb: torch.Tensor) -> torch.Tensor:
+        return self.text_proj(text_emb)  # (..., Dt) -> (..., D)
+
+    # ------------------------------------------------------------------------------------------
+    # window
+    # ------------------------------------------------------------------------------------------
+    def run_window(self, text_tok: torch.Tensor, state_tok: torch.Tensor, frame_tok: torch.Tensor) -> WindowOutputs:
+        """text_tok (b, T, D), state_tok (b, T, D), frame_tok (b, T, Nf, D) -> outputs of every step."""
+        b, t, _ = text_tok.shape
+        ctx = torch.cat([text_tok[:, :, None], state_tok[:, :, None], frame_tok], dim=2)  # (b, T, context, D)
+        queries = torch.cat([self.affordance_queries, self.action_queries], dim=0)  # (Q, D)
+        x = torch.cat([ctx, queries.to(ctx.dtype).expand(b, t, -1, -1)], dim=2)  # (b, T, per_step, D)
+        x = x + self.step_embed[:t, None]
+        mask = self.attn_mask[: t * self.layout.per_step, : t * self.layout.per_step]
+        y = self.backbone(x.flatten(1, 2), mask).view(b, t, self.layout.per_step, -1)  # (b, T, per_step, D)
+        return WindowOutputs(affordance=y[:, :, self.layout.affordance_slice], action=y[:, :, self.layout.action_slice])
+
+    def stage_logits(self, affordance: torch.Tensor) -> torch.Tensor:
+        return self.stage_head(affordance.flatten(-2))  # (..., 4q, D) -> (..., max_stages)
+
+    def dit_condition(self, action_q: torch.Tensor, stage_logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stage embedding = stage probabilities @ embedding table (differentiable, the paper's 'stage embedding')."""
+        stage_emb = stage_logits.float().softmax(-1).to(self.stage_embed.weight.dtype) @ self.stage_embed.weight  # (n, Wdit)
+        return self.dit.condition(action_q, stage_emb)
+
+    # ------------------------------------------------------------------------------------------
+    # inference
+    # ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_chunk(self, out: WindowOutputs, noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Decode the newest step of each window. noise (b, chunk, y_dim) -> unnormalized actions etc."""
+        aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)
+        logits = self.stage_logits(aff)
+        cond, tokens = self.dit_condition(act, logits)
+        y = self.diffusion.sample(noise, lambda y, t: self.dit(y.to(cond.dtype), t, cond, tokens))  # (b, chunk, y_dim)
+        actions = self.normalizer.unnormalize_action(y[..., : self.cfg.action_dim])
+        if self.cfg.predict_progress:
+            progress = ((y[..., self.cfg.action_dim] + 1) / 2).clamp(0, 1)
+        else:
+            progress = torch.zeros(y.shape[:2], device=y.device)
+        probs = logits.float().softmax(-1)
+        return {"actions": actions, "progress": progress, "stage": probs.argmax(-1), "stage_probs": probs}
+
+    # ------------------------------------------------------------------------------------------
+    # training
+    # ------------------------------------------------------------------------------------------
+    def chunk_target(self, actions: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
+        """actions (..., chunk, 7), progress (..., chunk) -> normalized y (..., chunk, y_dim) in [-1, 1]."""
+        y = self.normalizer.normalize_action(actions).clamp(-1, 1)
+        if self.cfg.predict_progress:
+            y = torch.cat([y, (2 * progress - 1)[..., None]], dim=-1)
+        return y
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """One training loss over every valid step of the window.
+
+        batch: text_emb (b, Dt); state (b, T, 7); valid (b, T); actions (b, T, chunk, 7);
+        progress (b, T, chunk); stage (b, T); either images (b, T, C, H, W, 3) uint8 or
+        vision_feats (b, T, C, 1 + P, Dv). Optional targets at t+n: global_mask, local_heatmap,
+        dynamic_mask (b, T, C, S, S); spatial_points (b, T, C, Pt, 2) + spatial_valid;
+        future_frame (b, T, C, S, S, 3) float in [0, 1]. A head contributes only when its target
+        is in the batch (pre-training passes future_frame, fine-tuning the four affordances).
+        """
+        w = self.cfg.loss
+        if "vision_feats" in batch:
+            feats = batch["vision_feats"]
+        else:
+            imgs = batch["images"]
+            feats = self.vision_features(imgs.flatten(0, 1)).unflatten(0, imgs.shape[:2])  # (b, T, C, 1+P, Dv)
+        b, t = batch["state"].shape[:2]
+        frame_tok = self.frame_tokens(feats)  # (b, T, Nf, D)
+        text_tok = self.text_token(batch["text_emb"])[:, None].expand(b, t, -1)
+        out = self.run_window(text_tok, self.state_token(batch["state"]), frame_tok)
+
+        valid = batch["valid"].reshape(-1).float()  # (b*T,)
+        n_valid = valid.sum().clamp_min(1)
+
+        def masked_mean(per_row: torch.Tensor) -> torch.Tensor:
+            return (per_row.float() * valid).sum() / n_valid
+
+        info: dict[str, float] = {}
+        aff = out.affordance.flatten(0, 1)  # (b*T, 4q, D)
+        logits = self.stage_logits(aff)
+        stage = batch["stage"].reshape(-1).clamp(0, self.cfg.max_stages - 1)
+        stage_loss = masked_mean(F.cross_entropy(logits.float(), stage, reduction="none"))
+        info["stage"] = stage_loss.item()
+        info["stage_acc"] = masked_mean((logits.argmax(-1) == stage).float()).item()
+
+        y = self.chunk_target(batch["actions"], batch["progress"]).flatten(0, 1)  # (b*T, chunk, y_dim)
+        noisy, eps, td = self.diffusion.add_noise(y)
+        cond, tokens = self.dit_condition(out.action.flatten(0, 1), logits)
+        eps_hat = self.dit(noisy.to(cond.dtype), td, cond, tokens)
+        action_loss = masked_mean(((eps_hat.float() - eps) ** 2).flatten(1).mean(1))
+        info["action"] = action_loss.item()
+        total = w.action * action_loss + w.stage * stage_loss
+
+        if self.heads is not None:
+            q = self.cfg.affordance.queries_per_group
+            group = {name: out.group(i, q).flatten(0, 1) for i, name in enumerate(GROUPS)}  # (b*T, q, D)
+            terms = []
+            if "global_mask" in batch:
+                h = self.heads.global_
+                terms.append(("global", w.global_, h.loss(h(group["global"]), batch["global_mask"].flatten(0, 1).float())))
+            if "local_heatmap" in batch:
+                h = self.heads.local
+                terms.append(("local", w.local, h.loss(h(group["local"]), batch["local_heatmap"].flatten(0, 1).float())))
+            if "spatial_points" in batch:
+                h = self.heads.spatial
+                terms.append(("spatial", w.spatial, h.loss(h(group["spatial"]), batch["spatial_points"].flatten(0, 1).float(), batch["spatial_valid"].flatten(0, 1))))
+            if "dynamic_mask" in batch and "future_frame" in batch:
+                h = self.heads.dynamic
+                terms.append(("dynamic", w.dynamic, h.loss(group["dynamic"], batch["future_frame"].flatten(0, 1).float(), batch["dynamic_mask"].flatten(0, 1).float())))
+            elif "future_frame" in batch:
+                h = self.heads.frame
+                terms.append(("frame", w.frame, h.loss(h(aff), batch["future_frame"].flatten(0, 1).float())))
+            for name, weight, per_row in terms:
+                value = masked_mean(per_row)
+                info[name] = value.item()
+                total = total + weight * value
+        info["total"] = total.item()
+        return total, info
+
+    # ------------------------------------------------------------------------------------------
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def serving_state_dict(self) -> dict[str, torch.Tensor]:
+        """Trainable weights + normalizer buffers; the frozen encoder and training heads stay out."""
+        skip = ("vision.",) if self.cfg.vision.frozen else ()
+        return {k: v for k, v in self.state_dict().items() if not k.startswith(skip) and not k.startswith("heads.")}

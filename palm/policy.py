@@ -1,0 +1,190 @@
+"""Inference API used by the server: per-episode feature cache -> actions, progress, stage.
+
+Padding rule (the same in training, `palm.data` sampler): until an episode has `history` frames,
+the window is left-padded by repeating its first frame's features and state. The newest frame is
+always the last window position.
+
+Noise: the DiT's initial noise for an episode's k-th step comes from a generator seeded by
+(episode seed, k), so `step_batch` equals the `step`s and a rerun equals the first run.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from palm.checkpoint import load_checkpoint, load_text_encoder, weights_hash
+from palm.config import PALMConfig, preset
+from palm.model.palm import PALM
+from palm.model.text import TextEncoder
+
+STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    model_name: str
+    preset: str
+    checkpoint_hash: str
+    cameras: list[tuple[str, int, int]]
+    state_dim: int
+    action_dim: int
+    chunk: int
+    history: int
+    control_hz: float
+    max_stages: int
+    predicts_progress: bool
+    state_names: list[str] = field(default_factory=lambda: list(STATE_NAMES))
+    action_names: list[str] = field(default_factory=lambda: list(ACTION_NAMES))
+
+
+@dataclass
+class StepResult:
+    actions: np.ndarray  # (chunk, action_dim) float32
+    progress: np.ndarray  # (chunk,) float32
+    stage: int
+    stage_probs: np.ndarray  # (max_stages,) float32
+    timings_ms: dict[str, float]
+
+
+@dataclass
+class EpisodeState:
+    """Everything one episode needs between steps. Owned by one caller at a time."""
+
+    seed: int
+    instruction: str
+    text_emb: torch.Tensor  # (Dt,) cached instruction embedding
+    frames: deque  # per step: frame tokens (Nf, D) when cached, raw images (C, H, W, 3) uint8 when not
+    states: deque  # per step: state (7,) float32 tensor
+    step_index: int = 0
+
+
+class PALMPolicy:
+    def __init__(self, model: PALM, text_encoder: TextEncoder, device: str = "cpu", dtype: str = "fp32",
+                 use_cache: bool = True, model_name: str | None = None, checkpoint_hash: str = "random-init"):
+        if dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype: expected 'fp32' or 'bf16', got {dtype!r}")
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device: {device!r} requested but CUDA is not available")
+        self.cfg: PALMConfig = model.cfg
+        self.model = model.to(device).eval()
+        self.text_encoder = text_encoder
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.use_cache = use_cache
+        c = self.cfg
+        size = c.vision.image_size
+        self.spec = PolicySpec(
+            model_name=model_name or f"palm-{c.preset}", preset=c.preset, checkpoint_hash=checkpoint_hash,
+            cameras=[(name, size, size) for name in c.cameras], state_dim=c.pose_dim + 1, action_dim=c.action_dim,
+            chunk=c.chunk, history=c.history, control_hz=c.control_hz, max_stages=c.max_stages,
+            predicts_progress=c.predict_progress,
+        )
+
+    # construction ---------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str = "fp32", use_cache: bool = True,
+                        vision_weights: str | None = None) -> "PALMPolicy":
+        model, meta = load_checkpoint(path, with_heads=False, vision_weights=vision_weights)
+        return cls(model, load_text_encoder(model.cfg), device, dtype, use_cache, meta["model_name"], weights_hash(path))
+
+    @classmethod
+    def random_init(cls, preset_name: str, device: str = "cpu", dtype: str = "fp32", seed: int = 0, use_cache: bool = True,
+                    config: PALMConfig | None = None) -> "PALMPolicy":
+        """Random trainable weights (and a random frozen encoder): for trying the service and benchmarks."""
+        torch.manual_seed(seed)
+        cfg = config or preset(preset_name)
+        if cfg.text.kind == "clip" and cfg.text.path is None:
+            cfg = cfg.model_copy(update={"text": cfg.text.model_copy(update={"kind": "hash"})})
+        model = PALM(cfg, with_heads=False)
+        return cls(model, load_text_encoder(cfg), device, dtype, use_cache, f"palm-{cfg.preset}-random", f"random-init-seed-{seed}")
+
+    # episodes -------------------------------------------------------------------------------
+    def new_episode(self, instruction: str, seed: int = 0) -> EpisodeState:
+        h = self.cfg.history
+        return EpisodeState(seed=int(seed), instruction=instruction, text_emb=self.text_encoder.embed(instruction),
+                            frames=deque(maxlen=h), states=deque(maxlen=h))
+
+    def set_instruction(self, ep: EpisodeState, instruction: str) -> None:
+        """Switch the instruction (a new subtask); the frame history is kept."""
+        ep.instruction = instruction
+        ep.text_emb = self.text_encoder.embed(instruction)
+
+    def step(self, ep: EpisodeState, images: dict[str, np.ndarray], state: np.ndarray) -> StepResult:
+        return self.step_batch([ep], [images], [state])[0]
+
+    def warmup(self) -> None:
+        size = self.cfg.vision.image_size
+        images = {cam: np.zeros((size, size, 3), np.uint8) for cam in self.cfg.cameras}
+        ep = self.new_episode("warm up", seed=0)
+        self.step(ep, images, np.zeros(self.spec.state_dim, np.float32))
+
+    # the step ---------------------------------------------------------------------------------
+    def _autocast(self):
+        if self.dtype == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return nullcontext()
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def _stack_images(self, images: list[dict[str, np.ndarray]]) -> torch.Tensor:
+        arr = np.stack([np.stack([np.asarray(im[cam]) for cam in self.cfg.cameras]) for im in images])  # (B, C, H, W, 3)
+        return torch.from_numpy(arr).to(self.device, non_blocking=True)
+
+    def _noise(self, ep: EpisodeState) -> torch.Tensor:
+        g = torch.Generator().manual_seed((ep.seed * 1_000_003 + ep.step_index) % (2**63))
+        return torch.randn(self.cfg.chunk, self.model.y_dim, generator=g)
+
+    @staticmethod
+    def _window(items: deque, length: int) -> list:
+        pad = [items[0]] * (length - len(items))  # left-pad by repeating the first step
+        return pad + list(items)
+
+    @torch.inference_mode()
+    def step_batch(self, eps: list[EpisodeState], images: list[dict[str, np.ndarray]], states: list[np.ndarray]) -> list[StepResult]:
+        m, h = self.model, self.cfg.history
+        t0 = time.perf_counter()
+        new_images = self._stack_images(images)  # (B, C, H, W, 3) uint8
+        with self._autocast():
+            if self.use_cache:
+                new_tokens = m.frame_tokens(m.vision_features(new_images))  # (B, Nf, D)
+                for ep, tok in zip(eps, new_tokens):
+                    ep.frames.append(tok)
+                for ep, s in zip(eps, states):
+                    ep.states.append(torch.as_tensor(np.asarray(s, np.float32)))
+                frame_tok = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, Nf, D)
+            else:
+                for ep, im, s in zip(eps, new_images, states):
+                    ep.frames.append(im)
+                    ep.states.append(torch.as_tensor(np.asarray(s, np.float32)))
+                raw = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, C, H, W, 3)
+                feats = m.vision_features(raw.flatten(0, 1))  # (B*T, C, 1+P, Dv)
+                frame_tok = m.frame_tokens(feats).unflatten(0, raw.shape[:2])  # (B, T, Nf, D)
+            self._sync()
+            t1 = time.perf_counter()
+            state = torch.stack([torch.stack(self._window(ep.states, h)) for ep in eps]).to(self.device)  # (B, T, 7)
+            text = torch.stack([ep.text_emb for ep in eps]).to(self.device)  # (B, Dt)
+            text_tok = m.text_token(text)[:, None].expand(-1, h, -1)  # (B, T, D)
+            out = m.run_window(text_tok, m.state_token(state), frame_tok)
+            self._sync()
+            t2 = time.perf_counter()
+            noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim)
+            pred = m.sample_chunk(out, noise)
+        pred = {k: v.float().cpu().numpy() for k, v in pred.items()}
+        t3 = time.perf_counter()
+        timings = {"encode": (t1 - t0) * 1e3, "backbone": (t2 - t1) * 1e3, "sampling": (t3 - t2) * 1e3}
+        results = []
+        for i, ep in enumerate(eps):
+            ep.step_index += 1
+            results.append(StepResult(actions=pred["actions"][i].astype(np.float32), progress=pred["progress"][i].astype(np.float32),
+                                      stage=int(pred["stage"][i]), stage_probs=pred["stage_probs"][i].astype(np.float32), timings_ms=dict(timings)))
+        return results
