@@ -15,6 +15,7 @@ torch is not imported here; `palm.data.torch_dataset.WindowDataset` wraps this f
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -47,7 +48,7 @@ class WindowSampler:
 
     def __init__(
         self,
-        dataset: EpisodeDataset | str,
+        dataset: "EpisodeDataset | str | os.PathLike[str]",
         history: int = 7,
         chunk: int = 3,
         map_size: int = 32,
