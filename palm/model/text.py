@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -105,10 +106,12 @@ class CLIPTextEncoder(TextEncoder):
         if not vocab.is_file() or not merges.is_file():
             raise FileNotFoundError(f"text.path: {root} must hold the CLIP tokenizer's vocab.json and merges.txt")
         self.path = str(root)
-        self.tokenizer = CLIPTokenizer(vocab_file=str(vocab), merges_file=str(merges))
-        if len(self.tokenizer) < 1000:
-            raise ValueError(f"text.path: the CLIP tokenizer built from {root} has only {len(self.tokenizer)} tokens")
+        # transformers 5 ignores vocab_file/merges_file keywords and builds a 2-token BPE: pass the contents
+        merge_pairs = [tuple(line.split()) for line in merges.read_text(encoding="utf-8").splitlines() if line and not line.startswith("#version")]
+        self.tokenizer = CLIPTokenizer(vocab=json.loads(vocab.read_text(encoding="utf-8")), merges=merge_pairs)
         self.model = CLIPTextModelWithProjection.from_pretrained(str(root), local_files_only=True).eval().requires_grad_(False)
+        if len(self.tokenizer) != self.model.config.vocab_size:  # the silent offline 2-token tokenizer trap
+            raise ValueError(f"text.path: the tokenizer built from {root} has {len(self.tokenizer)} tokens, the model expects {self.model.config.vocab_size}")
         if self.model.config.projection_dim != dim:
             raise ValueError(f"text.dim: {dim} does not match the CLIP projection_dim {self.model.config.projection_dim}")
 

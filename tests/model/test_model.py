@@ -1,0 +1,142 @@
+import numpy as np
+import pytest
+import torch
+
+from palm.checkpoint import load_checkpoint, save_checkpoint
+from palm.config import preset
+from palm.model.palm import PALM
+from palm.model.text import HashTextEncoder
+from palm.policy import PALMPolicy
+
+from palm.testing import micro_config, random_batch, random_obs
+
+
+def test_training_step_overfits_every_head(micro_cfg):
+    torch.manual_seed(0)
+    model = PALM(micro_cfg)
+    batch = random_batch(micro_cfg)
+    opt = torch.optim.AdamW(model.trainable_parameters(), lr=2e-3)
+    torch.manual_seed(1)
+    _, first = model.loss(batch)
+    for _ in range(40):
+        loss, info = model.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    torch.manual_seed(1)
+    _, last = model.loss(batch)
+    for name in ("total", "action", "stage", "global", "local", "spatial", "dynamic"):
+        assert last[name] < first[name], (name, first[name], last[name])
+
+
+def test_pretrain_batch_uses_the_frame_head(micro_cfg):
+    model = PALM(micro_cfg)
+    batch = {k: v for k, v in random_batch(micro_cfg).items() if k not in ("global_mask", "local_heatmap", "spatial_points", "spatial_valid", "dynamic_mask")}
+    _, info = model.loss(batch)
+    assert "frame" in info and "global" not in info and "dynamic" not in info
+
+
+def test_frozen_encoder_gets_no_gradient(micro_cfg):
+    model = PALM(micro_cfg)
+    loss, _ = model.loss(random_batch(micro_cfg))
+    loss.backward()
+    assert all(p.grad is None for p in model.vision.parameters())
+    assert model.dit.y_in.weight.grad is not None
+
+
+def _policy(cfg, use_cache=True, seed=0):
+    torch.manual_seed(seed)
+    return PALMPolicy(PALM(cfg, with_heads=False), HashTextEncoder(cfg.text.dim), use_cache=use_cache)
+
+
+def test_step_shapes_and_ranges(micro_cfg):
+    pol = _policy(micro_cfg)
+    ep = pol.new_episode("pick up the grape", seed=3)
+    res = pol.step(ep, *random_obs(micro_cfg, np.random.default_rng(0)))
+    assert res.actions.shape == (3, 7) and res.actions.dtype == np.float32
+    assert res.progress.shape == (3,) and ((res.progress >= 0) & (res.progress <= 1)).all()
+    assert res.stage_probs.shape == (micro_cfg.max_stages,) and abs(res.stage_probs.sum() - 1) < 1e-5
+    assert set(res.timings_ms) == {"encode", "backbone", "sampling"}
+
+
+def test_cached_step_equals_uncached_full_window(micro_cfg):
+    cached, uncached = _policy(micro_cfg, True), _policy(micro_cfg, False)
+    a, b = cached.new_episode("put the orange in the blue bowl", 7), uncached.new_episode("put the orange in the blue bowl", 7)
+    rng = np.random.default_rng(1)
+    for _ in range(10):  # past the history length, so the ring buffer wraps
+        obs = random_obs(micro_cfg, rng)
+        ra, rb = cached.step(a, *obs), uncached.step(b, *obs)
+        np.testing.assert_allclose(ra.actions, rb.actions, atol=1e-5)
+        np.testing.assert_allclose(ra.progress, rb.progress, atol=1e-5)
+        np.testing.assert_allclose(ra.stage_probs, rb.stage_probs, atol=1e-5)
+
+
+def test_step_batch_equals_single_steps_and_reruns_repeat(micro_cfg):
+    pol = _policy(micro_cfg)
+    rng = np.random.default_rng(2)
+    seeds = [0, 1, 2, 3]
+    batch_eps = [pol.new_episode(f"task {s}", s) for s in seeds]
+    single_eps = [pol.new_episode(f"task {s}", s) for s in seeds]
+    for _ in range(8):
+        obs = [random_obs(micro_cfg, rng) for _ in seeds]
+        batched = pol.step_batch(batch_eps, [o[0] for o in obs], [o[1] for o in obs])
+        singles = [pol.step(ep, *o) for ep, o in zip(single_eps, obs)]
+        for x, y in zip(batched, singles):
+            np.testing.assert_allclose(x.actions, y.actions, atol=1e-5)
+            np.testing.assert_allclose(x.progress, y.progress, atol=1e-5)
+    # different seeds give different noise, hence different actions
+    assert not np.allclose(batched[0].actions, batched[1].actions)
+
+
+def test_save_load_round_trip_gives_identical_outputs(micro_cfg, tmp_path):
+    torch.manual_seed(0)
+    model = PALM(micro_cfg)
+    model.normalizer.fit(torch.randn(50, 7), torch.randn(50, 6))
+    save_checkpoint(model, tmp_path / "ckpt", HashTextEncoder(micro_cfg.text.dim))
+    loaded, meta = load_checkpoint(tmp_path / "ckpt")
+    assert meta["config"]["preset"] == "micro" and loaded.heads is None
+    for k, v in model.serving_state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+    p1 = PALMPolicy(model.eval(), HashTextEncoder(micro_cfg.text.dim))
+    p2 = PALMPolicy.from_checkpoint(tmp_path / "ckpt")
+    rng = np.random.default_rng(3)
+    e1, e2 = p1.new_episode("x", 5), p2.new_episode("x", 5)
+    for _ in range(3):
+        obs = random_obs(micro_cfg, rng)
+        np.testing.assert_array_equal(p1.step(e1, *obs).actions, p2.step(e2, *obs).actions)
+    assert len(p2.spec.checkpoint_hash) == 64
+
+
+def test_tampered_vision_file_is_refused(micro_cfg, tmp_path):
+    save_checkpoint(PALM(micro_cfg), tmp_path / "c", HashTextEncoder(micro_cfg.text.dim))
+    with open(tmp_path / "c" / "vision_encoder.safetensors", "r+b") as f:
+        f.seek(-4, 2)
+        f.write(b"\x00\x01\x02\x03")
+    with pytest.raises(ValueError, match="sha256"):
+        load_checkpoint(tmp_path / "c")
+
+
+def test_no_progress_ablation_predicts_actions_only():
+    cfg = micro_config(predict_progress=False)
+    pol = _policy(cfg)
+    res = pol.step(pol.new_episode("x", 0), *random_obs(cfg, np.random.default_rng(0)))
+    assert pol.model.y_dim == 7 and (res.progress == 0).all()
+
+
+@pytest.mark.parametrize("name", ["tiny", "paper"])
+def test_preset_output_shapes(name):
+    """Both presets build and step (paper: random frozen ViT-B and a hash text encoder)."""
+    cfg = preset(name)
+    if name == "paper":
+        cfg = cfg.model_copy(update={"text": cfg.text.model_copy(update={"kind": "hash"})})
+    torch.manual_seed(0)
+    model = PALM(cfg, with_heads=False)
+    n_ctx = 2 + 2 * (cfg.resampler.num_latents + 1)
+    assert model.layout.context == n_ctx and model.attn_mask.shape[0] == cfg.history * cfg.tokens_per_step
+    pol = PALMPolicy(model, HashTextEncoder(cfg.text.dim))
+    ep = pol.new_episode("put the pineapple on the white plate", 0)
+    res = pol.step(ep, *random_obs(cfg, np.random.default_rng(0)))
+    assert res.actions.shape == (3, 7) and res.progress.shape == (3,)
+    size = cfg.vision.image_size
+    feats = model.vision_features(torch.zeros(1, 2, size, size, 3, dtype=torch.uint8))
+    assert feats.shape == (1, 2, cfg.vision.num_patches + 1, cfg.vision.width)
