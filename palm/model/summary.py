@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from palm.config import PRESETS, preset
 from palm.model.palm import PALM
 
@@ -36,8 +34,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="Parameter count of a PALM preset, per module, against the paper's 68M trainable.")
     ap.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="which preset to count (default: paper)")
     args = ap.parse_args(argv)
-    with torch.device("meta"):
-        model = PALM(preset(args.preset), with_heads=True)
+    model = PALM(preset(args.preset), with_heads=True)
     print(f"PALM preset {args.preset!r}")
     print(f"{'module':36s} {'params':>12s} {'trainable':>12s}")
     for label, names in PARTS:

@@ -1,0 +1,196 @@
+"""A scripted expert that solves every task variant from privileged simulator state.
+
+Per fruit: approach above it (yaw aligned across an elongated fruit), descend, close, lift
+(pick), carry over the container, lower, open, retract (place). It recovers from a failed grasp
+or a drop by picking again. Timing, heights, speeds and approach offsets are randomized per
+episode from its seed, so demonstrations differ. It records the keyframes the progress labels
+anchor on: "grasp_contact" (first step both fingers touch the fruit) and "release" (the step the
+gripper opens over the container).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from palm.sim.arm import wrap_angle
+from palm.sim.env import FruitTableEnv
+from palm.sim.scene import CONTAINER_BY_NAME, FRUIT_BY_NAME
+from palm.sim.task import is_grasped
+
+REACHED = 0.006  # metres
+YAW_REACHED = 0.06  # radians
+
+
+class ScriptedExpert:
+    """expert = ScriptedExpert(env, seed); action = expert.act() after every env.reset / env.step."""
+
+    def __init__(self, env: FruitTableEnv, seed: int = 0):
+        self.env = env
+        self.seed = seed
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.seed = int(seed)
+        rng = np.random.default_rng(self.seed + 7919)
+        self.rng = rng
+        self.speed = float(rng.uniform(0.038, 0.05))  # metres per control step, far from goals
+        self.hover = float(rng.uniform(0.14, 0.17))
+        self.close_wait = int(rng.integers(3, 5))
+        self.release_wait = int(rng.integers(2, 4))
+        self.keyframes: list[dict] = []
+        self._subtask = -1
+        self._phase = "approach"
+        self._wait = 0
+        self._offset = np.zeros(2)
+        self._yaw_noise = 0.0
+        self._stuck = 0
+
+    # ------------------------------------------------------------------ helpers
+
+    def _move(self, goal: np.ndarray, slow: bool = False) -> tuple[np.ndarray, float]:
+        """Delta towards `goal` for the commanded tool position; returns (delta, distance left)."""
+        err = goal - self.env.target_pos
+        dist = float(np.linalg.norm(err))
+        limit = 0.02 if slow else self.speed
+        step = err if dist <= limit else err * (limit / dist)
+        return step, dist
+
+    def _grasp_yaw(self, fruit: str) -> float:
+        if FRUIT_BY_NAME[fruit].shape != "capsule":
+            return self._yaw_noise
+        axis = self.env.object_axis(fruit)
+        yaw = np.arctan2(axis[1], axis[0])  # the fingers close across the axis: tool x along it
+        yaw = float(wrap_angle(yaw + np.pi / 2) - np.pi / 2)  # in [-pi/2, pi/2)
+        return yaw + self._yaw_noise
+
+    def _yaw_delta(self, yaw_goal: float) -> tuple[float, float]:
+        err = float(wrap_angle(yaw_goal - self.env.target_rpy[2]))
+        return float(np.clip(err, -0.2, 0.2)), abs(err)
+
+    def _new_subtask(self) -> None:
+        self._phase = "approach"
+        self._wait = 0
+        self._stuck = 0
+        self._offset = self.rng.uniform(-0.004, 0.004, 2)
+        self._yaw_noise = float(self.rng.uniform(-0.15, 0.15))
+
+    def _action(self, dpos, dyaw: float, close: bool) -> np.ndarray:
+        a = np.zeros(7, dtype=np.float32)
+        a[:3] = dpos
+        a[3:5] = -0.5 * self.env.target_rpy[:2]  # keep the tool pointing down
+        a[5] = dyaw
+        a[6] = float(close)
+        return a
+
+    # ------------------------------------------------------------------ policy
+
+    def act(self) -> np.ndarray:
+        env = self.env
+        sub = env.subtask
+        if sub is None:
+            return self._action(np.zeros(3), 0.0, False)
+        if env.subtask_index != self._subtask:
+            self._subtask = env.subtask_index
+            if sub.kind == "pick" or self._phase not in ("lift",):
+                self._new_subtask()
+            if sub.kind == "place":
+                self._phase = "transit"
+        fruit = sub.obj
+        held = is_grasped(env.index, env.data, fruit)
+        if sub.kind == "place" and not held and self._phase in ("transit", "lower"):
+            self._new_subtask()  # dropped on the way: pick it again
+        if self._phase in ("approach", "descend", "close", "lift"):
+            return self._pick(fruit, held, sub.kind == "place")
+        return self._place(fruit, sub.container)
+
+    def _pick(self, fruit: str, held: bool, then_place: bool) -> np.ndarray:
+        env = self.env
+        pos, _ = env.body_pose(fruit)
+        yaw_goal = self._grasp_yaw(fruit)
+        grasp_z = max(pos[2], 0.018)
+        goal_xy = pos[:2] + self._offset
+        if self._phase == "approach":
+            dpos, dist = self._move(np.array([*goal_xy, self.hover]))
+            dyaw, yaw_err = self._yaw_delta(yaw_goal)
+            if dist < REACHED and yaw_err < YAW_REACHED:
+                self._phase = "descend"
+            return self._action(dpos, dyaw, False)
+        if self._phase == "descend":
+            dpos, dist = self._move(np.array([*goal_xy, grasp_z]), slow=self.env.target_pos[2] < grasp_z + 0.05)
+            dyaw, _ = self._yaw_delta(yaw_goal)
+            if dist < REACHED * 0.6:
+                self._phase, self._wait = "close", 0
+            return self._action(dpos, dyaw, False)
+        if self._phase == "close":
+            if held and not any(k["subtask"] == self._subtask and k["kind"] == "grasp_contact"
+                                for k in self.keyframes):
+                self.keyframes.append({"step": env.step_count, "kind": "grasp_contact",
+                                       "subtask": self._subtask})
+            self._wait += 1
+            if self._wait > self.close_wait + 2:
+                self._phase, self._wait = "lift", 0
+            return self._action(np.zeros(3), 0.0, True)
+        # lift
+        dpos, dist = self._move(np.array([*env.target_pos[:2], self.hover]))
+        if dist < REACHED:
+            self._wait += 1
+            if then_place and held:
+                self._phase = "transit"
+            elif self._wait > 4:  # not lifted after all: open and try again
+                self._new_subtask()
+                return self._action(np.zeros(3), 0.0, False)
+        if not held and env.target_pos[2] > pos[2] + 0.04:
+            self._new_subtask()  # slipped out while lifting
+            return self._action(np.zeros(3), 0.0, False)
+        return self._action(dpos, 0.0, True)
+
+    def _place(self, fruit: str, container: str) -> np.ndarray:
+        env = self.env
+        spec = CONTAINER_BY_NAME[container]
+        cpos, _ = env.body_pose(container)
+        radius = FRUIT_BY_NAME[fruit].size[0]
+        if spec.kind == "plate":
+            release_z = spec.rim_height + 0.012 + radius
+        else:
+            release_z = spec.rim_height + 0.012 + radius
+        goal_xy = cpos[:2] + self._offset
+        if self._phase == "transit":
+            dpos, dist = self._move(np.array([*goal_xy, max(self.hover, release_z + 0.04)]))
+            if dist < REACHED * 2:
+                self._phase = "lower"
+            return self._action(dpos, 0.0, True)
+        if self._phase == "lower":
+            dpos, dist = self._move(np.array([*goal_xy, release_z]), slow=True)
+            if dist < REACHED:
+                self._phase, self._wait = "release", 0
+                self.keyframes.append({"step": env.step_count, "kind": "release", "subtask": self._subtask})
+                return self._action(np.zeros(3), 0.0, False)
+            return self._action(dpos, 0.0, True)
+        if self._phase == "release":
+            self._wait += 1
+            if self._wait >= self.release_wait:
+                self._phase, self._wait = "retract", 0
+            return self._action(np.zeros(3), 0.0, False)
+        # retract, then wait for the detector (the fruit must come to rest)
+        dpos, dist = self._move(np.array([*env.target_pos[:2], self.hover]))
+        if dist < REACHED:
+            self._stuck += 1
+            if self._stuck > 15:  # the fruit missed the container: pick it again
+                self._new_subtask()
+        return self._action(dpos, 0.0, False)
+
+
+def run_expert_episode(env: FruitTableEnv, seed: int, on_step=None) -> dict:
+    """Roll out one expert episode; on_step(obs, action, info) is called after every step."""
+    obs, info = env.reset(seed=seed)
+    expert = ScriptedExpert(env, seed)
+    done = False
+    while not done:
+        action = expert.act()
+        obs, _, terminated, truncated, info = env.step(action)
+        if on_step is not None:
+            on_step(obs, action, info)
+        done = terminated or truncated
+    return {"subtasks_completed": info["subtasks_completed"], "subtask_count": info["subtask_count"],
+            "steps": env.step_count, "keyframes": expert.keyframes, "success": info["success"]}
