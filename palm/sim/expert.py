@@ -61,11 +61,11 @@ class ScriptedExpert:
             return self._yaw_noise
         axis = self.env.object_axis(fruit)
         yaw = np.arctan2(axis[1], axis[0])  # the fingers close across the axis: tool x along it
-        yaw = float(wrap_angle(yaw + np.pi / 2) - np.pi / 2)  # in [-pi/2, pi/2)
+        yaw = float(wrap_angle(2 * yaw)) / 2  # the gripper is symmetric: yaw modulo pi, in [-pi/2, pi/2)
         return yaw + self._yaw_noise
 
     def _yaw_delta(self, yaw_goal: float) -> tuple[float, float]:
-        err = float(wrap_angle(yaw_goal - self.env.target_rpy[2]))
+        err = float(yaw_goal - self.env.target_rpy[2])  # no wrap: yaw goals stay in [-pi/2, pi/2]
         return float(np.clip(err, -0.2, 0.2)), abs(err)
 
     def _new_subtask(self) -> None:
