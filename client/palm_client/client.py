@@ -1,0 +1,184 @@
+"""`PolicyClient`, `Episode`, `ActResult`: the robot side of the PALM policy protocol (no torch).
+
+    client = PolicyClient.connect("grpc://127.0.0.1:50051")   # or "zmq://127.0.0.1:5555"
+    ep = client.reset("put the pineapple on the white plate ...")
+    r = ep.act({"base": base_rgb, "wrist": wrist_rgb}, state)   # r.actions (3, 7)
+    ep.end(); client.close()
+
+The client resizes each image to the size the server advertised, encodes it (raw, JPEG or PNG),
+numbers the steps (`seq`), times out, and retries a timed-out step with the same `seq` (the server
+answers a repeated seq from its store, so a retry never steps the model twice).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from palm_client import codec, errors
+from palm_client.transport import DEFAULT_MAX_MESSAGE_BYTES, connect_transport
+
+PROTOCOL_VERSION = "palm.v1"
+_RETRYABLE = (errors.DeadlineExceeded, errors.Unavailable)
+
+
+@dataclass
+class ActResult:
+    """One Act's answer. `timings_ms` has the server's stages: queue, decode, encode, backbone,
+    sampling, total (and batch_size); `rtt_ms` is the client's round trip, encoding included."""
+
+    actions: np.ndarray          # float32 (chunk, action_dim)
+    progress: np.ndarray         # float32 (chunk,)
+    stage: int
+    subtask_index: int
+    subtask_count: int
+    subtask_instruction: str
+    subtask_done: bool
+    episode_done: bool
+    timings_ms: dict = field(default_factory=dict)
+    rtt_ms: float = 0.0
+    seq: int = 0
+    episode_id: str = ""
+
+    @classmethod
+    def from_wire(cls, r: dict, rtt_ms: float) -> "ActResult":
+        t = r.get("timings", {})
+        timings = {k[:-3]: float(v) for k, v in t.items() if k.endswith("_ms")}
+        timings["batch_size"] = int(t.get("batch_size", 0))
+        return cls(codec.decode_tensor(r["actions"], "actions"), codec.decode_tensor(r["progress"], "progress"),
+                   int(r["stage"]), int(r["subtask_index"]), int(r["subtask_count"]), r["subtask_instruction"],
+                   bool(r["subtask_done"]), bool(r["episode_done"]), timings, rtt_ms, int(r["seq"]), r["episode_id"])
+
+
+class Episode:
+    """One server-side episode. `act` sends the newest observation; `seq` counts answered steps."""
+
+    def __init__(self, client: "PolicyClient", reply: dict):
+        self.client = client
+        self.episode_id: str = reply["episode_id"]
+        self.seed: int = int(reply["seed"])
+        self.subtask_count: int = int(reply["subtask_count"])
+        self.subtask_instruction: str = reply["subtask_instruction"]
+        self.seq = 0
+        self.last: ActResult | None = None
+
+    def act(self, images: dict[str, np.ndarray], state, deadline_ms: int | None = None) -> ActResult:
+        """Send the newest observation (RGB uint8 HWC per camera, state (7,)); get the next chunk."""
+        request = {"episode_id": self.episode_id, "seq": self.seq,
+                   "observation": self.client.encode_observation(images, state)}
+        if deadline_ms is not None:
+            request["deadline_ms"] = int(deadline_ms)
+        result = self.client._act(request)
+        self.seq += 1
+        self.last = result
+        return result
+
+    def end(self) -> int:
+        """Free the server's state for this episode; returns the steps it served."""
+        return int(self.client._call("EndEpisode", {"episode_id": self.episode_id})["steps"])
+
+    def __enter__(self) -> "Episode":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.end()
+        except errors.PolicyError:
+            pass
+
+
+class PolicyClient:
+    """A connection to a PALM policy server, checked against its metadata."""
+
+    def __init__(self, url: str, timeout_s: float = 10.0, retries: int = 2, encoding: str = "raw",
+                 jpeg_quality: int = 90, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        if encoding.upper() not in codec.IMAGE_ENCODINGS:
+            raise ValueError(f"encoding: expected raw, jpeg or png, got {encoding!r}")
+        self.url = url
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.encoding = encoding.upper()
+        self.jpeg_quality = jpeg_quality
+        self.transport = connect_transport(url, max_message_bytes)
+        self.metadata: dict = {}
+        self.retried = 0  # steps re-sent after a timeout, over this client's life
+
+    @classmethod
+    def connect(cls, url: str, wait_s: float = 0.0, **kwargs) -> "PolicyClient":
+        """Connect and fetch the metadata, retrying for up to `wait_s` while the server starts."""
+        client = cls(url, **kwargs)
+        end = time.monotonic() + wait_s
+        while True:
+            try:
+                client.metadata = client._call("GetMetadata", {})
+                break
+            except _RETRYABLE:
+                if time.monotonic() >= end:
+                    client.close()
+                    raise
+                time.sleep(0.2)
+        client._check_metadata()
+        return client
+
+    def _check_metadata(self) -> None:
+        m = self.metadata
+        if m.get("protocol_version") != PROTOCOL_VERSION:
+            raise errors.ProtocolError(f"protocol_version: this client speaks {PROTOCOL_VERSION!r}, the server at "
+                                       f"{self.url} speaks {m.get('protocol_version')!r}")
+        if not m.get("cameras") or not m.get("chunk") or not m.get("action_dim"):
+            raise errors.ProtocolError(f"metadata: cameras, chunk and action_dim are required, got {m}")
+        self.cameras = {c["name"]: (int(c["height"]), int(c["width"])) for c in m["cameras"]}
+        if self.encoding not in m.get("image_encodings", []):
+            raise errors.ProtocolError(f"encoding: the server accepts {m.get('image_encodings')}, not {self.encoding}")
+
+    # ------------------------------------------------------------ calls
+    def _call(self, method: str, params: dict, timeout_s: float | None = None) -> dict:
+        return self.transport.call(method, params, self.timeout_s if timeout_s is None else timeout_s)
+
+    def _act(self, request: dict) -> ActResult:
+        for attempt in range(self.retries + 1):
+            t0 = time.perf_counter()
+            try:
+                reply = self._call("Act", request)
+            except _RETRYABLE:
+                if attempt == self.retries:
+                    raise
+                self.retried += 1
+                continue
+            return ActResult.from_wire(reply, (time.perf_counter() - t0) * 1000)
+        raise AssertionError("unreachable")
+
+    def encode_observation(self, images: dict[str, np.ndarray], state) -> dict:
+        """Resize each advertised camera's image to its size and encode it; state as float32."""
+        recs = []
+        for cam, img in images.items():
+            img = np.asarray(img)
+            if cam in self.cameras and img.ndim == 3:
+                img = codec.resize_image(img, *self.cameras[cam])
+            recs.append(codec.encode_image(cam, img, self.encoding, self.jpeg_quality))
+        return {"images": recs, "state": codec.encode_tensor(np.asarray(state, dtype=np.float32))}
+
+    def reset(self, instruction: str, subtasks: list[str] | None = None, seed: int | None = None,
+              episode_id: str | None = None, num_subtasks: int | None = None) -> Episode:
+        """Open an episode. `subtasks`: one instruction per subtask, switched as progress crosses the
+        threshold; `num_subtasks`: how many subtasks one instruction covers (the server's default is 1)."""
+        params: dict = {"instruction": instruction, "subtasks": list(subtasks or [])}
+        for key, value in (("seed", seed), ("episode_id", episode_id), ("num_subtasks", num_subtasks)):
+            if value is not None:
+                params[key] = value
+        return Episode(self, self._call("Reset", params))
+
+    def health(self) -> str:
+        """"SERVING" once the server has warmed up, "NOT_SERVING" before (and while stopping)."""
+        return self.transport.health()
+
+    def close(self) -> None:
+        self.transport.close()
+
+    def __enter__(self) -> "PolicyClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,134 @@
+"""Client transports: one call, `call(method, params, timeout_s) -> result dict`, over gRPC or ZeroMQ.
+
+Both speak the transport-neutral dicts of `palm_client.wire`; server errors come back as the typed
+errors of `palm_client.errors`. A transport serializes its calls (a lock): use one client per
+thread for concurrency.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from urllib.parse import urlparse
+
+import grpc
+import msgpack
+import zmq
+
+from palm_client import errors, wire
+from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_client.proto.palm.v1 import policy_pb2_grpc as pb_grpc
+
+_RESPONSES = {"GetMetadata": pb.Metadata, "Reset": pb.ResetResponse, "Act": pb.ActResponse,
+              "EndEpisode": pb.EndEpisodeResponse}
+_REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
+             "EndEpisode": pb.EndEpisodeRequest}
+DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
+_HEALTH_STATUS = {0: "UNKNOWN", 1: "SERVING", 2: "NOT_SERVING", 3: "SERVICE_UNKNOWN"}
+
+
+def parse_url(url: str) -> tuple[str, str, int]:
+    """"grpc://host:port" or "zmq://host:port" -> (scheme, host, port)."""
+    u = urlparse(url)
+    if u.scheme not in ("grpc", "zmq") or not u.hostname or not u.port:
+        raise ValueError(f"url: expected grpc://HOST:PORT or zmq://HOST:PORT, got {url!r}")
+    return u.scheme, u.hostname, u.port
+
+
+class GrpcClientTransport:
+    def __init__(self, host: str, port: int, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+        self.target = f"{host}:{port}"
+        self.channel = grpc.insecure_channel(self.target, options=[
+            ("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes)])
+        self.stub = pb_grpc.PolicyServiceStub(self.channel)
+        self._lock = threading.Lock()
+
+    def call(self, method: str, params: dict, timeout_s: float | None) -> dict:
+        request = wire.from_dict(params, _REQUESTS[method])
+        with self._lock:
+            try:
+                reply = getattr(self.stub, method)(request, timeout=timeout_s)
+            except grpc.RpcError as exc:
+                code = exc.code()
+                raise errors.from_code(code.name if code else "UNKNOWN", exc.details() or str(code)) from None
+        return wire.to_dict(reply)
+
+    def health(self, timeout_s: float | None = 2.0) -> str:
+        """The standard grpc.health.v1 Check of the whole server ("SERVING", "NOT_SERVING", ...).
+
+        Hand-coded (an empty request; the reply is field 1, a varint enum) so the client needs no
+        grpcio-health-checking."""
+        check = self.channel.unary_unary("/grpc.health.v1.Health/Check", request_serializer=lambda _: b"",
+                                         response_deserializer=bytes)
+        try:
+            reply = check(None, timeout=timeout_s)
+        except grpc.RpcError as exc:
+            raise errors.from_code(exc.code().name, exc.details() or "") from None
+        status = reply[1] if len(reply) >= 2 and reply[0] == 0x08 else 0
+        return _HEALTH_STATUS.get(status, str(status))
+
+    def close(self) -> None:
+        self.channel.close()
+
+
+class ZmqClientTransport:
+    """A DEALER socket; replies are matched by request_id, so a late answer to a timed-out call is skipped."""
+
+    def __init__(self, host: str, port: int):
+        self.endpoint = f"tcp://{host}:{port}"
+        self.ctx = zmq.Context.instance()
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+        self._connect()
+
+    def _connect(self) -> None:
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.connect(self.endpoint)
+
+    def send_raw(self, payload: bytes, timeout_s: float | None) -> dict:
+        """Send one frame as it is and return the decoded reply map (tests, other tools)."""
+        with self._lock:
+            self.sock.send(payload)
+            return self._recv(None, timeout_s)
+
+    def _recv(self, request_id, timeout_s: float | None) -> dict:
+        end = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = None if end is None else max(0.0, end - time.monotonic())
+            if not self.sock.poll(None if left is None else int(left * 1000)):
+                raise errors.DeadlineExceeded(f"no reply from {self.endpoint} within {timeout_s} s")
+            reply = msgpack.unpackb(self.sock.recv(), raw=False)
+            if request_id is None or reply.get("request_id") == request_id:
+                return reply
+
+    def call(self, method: str, params: dict, timeout_s: float | None) -> dict:
+        request_id = next(self._ids)
+        payload = msgpack.packb({"method": method, "request_id": request_id, "params": params}, use_bin_type=True)
+        with self._lock:
+            try:
+                self.sock.send(payload, zmq.NOBLOCK)
+            except zmq.Again:
+                raise errors.Unavailable(f"{self.endpoint}: the send queue is full (server unreachable?)") from None
+            reply = self._recv(request_id, timeout_s)
+        if "error" in reply:
+            err = reply["error"]
+            raise errors.from_code(err.get("code", "UNKNOWN"), err.get("message", ""))
+        if "result" not in reply:
+            raise errors.ProtocolError(f"{self.endpoint}: reply has neither result nor error: {list(reply)}")
+        return reply["result"]
+
+    def health(self, timeout_s: float | None = 2.0) -> str:
+        return self.call("Health", {}, timeout_s)["status"]
+
+    def close(self) -> None:
+        self.sock.close(0)
+
+
+def connect_transport(url: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+    scheme, host, port = parse_url(url)
+    if scheme == "grpc":
+        return GrpcClientTransport(host, port, max_message_bytes)
+    return ZmqClientTransport(host, port)

@@ -1,0 +1,151 @@
+"""One message form for both transports: plain dicts with the proto's field names.
+
+gRPC messages become these dicts with `to_dict` and are built from them with `from_dict`; ZeroMQ
+carries them as msgpack maps and checks them with `normalize`, so both transports hand the server
+core (and the client) the very same structure:
+
+- scalars as Python values, with proto3 defaults filled in; `optional` fields absent when unset;
+- bytes as bytes, enums as their names ("RAW", "JPEG"), repeated fields as lists;
+- nested messages as nested dicts (absent when unset).
+
+`normalize` is the ZeroMQ side's shape check: an unknown key, a wrong type or a negative uint is an
+`InvalidArgument` that names the field path, e.g. `params.observation.state.shape[0]`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from google.protobuf.descriptor import Descriptor, FieldDescriptor
+
+from palm_client.errors import InvalidArgument
+
+_F = FieldDescriptor
+_INTS = {_F.TYPE_INT32, _F.TYPE_INT64, _F.TYPE_SINT32, _F.TYPE_SINT64, _F.TYPE_SFIXED32, _F.TYPE_SFIXED64}
+_UINTS = {_F.TYPE_UINT32, _F.TYPE_UINT64, _F.TYPE_FIXED32, _F.TYPE_FIXED64}
+_FLOATS = {_F.TYPE_DOUBLE, _F.TYPE_FLOAT}
+_TYPE_NAMES = {**{t: "int" for t in _INTS}, **{t: "non-negative int" for t in _UINTS},
+               **{t: "float" for t in _FLOATS}, _F.TYPE_BOOL: "bool", _F.TYPE_STRING: "str",
+               _F.TYPE_BYTES: "bytes", _F.TYPE_ENUM: "enum name", _F.TYPE_MESSAGE: "map"}
+
+
+# ---------------------------------------------------------------- protobuf -> dict -> protobuf
+
+def to_dict(msg) -> dict[str, Any]:
+    """A protobuf message as the transport-neutral dict."""
+    out: dict[str, Any] = {}
+    for field in msg.DESCRIPTOR.fields:
+        value = getattr(msg, field.name)
+        if field.is_repeated:
+            out[field.name] = [_scalar_out(field, v) for v in value]
+        elif field.has_presence and not msg.HasField(field.name):
+            continue
+        else:
+            out[field.name] = _scalar_out(field, value)
+    return out
+
+
+def _scalar_out(field: FieldDescriptor, value):
+    if field.type == _F.TYPE_MESSAGE:
+        return to_dict(value)
+    if field.type == _F.TYPE_ENUM:
+        return field.enum_type.values_by_number[value].name if value in field.enum_type.values_by_number else value
+    return value
+
+
+def from_dict(d: dict[str, Any], cls):
+    """Build a protobuf message of type `cls` from a (normalized) dict."""
+    msg = cls()
+    _fill(msg, d)
+    return msg
+
+
+def _fill(msg, d: dict[str, Any]) -> None:
+    fields = msg.DESCRIPTOR.fields_by_name
+    for name, value in d.items():
+        field = fields[name]
+        if field.type == _F.TYPE_MESSAGE:
+            if field.is_repeated:
+                container = getattr(msg, name)
+                for item in value:
+                    _fill(container.add(), item)
+            else:
+                _fill(getattr(msg, name), value)
+                if not value:
+                    getattr(msg, name).SetInParent()
+        elif field.is_repeated:
+            getattr(msg, name).extend(_enum_in(field, v) for v in value)
+        else:
+            setattr(msg, name, _enum_in(field, value))
+
+
+def _enum_in(field: FieldDescriptor, value):
+    if field.type == _F.TYPE_ENUM and isinstance(value, str):
+        return field.enum_type.values_by_name[value].number
+    return value
+
+
+# ---------------------------------------------------------------- dict (from msgpack) -> checked dict
+
+def normalize(d: Any, descriptor: Descriptor, path: str) -> dict[str, Any]:
+    """Check a msgpack-decoded map against a message descriptor; return it in `to_dict` form."""
+    if not isinstance(d, dict):
+        raise InvalidArgument(f"{path}: expected a map (message {descriptor.name}), got {type(d).__name__}")
+    fields = descriptor.fields_by_name
+    for key in d:
+        if key not in fields:
+            expected = ", ".join(fields)
+            raise InvalidArgument(f"{path}.{key}: unknown field of {descriptor.name}; expected one of: {expected}")
+    out: dict[str, Any] = {}
+    for field in descriptor.fields:
+        fpath = f"{path}.{field.name}"
+        if field.name not in d or d[field.name] is None:
+            if field.is_repeated:
+                out[field.name] = []
+            elif not field.has_presence:
+                out[field.name] = _default(field)
+            continue
+        value = d[field.name]
+        if field.is_repeated:
+            if not isinstance(value, (list, tuple)):
+                raise InvalidArgument(f"{fpath}: expected a list of {_TYPE_NAMES[field.type]}, got {type(value).__name__}")
+            out[field.name] = [_check_scalar(field, v, f"{fpath}[{i}]") for i, v in enumerate(value)]
+        else:
+            out[field.name] = _check_scalar(field, value, fpath)
+    return out
+
+
+def _default(field: FieldDescriptor):
+    if field.type == _F.TYPE_ENUM:
+        return field.enum_type.values_by_number[0].name
+    return field.default_value
+
+
+def _check_scalar(field: FieldDescriptor, value, path: str):
+    t = field.type
+    if t == _F.TYPE_MESSAGE:
+        return normalize(value, field.message_type, path)
+    ok = False
+    if t in _INTS or t in _UINTS:
+        ok = isinstance(value, int) and not isinstance(value, bool) and (t in _INTS or value >= 0)
+    elif t in _FLOATS:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif t == _F.TYPE_BOOL:
+        ok = isinstance(value, bool)
+    elif t == _F.TYPE_STRING:
+        ok = isinstance(value, str)
+    elif t == _F.TYPE_BYTES:
+        ok = isinstance(value, (bytes, bytearray, memoryview))
+        value = bytes(value) if ok and not isinstance(value, bytes) else value
+    elif t == _F.TYPE_ENUM:
+        names = field.enum_type.values_by_name
+        if isinstance(value, str) and value in names:
+            return value
+        if isinstance(value, int) and not isinstance(value, bool) and value in field.enum_type.values_by_number:
+            return field.enum_type.values_by_number[value].name
+        raise InvalidArgument(f"{path}: expected one of {list(names)}, got {value!r}")
+    if not ok:
+        shown = repr(value) if not isinstance(value, (bytes, bytearray)) else f"{len(value)} bytes"
+        raise InvalidArgument(f"{path}: expected {_TYPE_NAMES[t]}, got {type(value).__name__} {shown[:60]}")
+    return value

@@ -1,0 +1,144 @@
+"""palm-serve: serve a PALM policy over gRPC, ZeroMQ (and optionally openpi's websocket protocol)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from pydantic import ValidationError
+
+from palm_server.config import ServerConfig
+
+DESCRIPTION = """\
+Serve a PALM policy. The server keeps one 7-step observation history per episode: clients call
+Reset once per episode, then Act with each newest observation and get the next action chunk
+(3 steps of 7-DoF end-effector deltas), the progress within the current subtask and the subtask
+index. Requests from many clients are micro-batched into one model step.
+
+What to serve (one of):
+  palm-serve                                 the trained checkpoint shipped with the package
+  palm-serve --ckpt DIR                      a checkpoint directory (config.json + model.safetensors)
+  palm-serve --preset tiny --random-init     random weights (trying the service, benchmarks)
+
+Transports (0 turns one off): gRPC palm.v1.PolicyService with grpc.health.v1 (SERVING once warmed
+up) and reflection; ZeroMQ ROUTER with msgpack maps mirroring the proto (README: "ZeroMQ wire
+format"); an openpi-compatible websocket with --ws-port; Prometheus /metrics with --metrics-port.
+
+A --config FILE (YAML or JSON) may set any of these options by its long name (dashes or
+underscores); flags given on the command line win. SIGTERM/SIGINT finish the requests in flight,
+then exit.
+"""
+
+EPILOG = """\
+examples:
+  palm-serve --preset tiny --random-init
+  palm-serve --ckpt runs/fruit/ckpt --device cuda --dtype bf16 --max-batch 16 --metrics-port 9090
+  palm-serve --config serve.yaml --grpc-port 50052
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    f = ServerConfig.model_fields
+    p = argparse.ArgumentParser(prog="palm-serve", description=DESCRIPTION, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+
+    def add(group, name: str, **kw):
+        field = f[name]
+        kw.setdefault("help", f"{field.description} (default: {field.default})")
+        group.add_argument("--" + name.replace("_", "-"), dest=name, default=None, **kw)
+
+    what = p.add_argument_group("model")
+    add(what, "ckpt", metavar="DIR")
+    add(what, "preset", choices=["tiny", "paper"])
+    what.add_argument("--random-init", dest="random_init", action="store_true", default=None,
+                      help="serve random weights of --preset instead of a checkpoint")
+    add(what, "seed", type=int, help="weight seed for --random-init (default: 0)")
+    add(what, "device", metavar="DEV", help="torch device: cpu, cuda, cuda:1 ... (default: cpu)")
+    add(what, "dtype", choices=["fp32", "bf16"])
+    net = p.add_argument_group("transports")
+    add(net, "host")
+    add(net, "grpc_port", type=int, metavar="PORT")
+    add(net, "zmq_port", type=int, metavar="PORT")
+    add(net, "ws_port", type=int, metavar="PORT")
+    add(net, "metrics_port", type=int, metavar="PORT")
+    add(net, "grpc_workers", type=int, metavar="N")
+    add(net, "max_message_bytes", type=int, metavar="BYTES")
+    batch = p.add_argument_group("batching")
+    add(batch, "max_batch", type=int, metavar="N")
+    add(batch, "max_wait_ms", type=float, metavar="MS")
+    add(batch, "max_queue", type=int, metavar="N")
+    eps = p.add_argument_group("episodes and subtasks")
+    add(eps, "max_episodes", type=int, metavar="N")
+    add(eps, "on_full", choices=["evict_lru", "reject"])
+    add(eps, "episode_ttl_s", type=float, metavar="S")
+    add(eps, "max_instruction_chars", type=int, metavar="N")
+    add(eps, "max_subtasks", type=int, metavar="N")
+    add(eps, "progress_threshold", type=float, metavar="PHI")
+    add(eps, "min_subtask_steps", type=int, metavar="N")
+    p.add_argument("--config", metavar="FILE", help="YAML or JSON file of the options above")
+    add(p, "log_level", choices=["debug", "info", "warning", "error"])
+    return p
+
+
+def load_config(argv: list[str] | None = None) -> ServerConfig:
+    args = vars(build_parser().parse_args(argv))
+    path = args.pop("config")
+    overrides = {k: v for k, v in args.items() if v is not None}
+    return ServerConfig.from_file(path, **overrides) if path else ServerConfig(**overrides)
+
+
+def load_policy(cfg: ServerConfig):
+    """The policy `cfg` names: a checkpoint, random weights of a preset, or the shipped checkpoint."""
+    from palm.policy import PALMPolicy
+
+    if cfg.ckpt:
+        return PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype)
+    if cfg.random_init:
+        return PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed)
+    if cfg.preset:
+        raise ValueError(f"preset: --preset {cfg.preset} needs --random-init (or serve a checkpoint with --ckpt DIR)")
+    from palm.checkpoint import default_checkpoint_dir
+
+    return PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        cfg = load_config(argv)
+    except (ValidationError, ValueError, OSError) as exc:
+        print(f"palm-serve: {exc}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    from palm_server.server import PolicyServer
+
+    try:
+        policy = load_policy(cfg)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"palm-serve: {exc}", file=sys.stderr)
+        return 2
+    server = PolicyServer(policy, cfg)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        logging.getLogger("palm_server").info("event=signal signal=%s", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        server.start()
+    except OSError as exc:
+        print(f"palm-serve: {exc}", file=sys.stderr)
+        return 1
+    print("palm-serve: serving " + " ".join(server.urls.values()), flush=True)
+    while not stop.wait(0.5):
+        pass
+    server.stop(grace=10.0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""The server's settings: one validated model shared by the CLI flags and the `--config` file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class ServerConfig(BaseModel):
+    """Everything `palm-serve` can be told; a YAML/JSON `--config` file uses these field names."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    # what to serve
+    ckpt: str | None = Field(None, description="checkpoint directory (config.json + model.safetensors)")
+    preset: Literal["tiny", "paper"] | None = Field(None, description="config preset, with random_init")
+    random_init: bool = Field(False, description="serve random weights of `preset` (trying the service, benchmarks)")
+    seed: int = Field(0, description="weight seed for random_init")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1 ...")
+    dtype: Literal["fp32", "bf16"] = Field("fp32", description="inference precision")
+    # transports
+    host: str = Field("127.0.0.1", description="address every transport binds")
+    grpc_port: int = Field(50051, ge=-1, le=65535, description="gRPC port (0 = off, -1 = any free port)")
+    zmq_port: int = Field(5555, ge=-1, le=65535, description="ZeroMQ ROUTER port (0 = off, -1 = any free port)")
+    ws_port: int = Field(0, ge=-1, le=65535, description="openpi-compatible websocket port (0 = off, -1 = any free port)")
+    metrics_port: int = Field(0, ge=-1, le=65535, description="Prometheus /metrics port (0 = off, -1 = any free port)")
+    grpc_workers: int = Field(32, ge=1, description="gRPC handler threads (at most this many Acts wait at once)")
+    max_message_bytes: int = Field(16 * 2**20, ge=1024, description="largest request accepted, in bytes")
+    # batching
+    max_batch: int = Field(8, ge=1, description="most requests in one model step")
+    max_wait_ms: float = Field(2.0, ge=0, description="longest wait for more requests once one is queued")
+    max_queue: int = Field(256, ge=1, description="most requests waiting for the model (more: RESOURCE_EXHAUSTED)")
+    # episodes
+    max_episodes: int = Field(64, ge=1, description="most open episodes")
+    on_full: Literal["evict_lru", "reject"] = Field(
+        "evict_lru", description="when max_episodes are open, a Reset evicts the least recently used idle "
+        "episode (evict_lru) or fails with RESOURCE_EXHAUSTED (reject)")
+    episode_ttl_s: float = Field(300.0, gt=0, description="an episode idle this long expires")
+    max_instruction_chars: int = Field(512, ge=1, description="longest instruction accepted")
+    max_subtasks: int = Field(32, ge=1, description="most subtask instructions in one Reset")
+    # subtask tracking
+    progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask")
+    min_subtask_steps: int = Field(1, ge=1, description="Acts an episode spends in a subtask before it may advance")
+    # logging
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log verbosity")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ServerConfig":
+        if self.ckpt and self.random_init:
+            raise ValueError("random_init: cannot be combined with ckpt (serve one or the other)")
+        if self.random_init and not self.preset:
+            raise ValueError("preset: random_init needs a preset, tiny or paper")
+        return self
+
+    @classmethod
+    def from_file(cls, path: str | Path, **overrides) -> "ServerConfig":
+        """Read a YAML or JSON file of these fields; `overrides` (e.g. CLI flags) win."""
+        text = Path(path).read_text()
+        if str(path).endswith(".json"):
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of ServerConfig fields, got {type(data).__name__}")
+        data = {k.replace("-", "_"): v for k, v in data.items()}
+        data.update(overrides)
+        return cls(**data)

@@ -1,0 +1,320 @@
+"""The service core: validation, episodes, ordering and batching. It knows nothing of transports.
+
+Requests and responses are the transport-neutral dicts of `palm_client.wire` (the proto's field
+names). Every public method returns a `Future` that resolves to the response dict or fails with a
+`palm_client.errors.PolicyError`, so a transport only converts and forwards.
+
+Per-episode order of Acts: `seq` must grow; repeating the last answered `seq` returns the stored
+response without stepping the model (a safe retry); repeating the `seq` in flight waits for that
+same answer; a smaller `seq` or a different one while another is in flight is FAILED_PRECONDITION.
+An Act that fails validation does not consume its `seq`.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from palm_client import codec
+from palm_client.errors import FailedPrecondition, Internal, InvalidArgument, PolicyError
+from palm_server import __version__
+from palm_server.batcher import Job, MicroBatcher
+from palm_server.config import ServerConfig
+from palm_server.episodes import Episode, EpisodeStore, SubtaskTracker
+from palm_server.metrics import ServerMetrics
+
+PROTOCOL_VERSION = "palm.v1"
+log = logging.getLogger("palm_server")
+
+
+def _failed(err: BaseException) -> Future:
+    fut: Future = Future()
+    fut.set_exception(err)
+    return fut
+
+
+def _done(value) -> Future:
+    fut: Future = Future()
+    fut.set_result(value)
+    return fut
+
+
+@dataclass
+class _ActWork:
+    episode: Episode
+    seq: int
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    received: float
+    decode_ms: float
+
+
+class PolicyCore:
+    """Owns the policy (any object with the `palm.policy` API), the episodes and the model worker."""
+
+    def __init__(self, policy, config: ServerConfig | None = None, metrics: ServerMetrics | None = None):
+        self.policy = policy
+        self.config = config or ServerConfig()
+        self.metrics = metrics or ServerMetrics()
+        self.spec = policy.spec
+        c = self.config
+        self.store = EpisodeStore(c.max_episodes, c.episode_ttl_s, c.on_full, on_close=self._on_close)
+        self.batcher = MicroBatcher(self._run_batch, c.max_batch, c.max_wait_ms, c.max_queue, on_drop=self._on_drop)
+        self.cameras = [(name, int(h), int(w)) for name, h, w in self.spec.cameras]
+        self.ready = False
+        self.metadata = self._build_metadata()
+
+    # ------------------------------------------------------------ lifecycle
+    def warmup(self) -> None:
+        """One throwaway batch on the model worker; the server reports SERVING after this."""
+        t0 = time.perf_counter()
+        self.batcher.call(self.policy.warmup).result()
+        self.ready = True
+        log.info("event=warmup ms=%.1f", (time.perf_counter() - t0) * 1000)
+
+    def close(self, timeout: float | None = None) -> None:
+        """Finish the queued requests, then stop the model worker."""
+        self.ready = False
+        self.batcher.close(timeout)
+
+    # ------------------------------------------------------------ GetMetadata
+    def _build_metadata(self) -> dict[str, Any]:
+        s, c = self.spec, self.config
+        return {
+            "protocol_version": PROTOCOL_VERSION, "server_version": __version__,
+            "model_name": s.model_name, "preset": s.preset, "checkpoint_hash": s.checkpoint_hash,
+            "cameras": [{"name": n, "height": h, "width": w, "channels": 3} for n, h, w in self.cameras],
+            "image_encodings": list(codec.IMAGE_ENCODINGS),
+            "state_names": list(s.state_names), "action_names": list(s.action_names),
+            "state_dim": int(s.state_dim), "action_dim": int(s.action_dim), "chunk": int(s.chunk),
+            "history": int(s.history), "control_hz": float(s.control_hz),
+            "progress_threshold": float(c.progress_threshold), "max_stages": int(s.max_stages),
+            "max_batch": int(c.max_batch), "max_message_bytes": int(c.max_message_bytes),
+            "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(c.min_subtask_steps),
+        }
+
+    def get_metadata(self, request: dict | None = None) -> Future:
+        return _done(self.metadata)
+
+    # ------------------------------------------------------------ Reset
+    def _check_text(self, text: Any, field: str) -> str:
+        limit = self.config.max_instruction_chars
+        if not isinstance(text, str) or not text.strip():
+            raise InvalidArgument(f"{field}: expected a non-empty instruction of at most {limit} characters, got {text!r}")
+        if len(text) > limit:
+            raise InvalidArgument(f"{field}: expected at most {limit} characters (--max-instruction-chars), got {len(text)}")
+        return text.strip()
+
+    def reset(self, request: dict) -> Future:
+        return self._observed(self._reset(request), "Reset", request.get("episode_id") or "-")
+
+    def _reset(self, request: dict) -> Future:
+        try:
+            instruction = self._check_text(request.get("instruction", ""), "instruction")
+            subtasks = [self._check_text(t, f"subtasks[{i}]") for i, t in enumerate(request.get("subtasks") or [])]
+            if len(subtasks) > self.config.max_subtasks:
+                raise InvalidArgument(f"subtasks: expected at most {self.config.max_subtasks}, got {len(subtasks)}")
+            count = request.get("num_subtasks")
+            if count is not None and subtasks and count != len(subtasks):
+                raise InvalidArgument(f"num_subtasks: {count} contradicts the {len(subtasks)} subtasks given; "
+                                      "omit it or make them agree")
+            count = len(subtasks) or (count if count is not None else 1)
+            if not 1 <= count <= self.config.max_subtasks:
+                raise InvalidArgument(f"num_subtasks: expected 1..{self.config.max_subtasks}, got {count}")
+            seed = request.get("seed")
+            seed = random.getrandbits(63) if seed is None else int(seed)
+            episode_id = self.store.reserve(request.get("episode_id"))
+        except PolicyError as err:
+            return _failed(err)
+        tracker = SubtaskTracker(count, self.config.progress_threshold, self.config.min_subtask_steps, subtasks)
+        first = tracker.instruction(instruction)
+        out: Future = Future()
+
+        def opened(f: Future) -> None:  # on the model worker, right after new_episode
+            exc = f.exception()
+            if exc is not None:
+                self.store.release(episode_id)
+                out.set_exception(exc if isinstance(exc, PolicyError) else Internal(f"new_episode failed: {exc!r}"))
+                return
+            self.store.add(Episode(episode_id, f.result(), tracker, instruction, seed, last_used=self.store.clock()))
+            self.metrics.active_episodes.set(len(self.store))
+            log.info("event=reset episode=%s seed=%d subtasks=%d instruction=%r", episode_id, seed, count, first)
+            out.set_result({"episode_id": episode_id, "seed": seed, "subtask_count": count,
+                            "subtask_instruction": first, "metadata": self.metadata})
+
+        try:
+            self.batcher.call(lambda: self.policy.new_episode(first, seed)).add_done_callback(opened)
+        except PolicyError as err:
+            self.store.release(episode_id)
+            return _failed(err)
+        return out
+
+    # ------------------------------------------------------------ EndEpisode
+    def end_episode(self, request: dict) -> Future:
+        return self._observed(self._end_episode(request), "EndEpisode", request.get("episode_id", ""))
+
+    def _end_episode(self, request: dict) -> Future:
+        try:
+            ep = self.store.remove(request.get("episode_id", ""))
+        except PolicyError as err:
+            return _failed(err)
+        return _done({"episode_id": ep.episode_id, "steps": ep.steps})
+
+    def _on_close(self, episode_id: str, reason: str) -> None:
+        self.metrics.active_episodes.set(len(self.store))
+        self.metrics.episodes_closed.labels(reason.split()[0] if reason.startswith("was") else "expired").inc()
+        log.info("event=close episode=%s reason=%r", episode_id, reason)
+
+    # ------------------------------------------------------------ Act
+    def act(self, request: dict, received: float | None = None, deadline: float | None = None) -> Future:
+        """Queue one Act. `received` is the transport's perf_counter at receipt; `deadline` an absolute
+        time.monotonic() (e.g. the gRPC deadline); the request's own `deadline_ms` may shorten it."""
+        received = time.perf_counter() if received is None else received
+        episode_id, seq = request.get("episode_id", ""), int(request.get("seq", 0))
+        return self._observed(self._act(request, episode_id, seq, received, deadline), "Act", episode_id, seq)
+
+    def _act(self, request: dict, episode_id: str, seq: int, received: float, deadline: float | None) -> Future:
+        try:
+            ep = self.store.get(episode_id)
+            with self.store.lock:
+                if ep.last_response is not None and seq == ep.last_seq:
+                    log.info("event=act_replay episode=%s seq=%d", episode_id, seq)
+                    return _done(ep.last_response)
+                if ep.inflight is not None:
+                    if seq == ep.inflight_seq:
+                        return ep.inflight
+                    raise FailedPrecondition(f"seq: episode {episode_id!r} already has Act seq={ep.inflight_seq} in "
+                                             f"flight; wait for its answer before sending seq={seq}")
+                if seq < ep.last_seq:
+                    raise FailedPrecondition(f"seq: expected > {ep.last_seq} (the last answered seq of episode "
+                                             f"{episode_id!r}) or == {ep.last_seq} to replay it, got {seq}")
+                if ep.tracker.done:
+                    raise FailedPrecondition(f"episode_id: episode {episode_id!r} is done (all {ep.tracker.count} "
+                                             "subtasks completed); Reset a new episode")
+                job = Job(payload=None)
+                ep.inflight, ep.inflight_seq = job.future, seq
+        except PolicyError as err:
+            return _failed(err)
+        try:
+            images, state = self._decode_observation(request.get("observation"))
+            decode_ms = (time.perf_counter() - received) * 1000
+            budget = request.get("deadline_ms")
+            if budget is not None:
+                mine = time.monotonic() + budget / 1000.0
+                deadline = mine if deadline is None else min(deadline, mine)
+            job.payload = _ActWork(ep, seq, images, state, received, decode_ms)
+            job.deadline = deadline
+            self.batcher.submit(job)
+            self.metrics.queue_depth.set(self.batcher.depth())
+        except PolicyError as err:
+            self._finish(ep, job.future, None, err)
+        except Exception as exc:  # noqa: BLE001 - a bug in decoding must not wedge the episode
+            log.exception("decode failed episode=%s seq=%d", episode_id, seq)
+            self._finish(ep, job.future, None, Internal(f"decoding the observation failed: {exc!r}"))
+        return job.future
+
+    def _decode_observation(self, obs: dict | None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        if not obs:
+            raise InvalidArgument("observation: required (images and state)")
+        names = [n for n, _, _ in self.cameras]
+        sizes = {n: (h, w) for n, h, w in self.cameras}
+        images: dict[str, np.ndarray] = {}
+        for i, rec in enumerate(obs.get("images") or []):
+            cam = rec.get("camera", "")
+            if cam not in sizes:
+                raise InvalidArgument(f"observation.images[{i}].camera: unknown camera {cam!r}; expected one of {names}")
+            if cam in images:
+                raise InvalidArgument(f"observation.images[{i}].camera: camera {cam!r} appears twice")
+            images[cam] = codec.decode_image(rec, *sizes[cam], field=f'observation.images["{cam}"]')
+        missing = [n for n in names if n not in images]
+        if missing:
+            raise InvalidArgument(f"observation.images: missing camera {missing[0]!r}; expected one image per camera "
+                                  f"in {names}")
+        if not obs.get("state"):
+            raise InvalidArgument(f"observation.state: required, expected ({self.spec.state_dim},) float32")
+        state = codec.decode_tensor(obs["state"], "observation.state")
+        want = f"expected ({self.spec.state_dim},) float32"
+        if state.shape != (self.spec.state_dim,) or state.dtype.kind != "f":
+            raise InvalidArgument(f"observation.state: {want}, got {tuple(state.shape)} {state.dtype.name}")
+        state = state.astype(np.float32)
+        bad = np.flatnonzero(~np.isfinite(state))
+        if bad.size:
+            i = int(bad[0])
+            raise InvalidArgument(f"observation.state[{i}] ({self.spec.state_names[i]}): expected a finite value, "
+                                  f"got {state[i]}")
+        return images, state
+
+    def _run_batch(self, jobs: list[Job]) -> None:
+        """On the model worker: one step_batch, then tracker updates and the responses."""
+        works: list[_ActWork] = [j.payload for j in jobs]
+        self.metrics.batch_size.observe(len(jobs))
+        results = self.policy.step_batch([w.episode.policy_state for w in works], [w.images for w in works],
+                                         [w.state for w in works])
+        if len(results) != len(works):
+            raise Internal(f"policy.step_batch returned {len(results)} results for {len(works)} requests")
+        for job, work, res in zip(jobs, works, results):
+            ep = work.episode
+            upd = ep.tracker.update(res.progress)
+            if upd.new_instruction is not None:
+                self.policy.set_instruction(ep.policy_state, upd.new_instruction)
+            t = res.timings_ms
+            timings = {"queue_ms": (job.started - job.enqueued) * 1000, "decode_ms": work.decode_ms,
+                       "encode_ms": float(t.get("encode", 0.0)), "backbone_ms": float(t.get("backbone", 0.0)),
+                       "sampling_ms": float(t.get("sampling", 0.0)),
+                       "total_ms": (time.perf_counter() - work.received) * 1000, "batch_size": len(jobs)}
+            response = {
+                "episode_id": ep.episode_id, "seq": work.seq,
+                "actions": codec.encode_tensor(np.asarray(res.actions, dtype=np.float32)),
+                "progress": codec.encode_tensor(np.asarray(res.progress, dtype=np.float32)),
+                "stage": int(res.stage), "subtask_index": ep.tracker.index, "subtask_count": ep.tracker.count,
+                "subtask_instruction": ep.tracker.instruction(ep.instruction),
+                "subtask_done": upd.subtask_done, "episode_done": upd.episode_done, "timings": timings,
+            }
+            self._finish(ep, job.future, response, None)
+            self.metrics.observe_act({k[:-3]: v for k, v in timings.items() if k.endswith("_ms")})
+            log.info("event=act episode=%s seq=%d batch=%d subtask=%d/%d progress=%.3f total_ms=%.1f%s",
+                     ep.episode_id, work.seq, len(jobs), ep.tracker.index, ep.tracker.count, float(res.progress[0]),
+                     timings["total_ms"], " subtask_done" if upd.subtask_done else "")
+        self.metrics.queue_depth.set(self.batcher.depth())
+
+    def _finish(self, ep: Episode, fut: Future, response: dict | None, err: PolicyError | None) -> None:
+        with self.store.lock:
+            if ep.inflight is fut:
+                ep.inflight, ep.inflight_seq = None, None
+            if response is not None:
+                ep.last_seq, ep.last_response = response["seq"], response
+                ep.steps += 1
+                ep.last_used = self.store.clock()
+        if err is not None:
+            fut.set_exception(err)
+        else:
+            fut.set_result(response)
+
+    def _on_drop(self, job: Job, err: PolicyError) -> None:
+        """The batcher failed a queued job (deadline, model error): free its episode's slot."""
+        work: _ActWork = job.payload
+        with self.store.lock:
+            if work.episode.inflight is job.future:
+                work.episode.inflight, work.episode.inflight_seq = None, None
+
+    def record_error(self, method: str, err: PolicyError, episode_id: str = "-", seq: int | None = None) -> None:
+        """Count and log one error answer (the core's own, or one a transport gave itself)."""
+        self.metrics.errors.labels(err.code, method).inc()
+        log.warning("event=error method=%s episode=%s seq=%s code=%s message=%r", method, episode_id or "-",
+                    "-" if seq is None else seq, err.code, err.message)
+
+    def _observed(self, fut: Future, method: str, episode_id: str = "-", seq: int | None = None) -> Future:
+        def check(f: Future) -> None:
+            exc = f.exception()
+            if exc is not None:
+                err = exc if isinstance(exc, PolicyError) else Internal(repr(exc))
+                self.record_error(method, err, episode_id, seq)
+        fut.add_done_callback(check)
+        return fut
+

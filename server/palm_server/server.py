@@ -1,0 +1,108 @@
+"""`PolicyServer`: the service core behind its transports, started and stopped as one."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from palm_server.config import ServerConfig
+from palm_server.core import PolicyCore
+from palm_server.metrics import ServerMetrics
+
+log = logging.getLogger("palm_server")
+
+
+class PolicyServer:
+    """Serve `policy` (any object with the `palm.policy` API) on the transports `config` turns on.
+
+    `start()` binds every transport (health NOT_SERVING), warms the model up, then reports SERVING.
+    Bound ports are in `grpc_port`, `zmq_port`, `ws_port`, `metrics_port` (useful with port 0).
+    `stop()` refuses new requests, finishes the ones in flight, then stops the model worker.
+    """
+
+    def __init__(self, policy, config: ServerConfig | None = None):
+        self.config = config or ServerConfig()
+        self.metrics = ServerMetrics()
+        self.core = PolicyCore(policy, self.config, self.metrics)
+        self.grpc = self.zmq = self.ws = None
+        self.grpc_port = self.zmq_port = self.ws_port = self.metrics_port = 0
+        self._stopped = threading.Event()
+
+    @property
+    def urls(self) -> dict[str, str]:
+        host = self.config.host
+        out = {}
+        if self.grpc:
+            out["grpc"] = f"grpc://{host}:{self.grpc_port}"
+        if self.zmq:
+            out["zmq"] = f"zmq://{host}:{self.zmq_port}"
+        if self.ws:
+            out["ws"] = f"ws://{host}:{self.ws_port}"
+        return out
+
+    def start(self, warmup: bool = True) -> "PolicyServer":
+        c = self.config
+        try:
+            if c.grpc_port != 0:
+                from palm_server.grpc_transport import GrpcTransport
+
+                self.grpc = GrpcTransport(self.core, c.host, self._port(c.grpc_port), c.grpc_workers, c.max_message_bytes)
+                self.grpc.start()
+                self.grpc_port = self.grpc.port
+            if c.zmq_port != 0:
+                from palm_server.zmq_transport import ZmqTransport
+
+                self.zmq = ZmqTransport(self.core, c.host, self._port(c.zmq_port), c.max_message_bytes)
+                self.zmq.start()
+                self.zmq_port = self.zmq.port
+            if c.ws_port != 0:
+                from palm_server.ws_transport import WsTransport
+
+                self.ws = WsTransport(self.core, c.host, self._port(c.ws_port), c.max_message_bytes)
+                self.ws.start()
+                self.ws_port = self.ws.port
+            if c.metrics_port != 0:
+                self.metrics_port = self.metrics.serve(c.host, self._port(c.metrics_port))
+        except BaseException:
+            self.stop(grace=0)
+            raise
+        log.info("event=listening %s metrics_port=%s", " ".join(f"{k}={v}" for k, v in self.urls.items()),
+                 self.metrics_port or "off")
+        if warmup:
+            self.warmup()
+        return self
+
+    @staticmethod
+    def _port(port: int) -> int:
+        return 0 if port == -1 else port  # -1: let the OS pick a free port (tests, embedding)
+
+    def warmup(self) -> None:
+        """Warm the model up, then report SERVING (gRPC health and the ZeroMQ Health call)."""
+        self.core.warmup()
+        if self.grpc:
+            self.grpc.set_serving(True)
+        if self.zmq:
+            self.zmq.serving = True
+        log.info("event=serving %s", " ".join(self.urls.values()))
+
+    def stop(self, grace: float = 5.0) -> None:
+        """Refuse new requests, finish those in flight (up to `grace` s each transport), stop the worker."""
+        if self._stopped.is_set():
+            return
+        self.core.ready = False
+        for t in (self.grpc, self.zmq, self.ws):
+            if t is not None:
+                t.stop(grace)
+        self.core.close(timeout=grace + 5)
+        self.metrics.close()
+        self._stopped.set()
+        log.info("event=stopped")
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._stopped.wait(timeout)
+
+    def __enter__(self) -> "PolicyServer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop(grace=1.0)

@@ -1,0 +1,185 @@
+"""ZeroMQ transport: one ROUTER socket speaking msgpack maps that mirror the proto.
+
+Request:  {"method": "Act", "request_id": 7, "params": {<ActRequest fields>}}
+Reply:    {"request_id": 7, "result": {<ActResponse fields>}}
+      or  {"request_id": 7, "error": {"code": "INVALID_ARGUMENT", "message": "..."}}
+
+Replies carry the request's envelope back (DEALER: one frame; REQ: an empty delimiter frame, then
+the payload), so either client socket works. The README ("ZeroMQ wire format") is the full spec.
+One I/O thread owns the socket; answers from the model worker reach it through a wake-up pipe.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from concurrent.futures import Future
+
+import msgpack
+import zmq
+
+from palm_client import wire
+from palm_client.errors import Internal, InvalidArgument, PolicyError, ResourceExhausted
+from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_server.core import PolicyCore
+
+log = logging.getLogger("palm_server")
+
+REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
+            "EndEpisode": pb.EndEpisodeRequest, "Health": pb.GetMetadataRequest}
+_TOP_KEYS = {"method", "request_id", "params"}
+
+
+class ZmqTransport:
+    def __init__(self, core: PolicyCore, host: str, port: int, max_message_bytes: int):
+        self.core = core
+        self.max_message_bytes = max_message_bytes
+        self.ctx = zmq.Context.instance()
+        self.sock = self.ctx.socket(zmq.ROUTER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        self.sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        # a hard cap well above the polite one: bigger messages drop the peer instead of eating memory
+        self.sock.setsockopt(zmq.MAXMSGSIZE, 4 * max_message_bytes)
+        if port == 0:
+            self.port = self.sock.bind_to_random_port(f"tcp://{host}")
+        else:
+            self.sock.bind(f"tcp://{host}:{port}")
+            self.port = port
+        self._wake_r, self._wake_w = os.pipe()
+        self._outbox: queue.Queue = queue.Queue()
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        self._accepting = True
+        self._running = True
+        self.serving = False
+        self._thread = threading.Thread(target=self._loop, name="palm-zmq", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, grace: float) -> None:
+        """Stop reading requests, send the answers still owed (up to `grace` s), close the socket."""
+        self._accepting = False
+        self.serving = False
+        end = time.monotonic() + grace
+        while time.monotonic() < end:
+            with self._pending_lock:
+                if self._pending == 0:
+                    break
+            time.sleep(0.01)
+        self._running = False
+        os.write(self._wake_w, b"x")
+        self._thread.join(grace + 1)
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    # ------------------------------------------------------------ the I/O thread
+    def _loop(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self.sock, zmq.POLLIN)
+        poller.register(self._wake_r, zmq.POLLIN)
+        try:
+            while self._running:
+                events = dict(poller.poll(200))
+                if self._wake_r in events:
+                    os.read(self._wake_r, 4096)
+                self._flush()
+                if self.sock in events and self._accepting:
+                    while True:
+                        try:
+                            frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=True)
+                        except zmq.Again:
+                            break
+                        self._handle(frames)
+                    self._flush()
+            self._flush()
+        finally:
+            self.sock.close(0)
+
+    def _flush(self) -> None:
+        while True:
+            try:
+                envelope, payload = self._outbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self.sock.send_multipart([*envelope, payload], zmq.NOBLOCK)
+            except zmq.ZMQError as exc:  # the peer is gone: nothing to answer
+                log.warning("event=zmq_send_failed error=%r", exc)
+
+    def _reply(self, envelope: list[bytes], request_id, result: dict | None = None,
+               error: PolicyError | None = None) -> None:
+        body = {"request_id": request_id}
+        if error is not None:
+            body["error"] = {"code": error.code, "message": error.message}
+        else:
+            body["result"] = result
+        self._outbox.put((envelope, msgpack.packb(body, use_bin_type=True)))
+        os.write(self._wake_w, b"x")
+
+    def _handle(self, frames: list[bytes]) -> None:
+        received = time.perf_counter()
+        envelope, payload = frames[:-1], frames[-1]
+        request_id, method, episode_id = None, "?", "-"
+        try:
+            if len(payload) > self.max_message_bytes:
+                raise ResourceExhausted(f"message: {len(payload)} bytes exceeds the cap of {self.max_message_bytes} "
+                                        "(--max-message-bytes)")
+            try:
+                msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+            except Exception as exc:  # noqa: BLE001 - any garbage gets the same precise answer
+                raise InvalidArgument(f"message: not a msgpack map ({type(exc).__name__}: {exc}); expected "
+                                      '{"method", "request_id", "params"}') from None
+            if not isinstance(msg, dict):
+                raise InvalidArgument(f'message: expected a msgpack map {{"method", "request_id", "params"}}, '
+                                      f"got {type(msg).__name__}")
+            request_id = msg.get("request_id")
+            if not isinstance(request_id, (int, str, type(None))) or isinstance(request_id, bool):
+                request_id = None
+                raise InvalidArgument("request_id: expected an int or a string")
+            extra = set(msg) - _TOP_KEYS
+            if extra:
+                raise InvalidArgument(f"message.{sorted(map(str, extra))[0]}: unknown key; expected only "
+                                      f"{sorted(_TOP_KEYS)}")
+            method = msg.get("method")
+            if method not in REQUESTS:
+                raise InvalidArgument(f"method: expected one of {list(REQUESTS)}, got {method!r}")
+            params = wire.normalize(msg.get("params") or {}, REQUESTS[method].DESCRIPTOR, "params")
+            episode_id = params.get("episode_id") or "-"
+            self.core.metrics.requests.labels(method, "zmq").inc()
+            fut = self._dispatch(method, params, received)
+        except PolicyError as err:
+            self.core.record_error(method if method in REQUESTS else "?", err, episode_id)
+            self._reply(envelope, request_id, error=err)
+            return
+        with self._pending_lock:
+            self._pending += 1
+        fut.add_done_callback(lambda f: self._answer(envelope, request_id, f))
+
+    def _dispatch(self, method: str, params: dict, received: float) -> Future:
+        if method == "Act":
+            return self.core.act(params, received=received)
+        if method == "Reset":
+            return self.core.reset(params)
+        if method == "EndEpisode":
+            return self.core.end_episode(params)
+        if method == "Health":
+            fut: Future = Future()
+            fut.set_result({"status": "SERVING" if self.serving and self.core.ready else "NOT_SERVING"})
+            return fut
+        return self.core.get_metadata(params)
+
+    def _answer(self, envelope: list[bytes], request_id, fut: Future) -> None:
+        try:
+            exc = fut.exception()
+            if exc is None:
+                self._reply(envelope, request_id, result=fut.result())
+            else:
+                err = exc if isinstance(exc, PolicyError) else Internal(repr(exc))
+                self._reply(envelope, request_id, error=err)
+        finally:
+            with self._pending_lock:
+                self._pending -= 1
