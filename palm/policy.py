@@ -79,6 +79,7 @@ class PALMPolicy:
         self.device = torch.device(device)
         self.dtype = dtype
         self.use_cache = use_cache
+        self.grad_mode = torch.inference_mode  # swappable for tools that need autograd on (a FLOP counter)
         c = self.cfg
         size = c.vision.image_size
         self.spec = PolicySpec(
@@ -149,8 +150,11 @@ class PALMPolicy:
         pad = [items[0]] * (length - len(items))  # left-pad by repeating the first step
         return pad + list(items)
 
-    @torch.inference_mode()
     def step_batch(self, eps: list[EpisodeState], images: list[dict[str, np.ndarray]], states: list[np.ndarray]) -> list[StepResult]:
+        with self.grad_mode():
+            return self._step_batch(eps, images, states)
+
+    def _step_batch(self, eps: list[EpisodeState], images: list[dict[str, np.ndarray]], states: list[np.ndarray]) -> list[StepResult]:
         m, h = self.model, self.cfg.history
         t0 = time.perf_counter()
         new_images = self._stack_images(images)  # (B, C, H, W, 3) uint8
@@ -179,7 +183,7 @@ class PALMPolicy:
             t2 = time.perf_counter()
             noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim)
             pred = m.sample_chunk(out, noise)
-        pred = {k: v.float().cpu().numpy() for k, v in pred.items()}
+        pred = {k: v.detach().float().cpu().numpy() for k, v in pred.items()}
         t3 = time.perf_counter()
         timings = {"encode": (t1 - t0) * 1e3, "backbone": (t2 - t1) * 1e3, "sampling": (t3 - t2) * 1e3}
         results = []

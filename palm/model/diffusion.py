@@ -26,7 +26,6 @@ class ChunkDiffusion:
         eps = torch.randn(y.shape, device=y.device, generator=generator, dtype=y.dtype)
         return self.train_scheduler.add_noise(y, eps, t), eps, t
 
-    @torch.no_grad()
     def sample(self, noise: torch.Tensor, eps_model: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> torch.Tensor:
         """Deterministic DDIM (eta 0) from the given initial noise (b, k, d); returns the clean sample in fp32."""
         y = noise.float()

@@ -138,7 +138,6 @@ class PALM(nn.Module):
     # ------------------------------------------------------------------------------------------
     # inference
     # ------------------------------------------------------------------------------------------
-    @torch.no_grad()
     def sample_chunk(self, out: WindowOutputs, noise: torch.Tensor) -> dict[str, torch.Tensor]:
         """Decode the newest step of each window. noise (b, chunk, y_dim) -> unnormalized actions etc."""
         aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)

@@ -1,0 +1,122 @@
+"""Recording an episode: both cameras side by side with the subtask and progress overlaid, written
+as mp4 (or GIF) with OpenCV, and a PNG plot of progress and subtask index over time (matplotlib,
+Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+BAND = 34  # pixels of text band above the images
+DISPLAY_SIZE = 256  # each camera is shown at this size in videos
+
+
+def compose_frame(images: dict[str, np.ndarray], text_lines: list[str] | None = None,
+                  progress: float | None = None, display: int = DISPLAY_SIZE) -> np.ndarray:
+    """Cameras side by side (upscaled to `display`), a text band on top, a progress bar under it.
+    Returns (BAND + display, display * n_cameras, 3) uint8 RGB."""
+    tiles = [cv2.resize(np.ascontiguousarray(img), (display, display), interpolation=cv2.INTER_NEAREST)
+             for img in images.values()]
+    body = np.concatenate(tiles, axis=1)
+    band = np.full((BAND, body.shape[1], 3), 24, dtype=np.uint8)
+    for i, line in enumerate((text_lines or [])[:2]):
+        cv2.putText(band, line[:90], (6, 13 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (235, 235, 235), 1,
+                    cv2.LINE_AA)
+    if progress is not None:
+        width = int(np.clip(progress, 0.0, 1.0) * body.shape[1])
+        band[-4:, :width] = (80, 200, 90)
+    return np.concatenate([band, body], axis=0)
+
+
+class EpisodeRecorder:
+    """Collects composed frames and the per-step curves of one episode."""
+
+    def __init__(self, fps: float = 10.0):
+        self.fps = fps
+        self.frames: list[np.ndarray] = []
+        self.progress: list[float] = []  # predicted (or label) progress per step, NaN if unknown
+        self.subtask_pred: list[float] = []  # the policy's subtask index, NaN if unknown
+        self.subtask_true: list[int] = []  # the simulator's subtask index (detectors)
+        self.events: list[tuple[int, str]] = []
+
+    def add(self, images: dict[str, np.ndarray] | None, subtask_true: int, subtask_count: int,
+            instruction: str, progress: float | None = None, subtask_pred: int | None = None) -> None:
+        self.progress.append(np.nan if progress is None else float(progress))
+        self.subtask_pred.append(np.nan if subtask_pred is None else float(subtask_pred))
+        self.subtask_true.append(int(subtask_true))
+        if images is not None:
+            step = len(self.subtask_true) - 1
+            head = f"t={step:3d}  subtask {min(subtask_true + 1, subtask_count)}/{subtask_count}: {instruction}"
+            extra = []
+            if progress is not None:
+                extra.append(f"progress {progress:.2f}")
+            if subtask_pred is not None:
+                extra.append(f"policy subtask {subtask_pred + 1}")
+            self.frames.append(compose_frame(images, [head, "  ".join(extra)], progress))
+
+    def mark(self, step: int, kind: str) -> None:
+        self.events.append((step, kind))
+
+    def write_video(self, path: str | Path) -> Path:
+        """mp4 (mp4v) or GIF by the suffix; returns the path written."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.frames:
+            raise ValueError("write_video: no frames recorded (was the episode rendered?)")
+        if path.suffix.lower() == ".gif":
+            ok = cv2.imwriteanimation(str(path), cv2.Animation(
+                frames=[cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in self.frames],
+                durations=[int(1000 / self.fps)] * len(self.frames)))
+            if not ok:
+                raise RuntimeError(f"OpenCV could not write the GIF {path}")
+            return path
+        h, w = self.frames[0].shape[:2]
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+        if not writer.isOpened():
+            raise RuntimeError(f"OpenCV could not open an mp4v writer for {path}")
+        for f in self.frames:
+            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        writer.release()
+        return path
+
+    def write_frame(self, path: str | Path, index: int | None = None) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        frame = self.frames[len(self.frames) // 2 if index is None else index]
+        cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        return path
+
+    def write_plot(self, path: str | Path, title: str = "", progress_label: str = "predicted progress") -> Path:
+        """Progress (left axis) and subtask index (right axis) over control steps, events dashed."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        steps = np.arange(len(self.subtask_true))
+        fig, ax = plt.subplots(figsize=(8, 3.2), dpi=100)
+        ax.plot(steps, self.progress, color="tab:green", label=progress_label)
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel("control step (10 Hz)")
+        ax.set_ylabel("progress")
+        ax2 = ax.twinx()
+        ax2.step(steps, self.subtask_true, where="post", color="tab:blue", label="subtask (simulator)")
+        if not np.all(np.isnan(self.subtask_pred)):
+            ax2.step(steps, self.subtask_pred, where="post", color="tab:orange", linestyle="--",
+                     label="subtask (policy)")
+        ax2.set_ylabel("subtask index")
+        for step, kind in self.events:
+            ax.axvline(step, color="gray", linestyle=":", linewidth=1)
+            ax.text(step, 1.0, kind, fontsize=7, rotation=90, va="top", color="gray")
+        lines = ax.get_legend_handles_labels()
+        lines2 = ax2.get_legend_handles_labels()
+        ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper left", fontsize=7)
+        ax.set_title(title, fontsize=9)
+        fig.tight_layout()
+        fig.savefig(path)
+        plt.close(fig)
+        return path
