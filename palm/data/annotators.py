@@ -151,13 +151,13 @@ class LabelParams:
     delta: int = 3  # the short history: tracks are queried at t - delta
     heatmap_sigma: float = 3.0  # Gaussian std of a contact point, pixels
     motion_threshold: float = 2.0  # cumulative displacement that counts as motion, pixels
-    track_radius: float = 3.0  # disk drawn per moving track, pixels
+    track_radius: float = 4.0  # disk drawn per moving track, pixels (fills between sparse tracks)
 
     @staticmethod
     def for_image_size(size: int, chunk: int = 3) -> "LabelParams":
         """Defaults scaled from 128 px images."""
         s = size / 128.0
-        return LabelParams(chunk=chunk, heatmap_sigma=3.0 * s, motion_threshold=2.0 * s, track_radius=3.0 * s)
+        return LabelParams(chunk=chunk, heatmap_sigma=3.0 * s, motion_threshold=2.0 * s, track_radius=4.0 * s)
 
 
 def _points_and_valid(pts: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,107 @@
+"""palm-collect on the real simulator and scripted expert (small images, few episodes)."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from palm.data import EpisodeDataset, WindowSampler
+from palm.data.collect import PROGRESS_ANCHORS, main, opencv_camera, pick_variant
+from palm.data.labels import project_points
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collect") / "ds"
+    assert main(["--episodes", "2", "--workers", "2", "--out", str(out), "--seed", "5", "--image-size", "64",
+                 "--variant", "paper:0.5,chain1:0.5", "--no-progress-bar"]) == 0
+    return EpisodeDataset(out)
+
+
+def test_metadata_records_seeds_variants_and_throughput(dataset):
+    m = dataset.meta
+    assert m["created_by"] == "palm-collect" and m["cameras"] == ["base", "wrist"] and m["image_size"] == 64
+    seeds = sorted(e["seed"] for e in m["episodes"])
+    failed = m["collection"]["failed_seeds"]
+    assert len(seeds) == 2 and not set(seeds) & set(failed) and seeds[0] >= 5
+    assert set(seeds) | set(failed) == set(range(5, 5 + len(seeds) + len(failed)))  # slot k -> seed 5 + k
+    for e in m["episodes"]:
+        assert e["variant"]["name"] == pick_variant("paper:0.5,chain1:0.5", e["seed"])
+        assert e["variant"]["assignment"] and e["info"]["subtasks_completed"] == len(e["subtasks"])
+    c = m["collection"]
+    assert c["episodes"] == 2 and c["steps_per_s"] > 0 and c["progress_anchors"] == PROGRESS_ANCHORS
+
+
+def test_labels_are_consistent_with_the_episode(dataset):
+    for i in range(len(dataset)):
+        f = dataset.episode(i)
+        T = f.num_steps
+        steps = np.arange(T)
+        n_sub = len(f.subtasks)
+        assert f.stage[0] == 0 and f.stage[-1] == n_sub - 1 and np.all(np.diff(f.stage) >= 0)
+        ends = f.keyframes()["subtask_end"]
+        assert len(ends) == n_sub and np.all(f.progress[ends] == 1.0)
+        # progress rises within each subtask and hits the anchors at the keyframes
+        for s in range(n_sub):
+            p = f.progress[f.stage == s]
+            assert p[0] == 0.0 and np.all(np.diff(p) >= 0)
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        last_kf = {}
+        for kf in f.info["expert_keyframes"]:
+            if starts[kf["subtask"]] < kf["step"] < ends[kf["subtask"]]:
+                last_kf[kf["subtask"]] = kf
+        assert len(last_kf) == n_sub  # every subtask has its keyframe (grasp contact or release)
+        for kf in last_kf.values():
+            assert f.progress[kf["step"]] == pytest.approx(PROGRESS_ANCHORS[kf["kind"]], abs=1e-6)
+        gm = f.label("global_mask", steps)
+        assert gm[:, 0].reshape(T, -1).max(1).mean() > 0.9  # the base camera sees the target nearly always
+        heat = f.label("local_heatmap", steps)
+        g = f.keyframes()["grasp_contact"][0]
+        assert heat[:g, 0].max() > 0.5  # before the first grasp: the upcoming contact is the target
+        assert f.label("spatial_valid", steps)[:, 0].mean() > 0.5
+        dyn = f.label("dynamic_mask", steps)
+        assert dyn[0].max() == 0 and dyn[:, 0].max() == 1  # nothing moved at step 0; the arm moves later
+        np.testing.assert_array_equal(f.action[-1, :6], 0)  # terminal frame: zero motion
+
+
+def test_sampler_reads_collected_data(dataset):
+    s = WindowSampler(dataset, map_size=16)
+    x = s[len(s) - 1]
+    assert x["images"]["base"].shape == (7, 64, 64, 3) and x["global_mask"].shape == (7, 2, 16, 16)
+    assert x["has_labels"] and x["valid"].all()
+
+
+def test_opencv_camera_matches_the_sim_projection():
+    from palm.sim.env import FruitTableEnv
+    from palm.sim.labels import project
+
+    env = FruitTableEnv(image_size=64, render_images=False)
+    env.reset(seed=3)
+    pts = np.array([[0.4, 0.0, 0.02], [0.5, 0.1, 0.1], [0.3, -0.2, 0.0]])
+    for cam in ("base", "wrist"):
+        K, M = opencv_camera(env, cam)
+        ours, front = project_points(pts, K, M)
+        sim, depth = project(env.model, env.data, cam, pts, 64)
+        np.testing.assert_allclose(ours[front], sim[front] - 0.5, atol=1e-3)
+        assert (front == (depth > 0)).all()
+    env.close()
+
+
+def test_refuses_to_overwrite(dataset):
+    with pytest.raises(FileExistsError, match="written once"):
+        main(["--episodes", "1", "--out", str(dataset.root), "--no-progress-bar"])
+
+
+def test_help_reads_like_documentation(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "--episodes" in text and "--workers" in text and "seed + k" in text and "README" in text
+
+
+def test_variant_spec_errors_name_the_flag():
+    with pytest.raises(ValueError, match="--variant"):
+        pick_variant("paper,bogus", 0)
+    assert json.dumps(pick_variant("random", 1)) == '"random"'
