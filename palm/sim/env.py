@@ -167,6 +167,18 @@ class FruitTableEnv(gym.Env):
                 yaw = float(self.rng.uniform(-np.pi, np.pi))
                 self._set_free_pose(name, [xy[0], xy[1], FRUIT_BY_NAME[name].rest_height + 0.001], yaw)
 
+    def set_object_pose(self, body: str, pos, yaw: float = 0.0) -> None:
+        """Teleport a free body (fruit or distractor) to `pos` at `yaw`, at rest (constructed states)."""
+        self._set_free_pose(body, pos, yaw)
+        mujoco.mj_forward(self.model, self.data)
+
+    def settle(self, steps: int = 5) -> None:
+        """Hold the arm still for a few control steps (the gripper keeps its command)."""
+        hold = np.zeros(7)
+        hold[6] = float(self.gripper_closed)
+        for _ in range(steps):
+            self.step(hold)
+
     def _set_free_pose(self, body: str, pos, yaw: float) -> None:
         jnt = self.model.body(body).jntadr[0]
         qadr, dadr = self.model.jnt_qposadr[jnt], self.model.jnt_dofadr[jnt]

@@ -23,6 +23,20 @@ _OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION
               mujoco.mjtRndFlag.mjRND_SKYBOX)
 
 
+def _gl_context_class():
+    """The GL backend named by MUJOCO_GL (egl by default), even if mujoco was imported first."""
+    backend = os.environ.get("MUJOCO_GL", "egl").lower()
+    if backend == "egl":
+        from mujoco.egl import GLContext
+    elif backend == "osmesa":
+        from mujoco.osmesa import GLContext
+    elif backend == "glfw":
+        from mujoco.glfw import GLContext
+    else:
+        raise ValueError(f"MUJOCO_GL: expected egl, osmesa or glfw, got {backend!r}")
+    return GLContext
+
+
 class FrameRenderer:
     """Renders the named cameras of one model at `size` x `size` into a shared strip buffer.
 
@@ -36,12 +50,10 @@ class FrameRenderer:
         if model.vis.global_.offwidth < need_w or model.vis.global_.offheight < need_h:
             model.vis.global_.offwidth = max(model.vis.global_.offwidth, need_w)
             model.vis.global_.offheight = max(model.vis.global_.offheight, need_h)
-        from mujoco import gl_context
-
         self.model = model
         self.cameras = tuple(cameras)
         self.size = size
-        self._gl = gl_context.GLContext(model.vis.global_.offwidth, model.vis.global_.offheight)
+        self._gl = _gl_context_class()(model.vis.global_.offwidth, model.vis.global_.offheight)
         self._gl.make_current()
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)

@@ -107,9 +107,9 @@ DISTRACTOR_PARK = np.array([-1.2, 0.0, -TABLE_HEIGHT])
 
 # ----------------------------------------------------------------------------- cameras
 
-BASE_CAMERA_POS = np.array([1.02, -0.42, 0.62])
-BASE_CAMERA_TARGET = np.array([0.42, 0.0, 0.0])
-BASE_CAMERA_FOVY = 48.0
+BASE_CAMERA_POS = np.array([1.05, -0.38, 0.78])
+BASE_CAMERA_TARGET = np.array([0.40, 0.0, 0.06])
+BASE_CAMERA_FOVY = 42.0
 WRIST_CAMERA_FOVY = 75.0
 
 
@@ -258,10 +258,22 @@ def _container_xml(spec: ContainerSpec, pos: np.ndarray) -> str:
     </body>"""
 
 
-def build_mjcf(offscreen_size: int = 128) -> str:
-    """The whole scene. Object positions are placeholders: the env places them at reset."""
+def build_mjcf(offscreen_size: int = 128, fast_visual: bool = True) -> str:
+    """The whole scene. Object positions are placeholders: the env places them at reset.
+
+    fast_visual: a small offscreen buffer for the cameras side by side, no multisampling, no
+    shadow map, coarser tessellation (what FrameRenderer is tuned for). False gives MuJoCo's
+    default visual settings (the benchmark's baseline).
+    """
     off_w = max(2 * offscreen_size, 256)
     off_h = max(offscreen_size, 128)
+    if fast_visual:
+        visual = (f'<global offwidth="{off_w}" offheight="{off_h}"/>\n'
+                  '    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="8"/>')
+        shadows = "false"
+    else:
+        visual = f'<global offwidth="{max(off_w, 640)}" offheight="{max(off_h, 480)}"/>'
+        shadows = "true"
     bx = _look_at_xyaxes(BASE_CAMERA_POS.copy(), BASE_CAMERA_TARGET.copy())
     fruits = "".join(_fruit_xml(f, np.array([0.4, 0.0, f.rest_height])) for f in FRUITS)
     containers = "".join(_container_xml(c, np.array([0.4, 0.0, 0.0])) for c in CONTAINERS)
@@ -274,8 +286,7 @@ def build_mjcf(offscreen_size: int = 128) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
-    <global offwidth="{off_w}" offheight="{off_h}"/>
-    <quality shadowsize="0" offsamples="0"/>
+    {visual}
     <headlight ambient="0.25 0.25 0.25" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
     <map znear="0.02" zfar="8"/>
   </visual>
@@ -318,7 +329,7 @@ def build_mjcf(offscreen_size: int = 128) -> str:
   </asset>
   <worldbody>
     <light name="key" pos="0.3 -0.4 1.6" dir="0.1 0.25 -1" diffuse="0.65 0.65 0.62"
-           specular="0.1 0.1 0.1" castshadow="false"/>
+           specular="0.1 0.1 0.1" castshadow="{shadows}"/>
     <light name="fill" pos="1.2 0.6 1.2" dir="-0.6 -0.4 -0.7" diffuse="0.3 0.3 0.32"
            specular="0 0 0" castshadow="false"/>
     <geom name="floor" type="plane" size="4 4 0.1" pos="0 0 {-TABLE_HEIGHT}" material="floor"/>

@@ -1,0 +1,1 @@
+"""Harnesses that drive robots and simulators through palm_client (sim loop, xArm driver, LIBERO)."""
