@@ -1,0 +1,222 @@
+"""palm-xarm's real code path against the virtual xArm (the fruit-table arm behind the XArmAPI
+subset) and a real `palm-serve --preset tiny --random-init` on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from palm_client import PolicyClient
+from palm_client.harness import xarm_driver
+from palm_client.harness.xarm_cameras import CameraConfig, CameraRig, OpenCVCamera, square_resize
+from palm_client.harness.xarm_driver import DriverConfig, XArmDriver, XArmRobot
+from palm_client.harness.xarm_safety import SafetyLimits
+from palm_client.harness.xarm_virtual import VirtualCamera, VirtualXArm
+
+INSTRUCTION = "Put the pineapple on the white plate, the grape on the white bowl, and the orange on the blue bowl."
+MOTION = set(XArmRobot.MOTION_CALLS)
+
+
+def make_driver(url, tmp_path, safety=None, dry_run=False, seed=0, camera_hook=None):
+    client = PolicyClient.connect(url, timeout_s=5.0, retries=0)
+    api = VirtualXArm(image_size=128, seed=seed)
+    cfg = DriverConfig(safety=safety or SafetyLimits(), log_dir=str(tmp_path / "log"))
+    cfg.arm.servo_hz = client.metadata["control_hz"]  # one servo target per sim step
+    cams = {n: VirtualCamera(api, n) for n in ("base", "wrist")}
+    if camera_hook is not None:
+        cams["base"] = camera_hook(cams["base"])
+    rig = CameraRig(cams, {c["name"]: c["height"] for c in client.metadata["cameras"]})
+    robot = XArmRobot(api, cfg.arm, dry_run=dry_run, echo=lambda s: None)
+    return XArmDriver(client, robot, rig, cfg, echo=lambda s: None), api, client
+
+
+def test_full_episode_closed_loop_and_log(palm_serve, tmp_path):
+    driver, api, client = make_driver(palm_serve["grpc"], tmp_path)
+    start = np.array(api.get_position()[1])
+    report = driver.run(INSTRUCTION, max_steps=12, seed=3)
+    client.close()
+    assert report.outcome == "max_steps", report.reason
+    assert report.steps == 12 and report.acts == 4  # chunks of 3
+    # the SDK saw exactly the start-up sequence, 12 servo targets in mm/deg, then the stop
+    names = [c[0] for c in api.calls]
+    assert names[:4] == ["clean_error", "motion_enable", "set_mode", "set_state"]
+    assert api.calls[2][1] == (1,) and api.calls[3][1] == (0,)
+    assert names.count("set_servo_cartesian") == 12 and names[-1] == "set_state" and api.calls[-1][1] == (4,)
+    assert all(c[2]["is_radian"] is False for c in api.calls if c[0] == "set_servo_cartesian")
+    assert api.state == 4
+    # the arm really moved (physics), within the per-step limit
+    end = np.array(api.get_position()[1])
+    assert np.linalg.norm(end[:3] - start[:3]) > 0.1  # mm
+    # the log is a palm.data episode
+    from palm.data.format import EpisodeDataset
+
+    ds = EpisodeDataset(tmp_path / "log")
+    assert len(ds) == 1
+    ep = ds.load(0)
+    assert ep.num_steps == 12 and ep.images["base"].shape == (12, 128, 128, 3)
+    assert np.all(np.linalg.norm(ep.action[:, :3], axis=1) <= SafetyLimits().max_translation_m + 1e-6)
+    assert ep.info["outcome"] == "max_steps" and len(ep.info["steps"]) == 12
+    assert sum(s["act_rtt_ms"] is not None for s in ep.info["steps"]) == 4
+    assert set(ep.info["steps"][0]["obs_time"]) == {"base", "wrist"}
+    ds.close()
+
+
+def test_every_clamp_engages_in_the_closed_loop(palm_serve, tmp_path):
+    """Limits far tighter than any random-init action: each clamp engages and the real (simulated)
+    arm stays inside the box and within the per-step motion limit."""
+    api0 = VirtualXArm(image_size=16, seed=5)
+    pos = np.array(api0.get_position()[1][:3]) / 1000.0
+    box_lo, box_hi = pos - [0.004, 0.004, 0.003], pos + [0.004, 0.004, 0.003]
+    safety = SafetyLimits(workspace_min=tuple(box_lo), workspace_max=tuple(box_hi), max_translation_m=0.002,
+                          max_rotation_rad=1e-4, gripper_min=0.2, gripper_max=0.3)
+    driver, api, client = make_driver(palm_serve["grpc"], tmp_path, safety=safety, seed=5)
+    poses = []
+    orig = api.set_servo_cartesian
+
+    def traced(mvpose, **kw):
+        code = orig(mvpose, **kw)
+        poses.append(np.array(api.get_position()[1]))
+        return code
+
+    api.set_servo_cartesian = traced
+    report = driver.run(INSTRUCTION, max_steps=24, seed=1)
+    client.close()
+    assert report.outcome == "max_steps", report.reason
+    assert {"max_translation", "max_rotation", "gripper", "workspace"} <= set(report.clamps), report.clamps
+    sent = np.array([c[1][0] for c in api.calls if c[0] == "set_servo_cartesian"])
+    assert np.all(sent[:, :3] / 1000 >= box_lo - 1e-9) and np.all(sent[:, :3] / 1000 <= box_hi + 1e-9)
+    measured = np.array(poses)[:, :3] / 1000
+    before = np.vstack([pos, measured[:-1]])  # the pose the driver read before each target
+    assert np.linalg.norm(sent[:, :3] / 1000 - before, axis=1).max() <= 0.002 + 1e-6  # per-step limit (state is float32)
+    assert np.all(measured >= box_lo - 0.003) and np.all(measured <= box_hi + 0.003)  # tracking error only
+    grips = [c[1][0] for c in api.calls if c[0] == "set_gripper_g2_position"]
+    assert grips and all(84 * 0.7 - 1e-6 <= g <= 84 * 0.8 + 1e-6 for g in grips)  # 0.2..0.3 closed
+
+
+class ServerFailsAt:
+    """A camera that, on its n-th read (mid-episode), kills the server process (gone: connection
+    refused) or freezes it with SIGSTOP (alive but silent: the Act hangs)."""
+
+    def __init__(self, cam, proc, n, how):
+        self.cam, self.proc, self.n, self.how, self.reads = cam, proc, n, how, 0
+        self.name = cam.name
+        self.failed_at = None
+
+    def read(self):
+        self.reads += 1
+        if self.reads == self.n:
+            self.failed_at = time.monotonic()
+            if self.how == "kill":
+                self.proc.kill()
+                self.proc.wait()
+            else:
+                os.kill(self.proc.pid, signal.SIGSTOP)
+        return self.cam.read()
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("how", ["kill", "freeze"])
+def test_watchdog_stops_the_arm_when_the_server_is_lost(tmp_path, palm_serve_factory, how):
+    stop_times = []
+    with palm_serve_factory() as (proc, urls):
+        safety = SafetyLimits(act_timeout_s=1.0)
+        hook = {}
+        driver, api, client = make_driver(urls["grpc"], tmp_path, safety=safety,
+                                          camera_hook=lambda cam: hook.setdefault("cam", ServerFailsAt(cam, proc, 8, how)))
+        orig_set_state = api.set_state
+
+        def timed_set_state(state=0):
+            if state == 4:
+                stop_times.append(time.monotonic())
+            return orig_set_state(state)
+
+        api.set_state = timed_set_state
+        # The loop runs in this thread (the sim's EGL context belongs to it); the camera fails the
+        # server at step 8, during the Act of step 7 (the 3rd chunk's first step is step 7, 0-based 6).
+        t0 = time.monotonic()
+        report = driver.run(INSTRUCTION, max_steps=200, seed=0)
+        elapsed = time.monotonic() - t0
+        client.close()
+        if how == "freeze":
+            os.kill(proc.pid, signal.SIGCONT)
+    assert elapsed < 60, "the driver did not stop after the server was lost"
+    assert report.steps < 12  # it stopped at the first Act after the failure
+    assert api.state == 4 and stop_times
+    first_stop = next(i for i, c in enumerate(api.calls) if c[0] == "set_state" and c[1] == (4,))
+    assert not [c for c in api.calls[first_stop:] if c[0] == "set_servo_cartesian"], "a servo target after the stop"
+    assert [c[0] for c in api.calls].count("set_servo_cartesian") == report.steps
+    if how == "kill":  # refused at once: the error path stops the arm
+        assert report.outcome in ("error", "watchdog"), report
+    else:  # the Act hangs (client timeout 5 s): the watchdog stops the arm after ~1 s
+        assert report.outcome == "watchdog", report
+        assert "no Act result" in report.reason
+        assert stop_times[0] - hook["cam"].failed_at < 3.0  # well before the client's 5 s timeout
+
+
+def test_dry_run_sends_nothing(palm_serve, tmp_path, capsys):
+    driver, api, client = make_driver(palm_serve["grpc"], tmp_path, dry_run=True)
+    printed = []
+    driver.robot.echo = printed.append
+    before = np.array(api.get_position()[1])
+    report = driver.run(INSTRUCTION, max_steps=6)
+    client.close()
+    assert report.outcome == "max_steps" and report.steps == 6
+    assert not [c for c in api.calls if c[0] in MOTION], api.calls
+    np.testing.assert_allclose(api.get_position()[1], before, atol=1e-6)  # the arm never moved
+    servo = [c for c in driver.robot.dry_commands if c[0] == "set_servo_cartesian"]
+    assert len(servo) == 6
+    assert sum("[dry-run] arm.set_servo_cartesian(" in line for line in printed) == 6
+    assert any("set_state(4)" in line for line in printed)
+
+
+def test_cli_help_and_example_config(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        xarm_driver.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "--dry-run" in out and "watchdog" in out
+    assert xarm_driver.main(["--print-config"]) == 0
+    cfg = DriverConfig.from_dict(yaml.safe_load(capsys.readouterr().out))
+    assert cfg.arm.gripper == "g2" and set(cfg.cameras) == {"base", "wrist"}
+    with pytest.raises(ValueError, match="arm.gripper"):
+        DriverConfig.from_dict({"arm": {"gripper": "vacuum"}})
+    with pytest.raises(ValueError, match="cameras.base.kind"):
+        DriverConfig.from_dict({"cameras": {"base": {"kind": "kinect"}}})
+
+
+def test_cli_dry_run_on_the_virtual_arm(palm_serve, tmp_path, capsys):
+    cfg = tmp_path / "xarm.yaml"
+    cfg.write_text(yaml.safe_dump({"arm": {"ip": "virtual"}, "log_dir": str(tmp_path / "log")}))
+    code = xarm_driver.main(["--server", palm_serve["zmq"], "--config", str(cfg), "--instruction", INSTRUCTION,
+                             "--max-steps", "6", "--dry-run"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "palm-xarm: max_steps after 6 steps (2 Acts)" in out
+    assert out.count("[dry-run] arm.set_servo_cartesian(") == 6
+
+
+def test_opencv_camera_fallback_reads_a_real_capture(tmp_path):
+    path = tmp_path / "cam.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
+    for i in range(5):
+        frame = np.zeros((120, 160, 3), np.uint8)
+        frame[:, :, 2] = 200  # red in BGR
+        vw.write(frame)
+    vw.release()
+    cam = OpenCVCamera(CameraConfig(name="base", kind="opencv", device=str(path), width=160, height=120))
+    img, t = cam.read()
+    cam.close()
+    assert img.shape == (120, 160, 3) and t > 0
+    assert img[..., 0].mean() > 150 and img[..., 2].mean() < 50  # converted to RGB
+    sq = square_resize(img, 128)
+    assert sq.shape == (128, 128, 3) and sq.dtype == np.uint8
+    with pytest.raises(RuntimeError, match="cameras.wrist.device"):
+        OpenCVCamera(CameraConfig(name="wrist", kind="opencv", device=str(tmp_path / "none.avi")))
