@@ -1,0 +1,129 @@
+"""palm-eval outputs: results.json, results.md (the paper's tables) and PNG plots."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from palm.eval.metrics import EpisodeLog, chain_table, failure_modes, failure_rates, progress_error, true_progress
+
+
+def summarize(logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mapping[str, Any]) -> dict[str, Any]:
+    """Everything palm-eval reports, as one JSON-able dict."""
+    out: dict[str, Any] = {**meta, "conditions": {}}
+    for cond, logs in logs_by_condition.items():
+        K = max(len(lg.subtask_kinds) for lg in logs)
+        out["conditions"][cond] = {
+            **chain_table([lg.completed for lg in logs], K),
+            "failure_rates": failure_rates(logs),
+            "progress": progress_error(logs),
+            "steps_per_s": float(sum(lg.num_steps for lg in logs) / max(sum(lg.wall_s for lg in logs), 1e-9)),
+            "episodes_detail": [
+                {"seed": lg.seed, "completed": lg.completed, "subtasks": len(lg.subtask_kinds), "steps": lg.num_steps,
+                 "server_done_step": lg.server_done_step, "perturbations": lg.events, "failures": failure_modes(lg),
+                 "wall_s": round(lg.wall_s, 2)}
+                for lg in logs
+            ],
+        }
+    return out
+
+
+def markdown(summary: Mapping[str, Any]) -> str:
+    """The paper's two tables: tasks completed in a row + Avg. Len., and failure-mode rates."""
+    conds = summary["conditions"]
+    K = max(len(c["in_a_row"]) for c in conds.values())
+    name = summary.get("policy_name", "policy")
+    lines = [f"## {name}: {summary.get('episodes')} episodes per condition, seeds {summary.get('seed')}..", ""]
+    lines += ["| Condition | " + " | ".join(str(k) for k in range(1, K + 1)) + " | Avg. Len. |",
+              "|---|" + "---|" * K + "---|"]
+    for cond, c in conds.items():
+        rates = [f"{100 * c['in_a_row'].get(k, c['in_a_row'].get(str(k), 0.0)):.1f}%" for k in range(1, K + 1)]
+        lines.append(f"| {cond} | " + " | ".join(rates) + f" | {c['avg_len']:.2f} |")
+    lines += ["", "| Condition | Avg. Len. | Repeat | Skip | Premature Stop | progress MAE |", "|---|---|---|---|---|---|"]
+    for cond, c in conds.items():
+        f = c["failure_rates"]
+        mae = c["progress"]["mae"]
+        lines.append(f"| {cond} | {c['avg_len']:.2f} | {100 * f['repeat']:.0f}% | {100 * f['skip']:.0f}% | "
+                     f"{100 * f['premature_stop']:.0f}% | {'-' if mae is None else f'{mae:.3f}'} |")
+    lines += ["", "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py)."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_progress(log: EpisodeLog, path: str | Path) -> Path:
+    """Predicted vs true progress over one episode, subtask indices below, perturbations dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.arange(log.num_steps)
+    fig, (ax, bx) = plt.subplots(2, 1, figsize=(9, 4.8), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    ax.plot(t, true_progress(log), color="k", lw=1.5, label="true progress (keyframe anchors)")
+    if np.isfinite(log.pred_progress).any():
+        ax.plot(t, log.pred_progress, color="tab:orange", lw=1.2, label="predicted progress")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylabel("progress")
+    ax.legend(loc="upper left", fontsize=8)
+    bx.step(t, log.subtask, where="post", color="k", label="simulator subtask")
+    if (log.server_subtask >= 0).any():
+        bx.step(t, log.server_subtask, where="post", color="tab:orange", ls="--", label="server subtask")
+    bx.set_ylabel("subtask")
+    bx.set_xlabel("control step (10 Hz)")
+    bx.legend(loc="upper left", fontsize=8)
+    for e in log.events:
+        for a in (ax, bx):
+            a.axvline(e["step"], color="tab:red", ls=":", lw=1)
+    ax.set_title(f"seed {log.seed} [{log.condition}]: {log.completed}/{len(log.subtask_kinds)} subtasks in a row", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_chain(summary: Mapping[str, Any], path: str | Path) -> Path:
+    """Share of episodes completing >= k subtasks in a row, one line per condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    for cond, c in summary["conditions"].items():
+        ks = sorted(int(k) for k in c["in_a_row"])
+        ax.plot(ks, [100 * c["in_a_row"][k] for k in ks], marker="o", label=f"{cond} (Avg. Len. {c['avg_len']:.2f})")
+    ax.set_xlabel("subtasks completed in a row (>= k)")
+    ax.set_ylabel("episodes (%)")
+    ax.set_ylim(-2, 102)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def write_report(out: str | Path, logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mapping[str, Any], plots_per_condition: int = 4) -> dict[str, Any]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(logs_by_condition, meta)
+    files = [str(plot_chain(summary, out / "chain.png"))]
+    for cond, logs in logs_by_condition.items():
+        for lg in list(logs)[:plots_per_condition]:
+            files.append(str(plot_progress(lg, out / f"progress_{cond}_seed{lg.seed}.png")))
+    summary["files"] = files
+    (out / "results.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    (out / "results.md").write_text(markdown(summary))
+    return summary
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serializable: {type(o).__name__}")
