@@ -1,0 +1,70 @@
+"""palm-eval end to end: on the scripted expert, and on 2 episodes against a live palm-serve."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("mujoco")
+
+from palm.eval.cli import main
+from palm.eval.server import ServerProcess
+
+
+def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
+    out = tmp_path / "ev"
+    assert main(["--policy", "expert", "--episodes", "2", "--perturb", "relocate", "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    for cond in ("none", "relocate"):
+        c = res["conditions"][cond]
+        assert c["avg_len"] == 6.0 and c["in_a_row"]["6"] == 1.0
+        assert c["failure_rates"] == {"repeat": 0.0, "skip": 0.0, "premature_stop": 0.0}
+    assert all(len(e["perturbations"]) == 2 for e in res["conditions"]["relocate"]["episodes_detail"])
+    md = (out / "results.md").read_text()
+    assert "| none | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 6.00 |" in md
+    assert (out / "chain.png").stat().st_size > 1000 and (out / "progress_relocate_seed0.png").is_file()
+    assert "Avg. Len." in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def live_server(tmp_path_factory):
+    """A real palm-serve --preset tiny --random-init on a free port (stopped after the module)."""
+    log = tmp_path_factory.mktemp("srv") / "server.log"
+    with ServerProcess(["--preset", "tiny", "--random-init"], log) as srv:
+        yield srv
+
+
+def test_two_episodes_against_a_live_server(live_server, tmp_path):
+    out = tmp_path / "ev"
+    assert main(["--server", live_server.url, "--episodes", "2", "--max-steps", "15", "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    c = res["conditions"]["none"]
+    assert c["episodes"] == 2 and len(c["episodes_detail"]) == 2
+    assert res["policy_name"].startswith("palm") or "tiny" in res["policy_name"]
+    assert all(1 <= e["steps"] <= 15 for e in c["episodes_detail"])
+    assert (out / "progress_none_seed0.png").is_file() and (out / "progress_none_seed1.png").is_file()
+
+
+def test_no_progress_ablation_against_a_live_server(live_server, tmp_path):
+    out = tmp_path / "ev"
+    assert main(["--server", live_server.url, "--episodes", "1", "--max-steps", "9", "--no-progress", "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["no_progress"] and not res["stop_on_done"]
+    assert res["conditions"]["none"]["episodes_detail"][0]["steps"] == 9  # runs the whole budget
+
+
+def test_starts_and_stops_its_own_server(tmp_path):
+    out = tmp_path / "ev"
+    assert main(["--random-init", "tiny", "--episodes", "1", "--max-steps", "6", "--out", str(out), "--quiet"]) == 0
+    log = (out / "server.log").read_text()
+    assert "serving" in log and "event=stopped" in log
+
+
+def test_help_and_argument_errors():
+    r = subprocess.run([sys.executable, "-m", "palm.eval.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "Avg. Len." in r.stdout and "--no-progress" in r.stdout and "Premature Stop" in r.stdout
+    with pytest.raises(SystemExit, match="exactly one of"):
+        main(["--episodes", "1"])
+    with pytest.raises(SystemExit):
+        main(["--policy", "expert", "--perturb", "earthquake"])

@@ -1,0 +1,129 @@
+"""The evaluation rules on hand-built episode logs with known answers."""
+
+import numpy as np
+import pytest
+
+from palm.eval import metrics as M
+
+KINDS = ["pick", "place", "pick", "place"]
+OBJS = ["grape", "grape", "orange", "orange"]
+
+
+def make_log(T=60, subtask=None, held=None, gripper=None, tcp=None, completion=(), server_done=None, events=(), pred=None):
+    sub = np.zeros(T, np.int64) if subtask is None else np.asarray(subtask)
+    if tcp is None:  # a steady sweep: 1 cm per step along x
+        tcp = np.stack([np.arange(T) * 0.01, np.zeros(T), np.full(T, 0.1)], 1)
+    return M.EpisodeLog(
+        seed=0, condition="none", instruction="x", subtask_kinds=KINDS, subtask_objects=OBJS,
+        tcp=np.asarray(tcp, np.float32), gripper=np.zeros(T) if gripper is None else np.asarray(gripper, float),
+        held=[None] * T if held is None else held, subtask=sub,
+        pred_progress=np.full(T, np.nan, np.float32) if pred is None else np.asarray(pred, np.float32),
+        server_subtask=np.full(T, -1), completion_steps=list(completion), server_done_step=server_done, events=list(events),
+    )
+
+
+def test_chain_table_known_answer():
+    t = M.chain_table([0, 2, 6, 3], 6)
+    assert t["in_a_row"] == {1: 0.75, 2: 0.75, 3: 0.5, 4: 0.25, 5: 0.25, 6: 0.25}
+    assert t["avg_len"] == pytest.approx(11 / 4) and t["episodes"] == 4
+    with pytest.raises(ValueError, match=r"completed: expected values in \[0, 6\]"):
+        M.chain_table([7], 6)
+
+
+def test_clean_log_has_no_failures():
+    assert M.failure_modes(make_log()) == {"repeat": [], "skip": [], "premature_stop": []}
+
+
+def test_repeat_r1_regrasp_of_a_placed_fruit():
+    T = 30
+    sub = np.array([0] * 5 + [1] * 5 + [2] * 20)
+    held = [None] * T
+    for t in range(2, 8):
+        held[t] = "grape"
+    for t in range(15, 18):
+        held[t] = "grape"  # grape was placed (subtask 1 done at step 10): grasping it again
+    ev = M.repeat_events(make_log(T, sub, held, completion=[5, 10]))
+    assert [e["rule"] for e in ev] == ["R1"] and ev[0]["step"] == 15
+
+
+def test_repeat_r2_three_failed_grasps_in_one_subtask():
+    g = np.zeros(40)
+    for a in (2, 12, 22):
+        g[a : a + 5] = 1  # closes then opens three times
+    ev = M.repeat_events(make_log(40, gripper=g))
+    assert [e["rule"] for e in ev] == ["R2"] and ev[0]["step"] == 27
+    # two cycles are not enough, nor three spread over different subtasks
+    g2 = g.copy()
+    g2[22:27] = 0
+    assert M.repeat_events(make_log(40, gripper=g2)) == []
+    sub = np.array([0] * 10 + [1] * 10 + [2] * 20)
+    assert M.repeat_events(make_log(40, subtask=sub, gripper=g)) == []
+    # a perturbation between the cycles restarts the count
+    assert M.repeat_events(make_log(40, gripper=g, events=[{"kind": "relocate", "step": 15}])) == []
+
+
+def test_repeat_r3_dithering_in_place_but_not_a_pick():
+    T = 40
+    tcp = np.zeros((T, 3))
+    tcp[:, 0] = 0.3 + 0.005 * (np.arange(T) % 2)  # 5 mm back and forth every step
+    ev = M.repeat_events(make_log(T, tcp=tcp))
+    assert ev and ev[0]["rule"] == "R3" and ev[0]["path_m"] == pytest.approx(0.1)
+    pick = np.zeros((T, 3))  # down 12 cm and up again: a large excursion, never dithering
+    pick[:, 2] = 0.15 - 0.12 * np.sin(np.linspace(0, np.pi, T))
+    assert M.repeat_events(make_log(T, tcp=pick)) == []
+
+
+def test_skip_grasping_a_later_subtasks_fruit():
+    held = [None] * 20
+    held[5:9] = ["orange"] * 4  # current subtask 0 is "pick grape"; orange is subtask 2's fruit
+    ev = M.skip_events(make_log(20, held=held))
+    assert ev == [{"rule": "S", "step": 5, "fruit": "orange", "current_subtask": 0, "its_subtask": 2}]
+    held[5:9] = ["grape"] * 4
+    assert M.skip_events(make_log(20, held=held)) == []
+
+
+def test_premature_stop_still_for_30_steps_or_server_done_early():
+    T = 60
+    tcp = np.zeros((T, 3))
+    tcp[:20, 0] = np.arange(20) * 0.01
+    tcp[20:, 0] = 0.19 + np.arange(40) * 0.0005  # creeping at 0.5 mm per step
+    ev = M.premature_stop_events(make_log(T, tcp=tcp))
+    assert [e["rule"] for e in ev] == ["P1"] and ev[0]["step"] == 19
+    tcp[50:, 0] += np.arange(10) * 0.01  # moves again at step 50: only 30 still steps, still counts
+    assert len(M.premature_stop_events(make_log(T, tcp=tcp))) == 1
+    assert M.premature_stop_events(make_log(T, server_done=30, completion=[10, 20])) == [{"rule": "P2", "step": 30, "completed": 2}]
+    # declared done after the simulator finished everything: no event
+    assert M.premature_stop_events(make_log(T, server_done=55, completion=[10, 20, 30, 40])) == []
+
+
+def test_premature_stop_ignores_stillness_after_success():
+    T = 60
+    tcp = np.zeros((T, 3))
+    tcp[:10, 0] = np.arange(10) * 0.01
+    tcp[10:, 0] = 0.09  # still after completing everything at step 10
+    assert M.premature_stop_events(make_log(T, tcp=tcp, completion=[3, 5, 7, 10])) == []
+
+
+def test_true_progress_from_rollout_keyframes():
+    T = 25
+    sub = np.array([0] * 10 + [1] * 10 + [2] * 5)
+    held = [None] * T
+    for t in range(6, 18):
+        held[t] = "grape"  # grasp begins at step 6
+    g = np.zeros(T)
+    g[5:16] = 1  # opens at step 16
+    log = make_log(T, sub, held, gripper=g, completion=[10, 20])
+    tp = M.true_progress(log)
+    np.testing.assert_allclose(tp[[0, 3, 6, 9]], [0, 0.3, 0.6, 1.0], atol=1e-6)
+    np.testing.assert_allclose(tp[[10, 16, 19]], [0, 0.7, 1.0], atol=1e-6)
+    assert np.isnan(tp[20:]).all()  # subtask 2 never finished: unknown
+
+
+def test_progress_error():
+    T = 25
+    sub = np.array([0] * 10 + [1] * 15)
+    tp_pred = np.linspace(0, 1, T)
+    log = make_log(T, sub, completion=[10], pred=tp_pred)
+    e = M.progress_error([log])
+    truth = M.true_progress(log)[:10]
+    assert e["steps"] == 10 and e["mae"] == pytest.approx(np.abs(tp_pred[:10] - truth).mean())
