@@ -101,7 +101,8 @@ class ZmqClientTransport:
             if not self.sock.poll(None if left is None else int(left * 1000)):
                 raise errors.DeadlineExceeded(f"no reply from {self.endpoint} within {timeout_s} s")
             reply = msgpack.unpackb(self.sock.recv(), raw=False)
-            if request_id is None or reply.get("request_id") == request_id:
+            # request_id None: the server could not read the request far enough to see its id
+            if request_id is None or reply.get("request_id") in (request_id, None):
                 return reply
 
     def call(self, method: str, params: dict, timeout_s: float | None) -> dict:

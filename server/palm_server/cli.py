@@ -51,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
         group.add_argument("--" + name.replace("_", "-"), dest=name, default=None, **kw)
 
     what = p.add_argument_group("model")
-    add(what, "ckpt", metavar="DIR")
-    add(what, "preset", choices=["tiny", "paper"])
+    add(what, "ckpt", metavar="DIR", help="serve this checkpoint directory (config.json + model.safetensors); "
+        "without --ckpt or --preset, the trained checkpoint shipped with the package")
+    add(what, "preset", choices=["tiny", "paper"], help="model size preset, with --random-init")
     what.add_argument("--random-init", dest="random_init", action="store_true", default=None,
                       help="serve random weights of --preset instead of a checkpoint")
     add(what, "seed", type=int, help="weight seed for --random-init (default: 0)")
@@ -98,8 +99,6 @@ def load_policy(cfg: ServerConfig):
         return PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype)
     if cfg.random_init:
         return PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed)
-    if cfg.preset:
-        raise ValueError(f"preset: --preset {cfg.preset} needs --random-init (or serve a checkpoint with --ckpt DIR)")
     from palm.checkpoint import default_checkpoint_dir
 
     return PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype)

@@ -53,6 +53,9 @@ class ServerConfig(BaseModel):
             raise ValueError("random_init: cannot be combined with ckpt (serve one or the other)")
         if self.random_init and not self.preset:
             raise ValueError("preset: random_init needs a preset, tiny or paper")
+        if self.preset and not self.random_init:
+            raise ValueError(f"random_init: --preset {self.preset} needs --random-init "
+                             "(or serve a checkpoint with --ckpt DIR)")
         return self
 
     @classmethod

@@ -194,9 +194,6 @@ class PolicyCore:
                 if seq < ep.last_seq:
                     raise FailedPrecondition(f"seq: expected > {ep.last_seq} (the last answered seq of episode "
                                              f"{episode_id!r}) or == {ep.last_seq} to replay it, got {seq}")
-                if ep.tracker.done:
-                    raise FailedPrecondition(f"episode_id: episode {episode_id!r} is done (all {ep.tracker.count} "
-                                             "subtasks completed); Reset a new episode")
                 job = Job(payload=None)
                 ep.inflight, ep.inflight_seq = job.future, seq
         except PolicyError as err:

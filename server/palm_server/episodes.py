@@ -42,7 +42,8 @@ class SubtaskTracker:
     it (a minimum dwell, so a progress value carried over from the previous subtask cannot skip one).
     Completing subtask i makes i+1 active and, where subtask instructions were given, switches the
     policy to instruction i+1. Completing the last one sets `episode_done`; `index` then equals
-    `count` and the instruction is empty.
+    `count` and the instruction is empty. Acts after that are still served (the policy keeps the
+    last instruction) and keep `episode_done` set; stopping is the client's decision.
     """
 
     count: int
@@ -65,7 +66,8 @@ class SubtaskTracker:
         if self.done:
             return TrackerUpdate(False, True, None)
         self.steps_in_subtask += 1
-        if self.steps_in_subtask < self.min_steps or float(progress[0]) < self.threshold:
+        # compared in float32, the dtype of the progress: float32(0.9) < 0.9 in float64
+        if self.steps_in_subtask < self.min_steps or np.float32(progress[0]) < np.float32(self.threshold):
             return TrackerUpdate(False, False, None)
         self.index += 1
         self.steps_in_subtask = 0

@@ -27,9 +27,10 @@ class _Servicer(pb_grpc.PolicyServiceServicer):
         received = time.perf_counter()
         self.core.metrics.requests.labels(method, "grpc").inc()
         remaining = context.time_remaining()
-        deadline = None if remaining is None else time.monotonic() + remaining
         try:
-            fut = call(wire.to_dict(request), received, deadline)
+            # The call's own gRPC timeout only bounds the wait here; it does not drop the request, so
+            # a client retry with the same seq collects the answer. ActRequest.deadline_ms drops.
+            fut = call(wire.to_dict(request), received, None)
             try:
                 result = fut.result(timeout=None if remaining is None else max(remaining, 0.0))
             except futures.TimeoutError:

@@ -1,0 +1,98 @@
+"""palm-serve as a user runs it: --help, config files, the bare command, SIGTERM during an Act."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from palm_client import PolicyClient, errors
+from palm_server.cli import build_parser, load_config
+from palm_server.testing import free_port
+
+
+def test_help_reads_like_documentation():
+    text = " ".join(build_parser().format_help().split())
+    for needle in ("--ckpt DIR", "--preset {tiny,paper}", "--random-init", "--grpc-port PORT", "--zmq-port PORT",
+                   "--max-batch N", "--max-wait-ms MS", "--progress-threshold PHI", "--max-episodes N",
+                   "--episode-ttl-s S", "--metrics-port PORT", "--config FILE", "--ws-port PORT",
+                   "(default: 0.9)", "(default: 50051)", "(default: 127.0.0.1)", "SIGTERM"):
+        assert needle in text, needle
+
+
+def test_config_file_and_flags(tmp_path):
+    yaml_file = tmp_path / "serve.yaml"
+    yaml_file.write_text("preset: tiny\nrandom-init: true\nmax_batch: 4\nprogress_threshold: 0.8\n")
+    cfg = load_config(["--config", str(yaml_file), "--max-batch", "16"])
+    assert (cfg.preset, cfg.random_init, cfg.max_batch, cfg.progress_threshold) == ("tiny", True, 16, 0.8)
+    json_file = tmp_path / "serve.json"
+    json_file.write_text(json.dumps({"zmq_port": 0, "episode_ttl_s": 5}))
+    cfg = load_config(["--config", str(json_file)])
+    assert cfg.zmq_port == 0 and cfg.episode_ttl_s == 5 and cfg.grpc_port == 50051
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("max_bacth: 4\n")
+    with pytest.raises(Exception, match="max_bacth"):
+        load_config(["--config", str(bad)])
+
+
+def _run_cli(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "palm_server.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_bad_flags_name_the_field():
+    r = _run_cli("--progress-threshold", "1.5", "--preset", "tiny", "--random-init")
+    assert r.returncode == 2 and "progress_threshold" in r.stderr
+    r = _run_cli("--preset", "tiny")
+    assert r.returncode == 2 and "--random-init" in r.stderr
+
+
+def test_bare_palm_serve_serves_the_default_checkpoint_or_says_how():
+    from palm.checkpoint import default_checkpoint_dir
+
+    try:
+        default_checkpoint_dir()
+    except FileNotFoundError:
+        r = _run_cli("--grpc-port", "0", "--zmq-port", "0")
+        assert r.returncode == 2
+        assert "--preset tiny --random-init" in r.stderr and "--ckpt DIR" in r.stderr
+    else:
+        pytest.skip("a default checkpoint is installed; test_sigterm covers serving")
+
+
+def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
+    grpc_port, zmq_port = free_port(), free_port()
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--preset", "tiny", "--random-init",
+                             "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port), "--max-wait-ms", "800"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        client = PolicyClient.connect(f"zmq://127.0.0.1:{zmq_port}", wait_s=90, timeout_s=1.0)
+        end = time.monotonic() + 90
+        while client.health() != "SERVING":
+            assert time.monotonic() < end and proc.poll() is None
+            time.sleep(0.1)
+        client.timeout_s = 20.0
+        ep = client.reset("put the pineapple on the white plate")
+        box = {}
+        t = threading.Thread(target=lambda: box.update(r=ep.act(*make_obs(0))))
+        t.start()
+        time.sleep(0.3)  # the Act now waits in the batcher (max_wait_ms 800)
+        proc.send_signal(signal.SIGTERM)
+        t.join(30)
+        assert box["r"].actions.shape == (3, 7)  # answered, not dropped
+        assert proc.wait(30) == 0
+        out, err = proc.communicate()
+        assert "serving grpc://127.0.0.1:" in out
+        assert "event=signal signal=SIGTERM" in err and "event=stopped" in err
+        assert f"event=act episode={ep.episode_id} seq=0" in err
+        with pytest.raises(errors.DeadlineExceeded):
+            PolicyClient(f"zmq://127.0.0.1:{zmq_port}", timeout_s=0.3).health()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
