@@ -39,6 +39,7 @@ OBJECT_AREA_LOW = np.array([0.30, -0.30])
 OBJECT_AREA_HIGH = np.array([0.58, 0.30])
 OBJECT_GAP = 0.025
 GRIPPER_CLEARANCE = 0.03  # extra room around a fruit for the open fingers
+RELOCATE_CLEARANCE = 0.015  # a relocated fruit gets less room: the table is already set
 HOME_TCP = np.array([0.36, 0.0, 0.25])
 
 LIGHT_PRESETS = {
@@ -321,31 +322,35 @@ class FruitTableEnv(gym.Env):
     # ------------------------------------------------------------------ perturbations
 
     def _free_spot(self, radius: float, exclude: set[str], near: np.ndarray | None = None,
-                   spread: float = 0.12) -> np.ndarray:
-        others = [(self.data.xpos[self.index.body[n]][:2], r) for n, r in
-                  [(c.name, c.footprint) for c in CONTAINERS] + [(f.name, f.footprint) for f in FRUITS]
-                  if n not in exclude]
-        others += [(self.data.xpos[self.model.body(dd.name).id][:2], dd.footprint) for dd in DISTRACTORS
-                   if dd.name not in exclude and self.data.xpos[self.model.body(dd.name).id][2] > -0.1]
-        for _ in range(2000):
-            if near is None:
-                xy = self.rng.uniform(OBJECT_AREA_LOW, OBJECT_AREA_HIGH)
-            else:
-                xy = np.clip(near + self.rng.uniform(-spread, spread, 2), OBJECT_AREA_LOW - 0.05,
-                             OBJECT_AREA_HIGH + 0.05)
-            if all(np.linalg.norm(xy - p) > radius + r + OBJECT_GAP for p, r in others):
+                   spread: float = 0.12, avoid=()) -> np.ndarray:
+        """A table spot for a disc of `radius` clear of every object on the table (except
+        `exclude`) and farther than d from each (xy, d) in `avoid`; near a point if given."""
+        keep_out = [(self.data.xpos[self.index.body[n]][:2], radius + r + OBJECT_GAP) for n, r in
+                    [(c.name, c.footprint) for c in CONTAINERS] + [(f.name, f.footprint) for f in FRUITS]
+                    if n not in exclude]
+        keep_out += [(self.data.xpos[self.model.body(dd.name).id][:2], radius + dd.footprint + OBJECT_GAP)
+                     for dd in DISTRACTORS
+                     if dd.name not in exclude and self.data.xpos[self.model.body(dd.name).id][2] > -0.1]
+        keep_out += list(avoid)
+        low, high = OBJECT_AREA_LOW - [0.03, 0.03], OBJECT_AREA_HIGH + [0.0, 0.03]
+        for _ in range(4000):
+            centre = self.rng.uniform(low, high) if near is None else near + self.rng.uniform(-spread, spread, 2)
+            xy = np.clip(centre, low, high)
+            if all(np.linalg.norm(xy - p) > d for p, d in keep_out):
                 return xy
-        raise RuntimeError("no free spot on the table for the perturbation")
+        raise RuntimeError(f"no free spot of radius {radius:.3f} m on the table for the perturbation")
 
-    def relocate(self, obj: str | None = None, xy=None, yaw: float | None = None) -> ScheduledEvent:
-        """Move a fruit (default: the current subtask's) to a new free spot on the table."""
+    def relocate(self, obj: str | None = None, xy=None, yaw: float | None = None,
+                 min_shift: float = 0.08) -> ScheduledEvent:
+        """Move a fruit (default: the current subtask's) to a free spot on the table at least
+        `min_shift` metres from where it was."""
         obj = obj or (self.subtask.obj if self.subtask else self.variant.subtasks[-1].obj)
         if obj not in FRUIT_BY_NAME:
             raise ValueError(f"relocate obj: expected one of {sorted(FRUIT_BY_NAME)}, got {obj!r}")
         spec = FRUIT_BY_NAME[obj]
         old = self.data.xpos[self.index.body[obj]].copy()
         if xy is None:
-            xy = self._free_spot(spec.footprint + GRIPPER_CLEARANCE, exclude={obj})
+            xy = self._free_spot(spec.footprint + RELOCATE_CLEARANCE, exclude={obj}, avoid=[(old[:2], min_shift)])
         yaw = float(self.rng.uniform(-np.pi, np.pi)) if yaw is None else float(yaw)
         self._set_free_pose(obj, [xy[0], xy[1], spec.rest_height + 0.001], yaw)
         mujoco.mj_forward(self.model, self.data)
@@ -378,7 +383,8 @@ class FruitTableEnv(gym.Env):
         return event
 
     def add_distractors(self, n: int | None = None) -> ScheduledEvent:
-        """Drop 1 to 3 distractor objects near the current target onto the table."""
+        """Drop n (default: 1 to 3 at random) distractor objects onto the table near the current
+        target (anywhere on the table when there is no room near it; fewer if the table is full)."""
         parked = [dd for dd in DISTRACTORS if self.data.xpos[self.model.body(dd.name).id][2] < -0.1]
         if not parked:
             raise RuntimeError("add_distractors: all distractors are already on the table")
@@ -386,12 +392,22 @@ class FruitTableEnv(gym.Env):
         target = self.subtask.obj if self.subtask else FRUITS[0].name
         near = self.data.xpos[self.index.body[target]][:2].copy()
         names = []
-        for spec in parked[:n]:
-            xy = self._free_spot(spec.footprint, exclude={spec.name}, near=near, spread=0.15)
+        for spec in parked:
+            if len(names) == n:
+                break
+            try:  # near the target if there is room, else anywhere on the table, else skip it
+                xy = self._free_spot(spec.footprint, exclude={spec.name}, near=near, spread=0.15)
+            except RuntimeError:
+                try:
+                    xy = self._free_spot(spec.footprint, exclude={spec.name})
+                except RuntimeError:
+                    continue
             self._set_free_pose(spec.name, [xy[0], xy[1], spec.rest_height + 0.001],
                                 float(self.rng.uniform(-np.pi, np.pi)))
             mujoco.mj_forward(self.model, self.data)
             names.append(spec.name)
+        if not names:
+            raise RuntimeError("add_distractors: no room on the table for any distractor")
         event = ScheduledEvent("distractors", self.step_count, {"objects": names})
         self.events.append(event)
         return event

@@ -66,9 +66,10 @@ class EpisodeRecorder:
         if not self.frames:
             raise ValueError("write_video: no frames recorded (was the episode rendered?)")
         if path.suffix.lower() == ".gif":
-            ok = cv2.imwriteanimation(str(path), cv2.Animation(
-                frames=[cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in self.frames],
-                durations=[int(1000 / self.fps)] * len(self.frames)))
+            anim = cv2.Animation()
+            anim.frames = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in self.frames]
+            anim.durations = [int(1000 / self.fps)] * len(self.frames)
+            ok = cv2.imwriteanimation(str(path), anim)
             if not ok:
                 raise RuntimeError(f"OpenCV could not write the GIF {path}")
             return path

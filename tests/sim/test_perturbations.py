@@ -1,0 +1,108 @@
+"""Each perturbation changes what it should, and only that."""
+
+import numpy as np
+import pytest
+
+from palm.sim.scene import DISTRACTORS, FRUITS
+from palm_client.harness import sim_loop
+
+
+def _snapshot(env):
+    return {
+        "qpos": env.data.qpos.copy(),
+        "body_pos": env.model.body_pos.copy(),
+        "light": env.model.light_diffuse.copy(),
+        "headlight": env.model.vis.headlight.diffuse.copy(),
+    }
+
+
+def _free_qpos(env, body):
+    adr = env.model.jnt_qposadr[env.model.body(body).jntadr[0]]
+    return slice(adr, adr + 7)
+
+
+@pytest.fixture()
+def scene(render_env):
+    render_env.reset(seed=21)
+    return render_env
+
+
+def test_relocation_moves_only_the_target_fruit(scene):
+    before = _snapshot(scene)
+    ev = scene.relocate()
+    after = _snapshot(scene)
+    assert ev.kind == "relocate" and ev.detail["object"] == "pineapple"
+    moved = _free_qpos(scene, "pineapple")
+    assert np.linalg.norm(after["qpos"][moved][:2] - before["qpos"][moved][:2]) > 0.03
+    rest = np.ones(len(before["qpos"]), bool)
+    rest[moved] = False
+    assert np.array_equal(after["qpos"][rest], before["qpos"][rest])
+    assert np.array_equal(after["light"], before["light"])
+    assert np.array_equal(after["body_pos"], before["body_pos"])
+
+
+def test_relocation_lands_on_a_free_spot(scene):
+    for _ in range(5):
+        scene.relocate("orange")
+        p = scene.body_pose("orange")[0]
+        for other in ["pineapple", "grape", "white_plate", "white_bowl", "blue_bowl"]:
+            assert np.linalg.norm(scene.body_pose(other)[0][:2] - p[:2]) > 0.06
+
+
+def test_lighting_changes_the_pixels_and_nothing_physical(scene):
+    img0 = scene.images()
+    before = _snapshot(scene)
+    ev = scene.set_lighting("dim")
+    img1 = scene.images()
+    after = _snapshot(scene)
+    assert ev.kind == "lighting"
+    assert np.array_equal(after["qpos"], before["qpos"])
+    assert np.array_equal(after["body_pos"], before["body_pos"])
+    assert not np.allclose(after["light"], before["light"])
+    assert img1["base"].mean() < img0["base"].mean() - 10
+    scene.set_lighting("warm")
+    warm = scene.images()["base"].astype(float)
+    assert warm[..., 0].mean() - warm[..., 2].mean() > img0["base"][..., 0].mean() - img0["base"][..., 2].mean()
+    # reset restores the default lights
+    scene.reset(seed=21)
+    assert np.array_equal(scene.model.light_diffuse, before["light"])
+
+
+def test_distractors_appear_near_the_target_and_nothing_else_moves(scene):
+    before = _snapshot(scene)
+    ev = scene.add_distractors(2)
+    after = _snapshot(scene)
+    assert len(ev.detail["objects"]) == 2
+    target = scene.body_pose("pineapple")[0]
+    changed = np.zeros(len(before["qpos"]), bool)
+    for name in ev.detail["objects"]:
+        sl = _free_qpos(scene, name)
+        changed[sl] = True
+        p = scene.body_pose(name)[0]
+        assert p[2] > 0 and np.linalg.norm(p[:2] - target[:2]) < 0.3
+    assert np.array_equal(after["qpos"][~changed], before["qpos"][~changed])
+    assert np.array_equal(after["light"], before["light"])
+    for f in FRUITS:
+        sl = _free_qpos(scene, f.name)
+        assert np.array_equal(after["qpos"][sl], before["qpos"][sl])
+    # they show up in the base camera's segmentation
+    seg = scene.ground_truth()["cameras"]["base"]["segmentation"]
+    for name in ev.detail["objects"]:
+        assert (seg == scene.model.body(name).id).sum() > 3
+    parked = [d.name for d in DISTRACTORS if d.name not in ev.detail["objects"]]
+    assert all(scene.body_pose(n)[0][2] < -0.1 for n in parked)
+
+
+def test_palm_sim_injects_perturbations_at_the_given_steps(tmp_path):
+    summary = sim_loop.run(["--policy", "expert", "--episodes", "1", "--seed", "3", "--quiet",
+                            "--perturb", "relocate@4", "--perturb", "lighting@6", "--perturb", "distractors@random"])
+    events = summary["episodes_detail"][0]["events"]
+    kinds = {e["kind"]: e["step"] for e in events}
+    assert kinds["relocate"] == 4 and kinds["lighting"] == 6 and "distractors" in kinds
+    # the expert recovers from the relocation (it replans from the fruit's new pose)
+    assert summary["all_done"] == 1.0
+
+
+def test_bad_perturbation_flag_names_the_choices():
+    with pytest.raises(SystemExit):
+        sim_loop.build_parser().parse_args(["--perturb", "earthquake@3"])
