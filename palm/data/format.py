@@ -25,9 +25,9 @@ EPISODE_DIR = "episodes"
 STATE_DIM = 7
 ACTION_DIM = 7
 
-# Per-frame label maps, (T, C, H, W) on disk, and point sets, (T, C, K, 2) xy pixels.
+# Per-frame label maps, (T, C, H, W) on disk (point sets are (T, C, K, 2) xy pixels).
 MAP_LABELS = ("global_mask", "local_heatmap", "dynamic_mask")
-POINT_LABELS = ("contact_points", "spatial_points")
+TRACK_CLIP = 4096.0  # |pixel| bound of stored track coordinates
 
 
 def episode_filename(index: int) -> str:
@@ -182,7 +182,9 @@ def write_episode(root: str | os.PathLike, ep: Episode, index: int, compression:
             else:
                 f.create_dataset(f"labels/{name}", data=arr.astype(np.float32))
         for cam, (tr, vis) in ep.tracks.items():
-            f.create_dataset(f"tracks/{cam}/points", data=np.asarray(tr, np.float16), **comp)
+            # float16 keeps 1/16 px inside a 128-px image; far off-image points are clipped
+            tr = np.clip(np.nan_to_num(np.asarray(tr, np.float32), nan=-TRACK_CLIP), -TRACK_CLIP, TRACK_CLIP)
+            f.create_dataset(f"tracks/{cam}/points", data=tr.astype(np.float16), **comp)
             f.create_dataset(f"tracks/{cam}/visible", data=np.asarray(vis, bool), **comp)
     os.replace(tmp, path)
     h, w = next(iter(ep.images.values())).shape[1:3]
