@@ -201,23 +201,22 @@ def _fruit_xml(spec: FruitSpec, pos: np.ndarray, cls: str = "fruit") -> str:
     extra = ""
     if spec.name == "pineapple":  # a crown of leaves at one end (visual only)
         r, h = spec.size
-        for i, ang in enumerate((-0.5, 0.0, 0.5)):
+        for i, ang in enumerate((-0.7, 0.0, 0.7, 1.57)):
             extra += (
-                f'<geom name="pineapple_leaf{i}" class="visual" type="box" size="0.028 0.004 0.010"'
-                f' pos="{h + r + 0.012:.4f} 0 0" euler="{ang} 0 0" rgba="0.15 0.55 0.15 1"/>'
+                f'<geom name="pineapple_leaf{i}" class="visual" type="ellipsoid" size="0.026 0.009 0.003"'
+                f' pos="{h + r + 0.014:.4f} 0 0" euler="{ang} 0 0" rgba="0.18 0.52 0.16 1"/>'
             )
-        extra += '<geom name="pineapple_band" class="visual" type="cylinder" size="0.0245 0.003"'
-        extra += ' euler="0 1.5708 0" rgba="0.55 0.38 0.1 1"/>'
     if spec.name == "grape":
         extra = (
             '<geom class="visual" type="capsule" size="0.0025 0.006" pos="0 0 0.022"'
             ' rgba="0.3 0.5 0.15 1"/>'
         )
+    look = ' material="pineapple_skin"' if spec.name == "pineapple" else f' rgba="{spec.rgba}"'
     return f"""
     <body name="{spec.name}" pos="{_fmt(pos)}">
       <freejoint name="{spec.name}"/>
-      <geom name="{spec.name}" class="{cls}" type="{spec.shape}" size="{size}"{euler}
-            rgba="{spec.rgba}" mass="{spec.mass}"/>
+      <geom name="{spec.name}" class="{cls}" type="{spec.shape}" size="{size}"{euler}{look}
+            mass="{spec.mass}"/>
       {extra}
     </body>"""
 
@@ -326,6 +325,9 @@ def build_mjcf(offscreen_size: int = 128, fast_visual: bool = True) -> str:
     <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.55 0.58" rgb2="0.5 0.5 0.53"
              width="64" height="64"/>
     <material name="floor" texture="grid" texrepeat="8 8"/>
+    <texture name="pineapple_skin" type="2d" builtin="checker" rgb1="0.80 0.58 0.14" rgb2="0.55 0.36 0.08"
+             width="32" height="32" mark="edge" markrgb="0.35 0.22 0.05"/>
+    <material name="pineapple_skin" texture="pineapple_skin" texrepeat="5 5" texuniform="false"/>
   </asset>
   <worldbody>
     <light name="key" pos="0.3 -0.4 1.6" dir="0.1 0.25 -1" diffuse="0.65 0.65 0.62"
