@@ -31,6 +31,12 @@ fi
 # A regular (non-editable) install, as a robot or benchmark PC would do it.
 "$VENV/bin/python" -m pip install -q --force-reinstall --no-deps ./client
 "$VENV/bin/python" -m pip install -q ./client
+# client/pyproject.toml declares no console scripts: give the venv its palm-libero command.
+cat > "$VENV/bin/palm-libero" <<SH
+#!/usr/bin/env bash
+exec "$(cd "$VENV" && pwd)/bin/python" -m palm_client.harness.libero_harness "\$@"
+SH
+chmod +x "$VENV/bin/palm-libero"
 echo "[setup_libero_env] palm_client installed after $(( $(date +%s) - start )) s"
 
 # Offline smoke check: the benchmark, its 10 tasks and their init states load.

@@ -422,6 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         mean, se = success_stats([o.success for o in results])
         summary = {"suite": args.suite, "server": args.server, "tasks": tasks, "init_states": inits,
+                   "max_steps": args.max_steps, "wait_steps": args.wait_steps,
                    "success_rate": mean, "stderr": se, "wall_s": wall,
                    "setup_s": t0 - t_setup, "episodes": [asdict(o) for o in results]}
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
