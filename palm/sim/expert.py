@@ -4,8 +4,8 @@ Per fruit: approach above it (yaw aligned across an elongated fruit), descend, c
 (pick), carry over the container, lower, open, retract (place). It recovers from a failed grasp
 or a drop by picking again. Timing, heights, speeds and approach offsets are randomized per
 episode from its seed, so demonstrations differ. It records the keyframes the progress labels
-anchor on: "grasp_contact" (first step both fingers touch the fruit) and "release" (the step the
-gripper opens over the container).
+anchor on: "grasp_contact" (first step both fingers touch the fruit, once per grasp attempt) and
+"release" (the step the gripper opens over the container).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ class ScriptedExpert:
         self._offset = np.zeros(2)
         self._yaw_noise = 0.0
         self._stuck = 0
+        self._contact_recorded = False
 
     # ------------------------------------------------------------------ helpers
 
@@ -120,11 +121,11 @@ class ScriptedExpert:
             dpos, dist = self._move(np.array([*goal_xy, grasp_z]), slow=self.env.target_pos[2] < grasp_z + 0.05)
             dyaw, _ = self._yaw_delta(yaw_goal)
             if dist < REACHED * 0.6:
-                self._phase, self._wait = "close", 0
+                self._phase, self._wait, self._contact_recorded = "close", 0, False
             return self._action(dpos, dyaw, False)
         if self._phase == "close":
-            if held and not any(k["subtask"] == self._subtask and k["kind"] == "grasp_contact"
-                                for k in self.keyframes):
+            if held and not self._contact_recorded:  # once per grasp attempt
+                self._contact_recorded = True
                 self.keyframes.append({"step": env.step_count, "kind": "grasp_contact",
                                        "subtask": self._subtask})
             self._wait += 1

@@ -148,9 +148,8 @@ def ground_truth(env) -> dict:
     goal = dict(variant.assignment)[sub.obj]
     target_body, goal_body = env.index.body[sub.obj], env.index.body[goal]
     model, data, size = env.model, env.data, env.image_size
-    seg = env.renderer.segmentation(data)
+    seg, depth = env.renderer.segmentation_depth(data)
     seg = {k: v.copy() for k, v in seg.items()}
-    _, depth = env.renderer.rgb_depth(data)
     contacts = gripper_contacts(env, sub.obj)
     placement = placement_candidates(data, goal_body, goal)
     tracks = env.tracks.world(data)
@@ -200,7 +199,8 @@ def progress_labels(subtask_index: np.ndarray, keyframes: list[dict]) -> np.ndar
 
     subtask_index (T,) is the subtask being worked on at each step; keyframes are dicts with
     "step", "kind" ("grasp_contact" or "release") and "subtask" (as the expert records them).
-    Anchors: 0 at a subtask's first step, PROGRESS_ANCHOR[kind] at its keyframe, 1 at its last step.
+    Anchors: 0 at a subtask's first step, PROGRESS_ANCHOR[kind] at its last keyframe, 1 at its
+    last step.
     """
     subtask_index = np.asarray(subtask_index)
     progress = np.zeros(len(subtask_index), dtype=np.float32)
@@ -208,11 +208,10 @@ def progress_labels(subtask_index: np.ndarray, keyframes: list[dict]) -> np.ndar
         steps = np.flatnonzero(subtask_index == s)
         first, last = int(steps[0]), int(steps[-1])
         xs, ys = [first], [0.0]
-        for kf in keyframes:
-            if kf["subtask"] == s and first < kf["step"] < last:
-                xs.append(int(kf["step"]))
-                ys.append(PROGRESS_ANCHOR[kf["kind"]])
-                break
+        inside = [kf for kf in keyframes if kf["subtask"] == s and first < kf["step"] < last]
+        if inside:  # the last one: a retried grasp or a re-grasp before a release counts once
+            xs.append(int(inside[-1]["step"]))
+            ys.append(PROGRESS_ANCHOR[inside[-1]["kind"]])
         xs.append(max(last, first + 1))
         ys.append(1.0)
         progress[steps] = np.interp(steps, xs, ys).astype(np.float32)

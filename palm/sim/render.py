@@ -115,14 +115,18 @@ class FrameRenderer:
         return self._split(self._rgb), self._split(self._linear_depth(self._depth))
 
     def segmentation(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        return self.segmentation_depth(data)[0]
+
+    def segmentation_depth(self, data: mujoco.MjData) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Body ids (-1: background) and linear depth from one segmentation pass."""
         self._draw(data, segment=True)
-        mujoco.mjr_readPixels(self._seg, None, self._strip, self._con)
+        mujoco.mjr_readPixels(self._seg, self._depth, self._strip, self._con)
         seg = self._seg.astype(np.int32)
         geom_index = seg[..., 0] + seg[..., 1] * 256 + seg[..., 2] * 65536 - 1  # -1: background
         geom_index = np.where((geom_index < 0) | (geom_index >= len(self._geom_body) - 1),
                               len(self._geom_body) - 1, geom_index)
         np.take(self._geom_body, geom_index, out=self._seg_ids)
-        return self._split(self._seg_ids)
+        return self._split(self._seg_ids), self._split(self._linear_depth(self._depth))
 
     def _linear_depth(self, raw: np.ndarray) -> np.ndarray:
         extent = self.model.stat.extent

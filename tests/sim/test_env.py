@@ -85,8 +85,36 @@ def test_same_seed_same_episode_and_another_seed_another(render_env):
     assert not np.allclose(s1, s3)
 
 
+def test_a_fresh_env_replays_the_same_episode(env):
+    def states(e, seed=6, steps=30):
+        e.reset(seed=seed)
+        expert = ScriptedExpert(e, seed)
+        return np.array([e.step(expert.act())[0]["state"] for _ in range(steps)])
+
+    other = palm.sim.FruitTableEnv(image_size=32, render_images=False)
+    assert np.array_equal(states(env), states(other))
+
+
 def test_the_sim_and_the_sim_loop_never_import_torch():
     code = ("import sys, palm.sim, palm.sim.record, palm_client.harness.sim_loop; "
             "from palm.sim import FruitTableEnv; FruitTableEnv(image_size=32, render_images=False); "
             "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_reset_layouts_are_seeded_and_never_overlap(env):
+    from palm.sim.scene import CONTAINERS, FRUITS
+
+    names = [c.name for c in CONTAINERS] + [f.name for f in FRUITS]
+    radius = {c.name: c.footprint for c in CONTAINERS} | {f.name: f.footprint for f in FRUITS}
+    layouts = []
+    for seed in range(12):
+        env.reset(seed=seed)
+        xy = {n: env.body_pose(n)[0][:2] for n in names}
+        layouts.append(np.array([xy[n] for n in names]))
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                assert np.linalg.norm(xy[a] - xy[b]) > radius[a] + radius[b], (seed, a, b)
+    env.reset(seed=3)
+    assert np.array_equal(np.array([env.body_pose(n)[0][:2] for n in names]), layouts[3])
+    assert len({tuple(np.round(l.ravel(), 3)) for l in layouts}) == 12

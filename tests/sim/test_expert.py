@@ -41,3 +41,16 @@ def test_expert_records_keyframes_inside_their_subtasks(env):
         assert (p[1:] >= p[:-1]).all()  # monotone within a subtask
     kf = res["keyframes"][0]
     assert abs(progress[kf["step"]] - 0.6) < 1e-6  # the grasp-contact anchor
+
+
+def test_progress_labels_from_anchors_with_a_retried_grasp():
+    from palm.sim import progress_labels
+
+    index = [0] * 11 + [1] * 5
+    keyframes = [{"step": 2, "kind": "grasp_contact", "subtask": 0},  # a failed first attempt
+                 {"step": 8, "kind": "grasp_contact", "subtask": 0},
+                 {"step": 13, "kind": "release", "subtask": 1}]
+    p = progress_labels(index, keyframes)
+    assert p[0] == 0 and abs(p[8] - 0.6) < 1e-6 and p[10] == 1.0
+    assert abs(p[4] - 0.6 * 4 / 8) < 1e-6  # linear between the anchors
+    assert p[11] == 0 and abs(p[13] - 0.7) < 1e-6 and p[15] == 1.0
