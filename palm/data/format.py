@@ -265,6 +265,10 @@ class EpisodeFile:
         self.stage = self._f["stage"][()].astype(np.int64)
         self.progress = self._f["progress"][()]
         self.has_labels = "labels" in self._f
+        self._labels = sorted(self._f["labels"].keys()) if self.has_labels else []
+        self._ds: dict[str, Any] = {}  # dataset handles: h5py lookups cost more than small reads
+        self._scale = {n: float(self._f[f"labels/{n}"].attrs.get("scale", 1.0)) for n in self._labels if n in MAP_LABELS}
+        self._subtask_text = [v.decode() if isinstance(v, bytes) else str(v) for v in self._f["subtask_instruction"][()]]
         self.image_size = tuple(self._f[f"images/{self.cameras[0]}"].shape[1:3])
 
     def close(self) -> None:
@@ -278,12 +282,17 @@ class EpisodeFile:
 
     # frames ------------------------------------------------------------------------------------
     def _rows(self, key: str, steps: np.ndarray) -> np.ndarray:
-        """Rows `steps` of dataset `key` (any order, repeats allowed), reading each row once."""
+        """Rows `steps` of dataset `key` (any order, repeats allowed)."""
         steps = np.asarray(steps, dtype=np.int64)
         if steps.size and (steps.min() < 0 or steps.max() >= self.num_steps):
             raise IndexError(f"{self.path}: steps must lie in [0, {self.num_steps - 1}], got {steps.tolist()}")
-        uniq, inv = np.unique(steps, return_inverse=True)
-        return self._f[key][uniq][inv]
+        ds = self._ds.get(key)
+        if ds is None:
+            ds = self._ds[key] = self._f[key]
+        if steps.size == 0:
+            return ds[0:0]
+        lo, hi = int(steps.min()), int(steps.max())
+        return ds[lo : hi + 1][steps - lo]  # one contiguous read: windows are short ranges
 
     def images(self, cam: str, steps: np.ndarray | Sequence[int]) -> np.ndarray:
         """uint8 (len(steps), H, W, 3)."""
@@ -293,20 +302,18 @@ class EpisodeFile:
 
     def label(self, name: str, steps: np.ndarray | Sequence[int]) -> np.ndarray:
         """Label rows at `steps`; maps come back float32 in [0, 1] (heatmaps de-quantized)."""
-        key = f"labels/{name}"
-        if key not in self._f:
-            raise KeyError(f"{self.path}: no label {name!r}; labels here: {self.label_names()}")
-        rows = self._rows(key, np.asarray(steps))
+        if name not in self._labels:
+            raise KeyError(f"{self.path}: no label {name!r}; labels here: {self._labels}")
+        rows = self._rows(f"labels/{name}", np.asarray(steps))
         if name in MAP_LABELS:
-            return rows.astype(np.float32) * float(self._f[key].attrs.get("scale", 1.0))
+            return rows.astype(np.float32) * self._scale[name]
         return rows
 
     def label_names(self) -> list[str]:
-        return sorted(self._f["labels"].keys()) if self.has_labels else []
+        return list(self._labels)
 
     def subtask_instruction(self, step: int) -> str:
-        v = self._f["subtask_instruction"][int(step)]
-        return v.decode() if isinstance(v, bytes) else str(v)
+        return self._subtask_text[int(step)]
 
     def keyframes(self) -> dict[str, np.ndarray]:
         return {k: v[()] for k, v in self._f["keyframes"].items()} if "keyframes" in self._f else {}

@@ -281,3 +281,26 @@ def resize_image(img: np.ndarray, size: int) -> np.ndarray:
         return img
     interp = cv2.INTER_AREA if img.shape[0] >= size and img.shape[1] >= size else cv2.INTER_LINEAR
     return cv2.resize(img, (size, size), interpolation=interp)
+
+
+def resize_stack(arr: np.ndarray, size: int) -> np.ndarray:
+    """Resize a stack of maps (N, h, w) or images (N, h, w, 3) to (size, size) in one OpenCV call.
+
+    Same interpolation as `resize_map` / `resize_image` (area when shrinking); keeps the dtype.
+    """
+    arr = np.asarray(arr)
+    if arr.ndim not in (3, 4):
+        raise ValueError(f"arr: expected (N, h, w) or (N, h, w, c), got shape {arr.shape}")
+    n, h, w = arr.shape[:3]
+    if (h, w) == (size, size) or n == 0:
+        return arr.copy() if n else np.zeros((0, size, size, *arr.shape[3:]), arr.dtype)
+    chans = arr.shape[3] if arr.ndim == 4 else 1
+    flat = np.moveaxis(arr.reshape(n, h, w, chans), 0, 2).reshape(h, w, n * chans)  # (h, w, n*c)
+    interp = cv2.INTER_AREA if h >= size and w >= size else cv2.INTER_LINEAR
+    out = []
+    for lo in range(0, n * chans, 128):  # the python binding of cv2.resize fails above ~254 channels
+        part = cv2.resize(np.ascontiguousarray(flat[:, :, lo : lo + 128]), (size, size), interpolation=interp)
+        out.append(part.reshape(size, size, -1))
+    res = np.concatenate(out, axis=2).reshape(size, size, n, chans)
+    res = np.moveaxis(res, 2, 0)  # (n, size, size, c)
+    return res.reshape(n, size, size) if arr.ndim == 3 else res

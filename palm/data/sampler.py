@@ -22,7 +22,7 @@ from typing import Any, Literal
 import numpy as np
 
 from palm.data.format import EpisodeDataset, EpisodeFile
-from palm.data.labels import normalize_points, resize_image, resize_map
+from palm.data.labels import normalize_points, resize_stack
 
 InstructionMode = Literal["subtask", "task"]
 
@@ -125,16 +125,17 @@ class WindowSampler:
             "future_index": future.astype(np.int64),
             "has_labels": bool(f.has_labels),
         }
+        # one read per camera covers the window and its t+n frames
+        frames = {c: f.images(c, np.concatenate([steps, future])) for c in self.cameras}
         if self.load_images:
-            out["images"] = {c: self._images(f, c, steps) for c in self.cameras}
-        out.update(self._targets(f, future))
+            out["images"] = {c: self._resized(frames[c][:H]) for c in self.cameras}
+        out.update(self._targets(f, future, {c: v[H:] for c, v in frames.items()}))
         return out
 
-    def _images(self, f: EpisodeFile, cam: str, steps: np.ndarray) -> np.ndarray:
-        imgs = f.images(cam, steps)
+    def _resized(self, imgs: np.ndarray) -> np.ndarray:
         if self.image_size is None:
             return imgs
-        return np.stack([resize_image(im, self.image_size) for im in imgs])
+        return resize_stack(imgs, self.image_size)
 
     def _cam_index(self, f: EpisodeFile) -> list[int]:
         missing = [c for c in self.cameras if c not in f.cameras]
@@ -142,7 +143,7 @@ class WindowSampler:
             raise KeyError(f"cameras: {missing} not in episode file {f.path} (has {f.cameras})")
         return [f.cameras.index(c) for c in self.cameras]
 
-    def _targets(self, f: EpisodeFile, future: np.ndarray) -> dict[str, np.ndarray]:
+    def _targets(self, f: EpisodeFile, future: np.ndarray, future_frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         H, C, S, P = len(future), len(self.cameras), self.map_size, self.max_points
         out = {
             "global_mask": np.zeros((H, C, S, S), np.float32),
@@ -153,16 +154,15 @@ class WindowSampler:
             "future_frame": np.zeros((H, C, S, S, 3), np.uint8),
         }
         for j, c in enumerate(self.cameras):
-            out["future_frame"][:, j] = np.stack([resize_image(im, S) for im in f.images(c, future)])
+            out["future_frame"][:, j] = resize_stack(future_frames[c], S)
         if not f.has_labels:
             return out
         cams = self._cam_index(f)
         names = set(f.label_names())
         for name in ("global_mask", "local_heatmap", "dynamic_mask"):
             if name in names:
-                rows = f.label(name, future)  # (H, C_stored, h, w)
-                for j, c in enumerate(cams):
-                    out[name][:, j] = np.stack([resize_map(m, S) for m in rows[:, c]])
+                rows = f.label(name, future)[:, cams]  # (H, C, h, w)
+                out[name][:] = resize_stack(rows.reshape(-1, *rows.shape[2:]), S).reshape(H, C, S, S)
         if "spatial_points" in names:
             pts = f.label("spatial_points", future)[:, cams]  # (H, C, K, 2) pixels
             ok = f.label("spatial_valid", future)[:, cams]

@@ -142,3 +142,14 @@ def test_resize_image_area_average():
     img[:2, :2] = 200
     r = L.resize_image(img, 2)
     assert r.dtype == np.uint8 and r[0, 0].tolist() == [200] * 3 and r[1, 1].tolist() == [0] * 3
+
+
+def test_resize_stack_equals_one_by_one():
+    rng = np.random.default_rng(0)
+    maps = rng.uniform(0, 1, (5, 16, 16)).astype(np.float32)
+    np.testing.assert_allclose(L.resize_stack(maps, 4), np.stack([L.resize_map(m, 4) for m in maps]), atol=1e-6)
+    imgs = rng.integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
+    # OpenCV's many-channel path may round uint8 differently by 1
+    np.testing.assert_allclose(L.resize_stack(imgs, 8).astype(int), np.stack([L.resize_image(im, 8) for im in imgs]).astype(int), atol=1)
+    big = rng.uniform(0, 1, (600, 8, 8)).astype(np.float32)  # more channels than one cv2.resize call takes
+    np.testing.assert_allclose(L.resize_stack(big, 2)[599], L.resize_map(big[599], 2), atol=1e-6)
