@@ -1,0 +1,46 @@
+"""python -m palm_client URL: check a server and run one episode on blank cameras (a smoke test)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from palm_client import PolicyClient, errors
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m palm_client", description=(
+        "Connect to a PALM policy server, print its metadata, and run one episode of STEPS Acts on blank "
+        "camera images (a smoke test of the server and the network path; prints each step's first action, "
+        "progress, subtask and round-trip time)."))
+    p.add_argument("url", help="grpc://HOST:PORT or zmq://HOST:PORT")
+    p.add_argument("--steps", type=int, default=20, help="Acts to send (default: 20)")
+    p.add_argument("--instruction", default="Put the pineapple on the white plate, the grape on the white bowl, "
+                   "and the orange on the blue bowl.", help="the episode's instruction")
+    p.add_argument("--wait-s", type=float, default=60.0, help="how long to wait for the server to come up (default: 60)")
+    p.add_argument("--encoding", choices=["raw", "jpeg", "png"], default="raw", help="image encoding (default: raw)")
+    args = p.parse_args(argv)
+    try:
+        client = PolicyClient.connect(args.url, wait_s=args.wait_s, encoding=args.encoding)
+        m = client.metadata
+        print(f"{args.url}: {m['model_name']} ({m['preset']}, {m['checkpoint_hash'][:12]}) health={client.health()} "
+              f"cameras={[(c['name'], c['height'], c['width']) for c in m['cameras']]} chunk={m['chunk']}")
+        ep = client.reset(args.instruction)
+        images = {c["name"]: np.zeros((c["height"], c["width"], 3), np.uint8) for c in m["cameras"]}
+        state = np.zeros(m["state_dim"], np.float32)
+        for _ in range(args.steps):
+            r = ep.act(images, state)
+            print(f"seq={r.seq} action0={np.round(r.actions[0], 3).tolist()} progress={np.round(r.progress, 2).tolist()} "
+                  f"subtask={r.subtask_index}/{r.subtask_count} server_ms={r.timings_ms['total']:.1f} rtt_ms={r.rtt_ms:.1f}")
+        print(f"ended after {ep.end()} steps")
+        client.close()
+    except errors.PolicyError as err:
+        print(f"python -m palm_client: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,87 @@
+"""ChunkExecutor against a real server: chunk and step replanning, temporal ensembling, run()."""
+
+import numpy as np
+import pytest
+
+from palm_client import ChunkExecutor, PolicyClient
+
+
+@pytest.fixture(scope="module")
+def policy():
+    import torch
+
+    torch.set_num_threads(1)
+    from palm.policy import PALMPolicy
+
+    return PALMPolicy.random_init("tiny", seed=0)
+
+
+@pytest.fixture(scope="module")
+def client(policy):
+    from palm_server.testing import running_server
+
+    with running_server(policy, ws_port=0) as srv:
+        with PolicyClient.connect(srv.urls["zmq"]) as c:
+            yield c
+
+
+def _obs(i):
+    rng = np.random.default_rng(i)
+    return ({"base": rng.integers(0, 256, (128, 128, 3), dtype=np.uint8),
+             "wrist": rng.integers(0, 256, (128, 128, 3), dtype=np.uint8)}, rng.normal(0, 0.1, 7))
+
+
+def test_replan_every_chunk_plays_each_chunk_in_order(client):
+    ex = ChunkExecutor(client.reset("put the pineapple on the white plate", seed=1), replan="chunk")
+    chunks, played = [], []
+    for tick in range(7):
+        played.append(ex.step(*_obs(tick)))
+        if tick % 3 == 0:
+            chunks.append(ex.last.actions)
+    assert ex.acts == 3 and ex.episode.seq == 3
+    expected = np.concatenate(chunks)[:7]
+    np.testing.assert_array_equal(np.stack(played), expected)
+    assert ex.control_hz == client.metadata["control_hz"]
+
+
+def test_replan_every_step_plays_the_newest_first_action(client):
+    ex = ChunkExecutor(client.reset("put the grape in the white bowl", seed=2), replan="step")
+    for tick in range(4):
+        a = ex.step(*_obs(tick))
+        np.testing.assert_array_equal(a, ex.last.actions[0])
+    assert ex.acts == 4
+
+
+def test_temporal_ensembling_averages_overlapping_chunks(client):
+    decay = 0.7
+    ex = ChunkExecutor(client.reset("put the orange in the blue bowl", seed=3), replan="step", ensemble=True,
+                       ensemble_decay=decay)
+    chunks = []
+    for tick in range(5):
+        a = ex.step(*_obs(tick))
+        chunks.append(ex.last.actions)
+        preds = [chunks[s][tick - s] for s in range(max(0, tick - 2), tick + 1)]  # oldest first
+        w = np.exp(-decay * np.arange(len(preds)))
+        np.testing.assert_allclose(a, (np.stack(preds) * w[:, None]).sum(0) / w.sum(), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(a, chunks[-1][0])  # it really mixes
+
+
+def test_run_at_the_control_rate_and_stop_when_done(policy):
+    from palm_server.testing import running_server
+
+    with running_server(policy, progress_threshold=0.0, ws_port=0) as srv:
+        with PolicyClient.connect(srv.urls["grpc"]) as c:
+            applied = []
+            ex = ChunkExecutor(c.reset("put the fruits away", num_subtasks=2), control_hz=200)
+            summary = ex.run(lambda: _obs(len(applied)), applied.append, max_ticks=50)
+            assert summary.episode_done and summary.acts == 2 and summary.ticks == 4 == len(applied)
+            ex2 = ChunkExecutor(c.reset("put the fruits away", num_subtasks=30), control_hz=500)
+            summary = ex2.run(lambda: _obs(0), lambda a: None, max_ticks=6, realtime=False)
+            assert (summary.ticks, summary.acts, summary.episode_done) == (6, 2, False)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="replan: expected 'chunk' or 'step'"):
+        ChunkExecutor(None, replan="sometimes")
+    with pytest.raises(ValueError, match="ensemble_decay"):
+        ChunkExecutor(None, ensemble_decay=-1)
