@@ -25,6 +25,7 @@ is ignored; the episode runs until the simulator says done or the step budget en
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -62,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--serve-arg", action="append", default=[], metavar="ARG", help="extra argument for the started palm-serve (repeat), e.g. --serve-arg=--device=cuda")
     run = p.add_argument_group("episodes")
     run.add_argument("--episodes", type=int, default=10, help="episodes per condition (default 10)")
+    run.add_argument("--workers", type=int, default=1,
+                     help="simulator processes running episodes in parallel, each with its own connection; the server "
+                          "micro-batches their Acts (default 1)")
     run.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed + i (default 0)")
     run.add_argument("--variant", default="paper", help="task variant: paper (six subtasks), random, chain1..chain3 (default paper)")
     run.add_argument("--max-steps", type=int, default=400, help="control steps per episode at 10 Hz (default 400)")
@@ -79,17 +83,44 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def evaluate(args: argparse.Namespace) -> dict:
-    """Run every condition; returns the summary written to args.out."""
+_WORKER: dict = {}
+
+
+def _init_worker(job: dict) -> None:
+    """One simulator (and one client connection) per worker process."""
     from palm.sim.env import FruitTableEnv
 
+    client = None
+    if job["url"]:
+        from palm_client import PolicyClient
+
+        client = PolicyClient.connect(job["url"], wait_s=60.0, encoding=job["encoding"])
+    env = FruitTableEnv(image_size=job["size"], render_images=client is not None, variant=job["variant"], max_steps=job["max_steps"])
+    _WORKER.update(env=env, client=client, opts=job["opts"])
+
+
+def _run_task(task: tuple[str, int]):
+    cond, seed = task
+    return run_episode(_WORKER["env"], seed, cond, _WORKER["opts"], _WORKER["client"])
+
+
+def _close_worker() -> None:
+    if _WORKER.get("env") is not None:
+        _WORKER["env"].close()
+    if _WORKER.get("client") is not None:
+        _WORKER["client"].close()
+    _WORKER.clear()
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    """Run every condition; returns the summary written to args.out."""
     started = [x for x in (args.server, args.ckpt, args.random_init) if x]
     if args.policy == "expert" and started:
         raise SystemExit("palm-eval: --policy expert takes no --server/--ckpt/--random-init")
     if args.policy == "server" and len(started) != 1:
         raise SystemExit("palm-eval: give exactly one of --server URL, --ckpt DIR or --random-init PRESET (or --policy expert)")
-    if args.episodes < 1:
-        raise SystemExit(f"palm-eval: --episodes expected >= 1, got {args.episodes}")
+    if args.episodes < 1 or args.workers < 1:
+        raise SystemExit(f"palm-eval: --episodes and --workers expected >= 1, got {args.episodes} and {args.workers}")
     conditions = ["none"] + [k for group in args.perturb for k in group if k != "none"]
     conditions = list(dict.fromkeys(conditions))
     out = Path(args.out)
@@ -97,7 +128,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                        stop_on_done=not (args.no_stop_on_done or args.no_progress), replan=args.replan,
                        ensemble=args.ensemble, encoding=args.encoding)
     server = client = None
-    name = "scripted expert"
+    name, url = "scripted expert", None
     try:
         if args.policy == "server":
             from palm_client import PolicyClient
@@ -115,22 +146,31 @@ def evaluate(args: argparse.Namespace) -> dict:
             size = int(client.cameras.get("base", (128, 128))[0])
         else:
             size = 128
-        env = FruitTableEnv(image_size=size, render_images=args.policy == "server", variant=args.variant, max_steps=args.max_steps)
-        logs = {}
+        job = {"url": url if args.policy == "server" else None, "encoding": args.encoding, "size": size, "variant": args.variant,
+               "max_steps": args.max_steps, "opts": opts}
+        tasks = [(cond, args.seed + i) for cond in conditions for i in range(args.episodes)]
+        logs: dict[str, list] = {cond: [] for cond in conditions}
         t0 = time.perf_counter()
-        for cond in conditions:
-            logs[cond] = []
-            for i in range(args.episodes):
-                lg = run_episode(env, args.seed + i, cond, opts, client)
-                logs[cond].append(lg)
+        pool = mp.get_context("spawn").Pool(args.workers, _init_worker, (job,)) if args.workers > 1 else None
+        if pool is None:
+            _init_worker(job)
+        try:
+            results = pool.imap(_run_task, tasks) if pool is not None else map(_run_task, tasks)
+            for lg in results:
+                logs[lg.condition].append(lg)
                 if not args.quiet:
-                    print(f"[{cond}] episode {i} seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
+                    print(f"[{lg.condition}] seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
                           f"{lg.num_steps} steps, {lg.num_steps / max(lg.wall_s, 1e-9):.1f} steps/s", flush=True)
-        env.close()
+        finally:
+            if pool is not None:
+                pool.close()
+                pool.join()
+            else:
+                _close_worker()
         meta = {"policy_name": name, "policy": args.policy, "server": args.server, "ckpt": args.ckpt, "random_init": args.random_init,
                 "episodes": args.episodes, "seed": args.seed, "variant": args.variant, "max_steps": args.max_steps,
                 "no_progress": args.no_progress, "stop_on_done": opts.stop_on_done, "replan": args.replan,
-                "image_size": size, "wall_s": round(time.perf_counter() - t0, 1), "command": sys.argv}
+                "image_size": size, "workers": args.workers, "wall_s": round(time.perf_counter() - t0, 1), "command": sys.argv}
         summary = write_report(out, logs, meta, args.plots)
     finally:
         if client is not None:

@@ -14,13 +14,14 @@ from palm.eval.server import ServerProcess
 
 def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
     out = tmp_path / "ev"
-    assert main(["--policy", "expert", "--episodes", "2", "--perturb", "relocate", "--out", str(out), "--quiet"]) == 0
+    assert main(["--policy", "expert", "--episodes", "2", "--perturb", "relocate", "--workers", "2", "--out", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     for cond in ("none", "relocate"):
         c = res["conditions"][cond]
         assert c["avg_len"] == 6.0 and c["in_a_row"]["6"] == 1.0
         assert c["failure_rates"] == {"repeat": 0.0, "skip": 0.0, "premature_stop": 0.0}
     assert all(len(e["perturbations"]) == 2 for e in res["conditions"]["relocate"]["episodes_detail"])
+    assert [e["seed"] for e in res["conditions"]["relocate"]["episodes_detail"]] == [0, 1]  # in seed order
     md = (out / "results.md").read_text()
     assert "| none | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 6.00 |" in md
     assert (out / "chain.png").stat().st_size > 1000 and (out / "progress_relocate_seed0.png").is_file()
