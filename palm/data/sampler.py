@@ -125,11 +125,13 @@ class WindowSampler:
             "future_index": future.astype(np.int64),
             "has_labels": bool(f.has_labels),
         }
-        # one read per camera covers the window and its t+n frames
-        frames = {c: f.images(c, np.concatenate([steps, future])) for c in self.cameras}
-        if self.load_images:
-            out["images"] = {c: self._resized(frames[c][:H]) for c in self.cameras}
-        out.update(self._targets(f, future, {c: v[H:] for c, v in frames.items()}))
+        if self.load_images:  # one read per camera covers the window and its t+n frames
+            frames = {c: f.images(c, np.concatenate([steps, future])) for c in self.cameras}
+            out["images"] = {c: self._resized(v[:H]) for c, v in frames.items()}
+            futures = {c: v[H:] for c, v in frames.items()}
+        else:
+            futures = {c: f.images(c, future) for c in self.cameras}
+        out.update(self._targets(f, future, futures))
         return out
 
     def _resized(self, imgs: np.ndarray) -> np.ndarray:
