@@ -4,8 +4,8 @@ Each worker process owns one `FruitTableEnv` and rolls out the scripted expert. 
 the two camera images, the state, the action and the simulator's ground truth (segmentation
 masks, gripper contacts, placement candidates, tracked surface points, camera poses), which the
 label makers of `palm.data.labels` turn into training targets, exactly as they would turn
-annotator outputs on real data (`palm.data.annotators.labels_from_annotations`). Nothing is
-rendered twice: the labels reuse the ground-truth arrays of the roll-out.
+annotator outputs on real data (`palm.data.annotators.labels_from_annotations`). The label
+makers render nothing: they reuse the ground-truth arrays taken during the roll-out.
 
 Slot k of a collection uses seed `seed + k`; an expert failure is not written and its slot is
 redone with a fresh seed after the first pass, so the same command gives the same dataset whatever
