@@ -32,7 +32,9 @@ def main(argv: list[str] | None = None) -> int:
         state = np.zeros(m["state_dim"], np.float32)
         for _ in range(args.steps):
             r = ep.act(images, state)
-            print(f"seq={r.seq} action0={np.round(r.actions[0], 3).tolist()} progress={np.round(r.progress, 2).tolist()} "
+            action0 = [round(float(x), 3) for x in r.actions[0]]
+            progress = [round(float(x), 2) for x in r.progress]
+            print(f"seq={r.seq} action0={action0} progress={progress} "
                   f"subtask={r.subtask_index}/{r.subtask_count} server_ms={r.timings_ms['total']:.1f} rtt_ms={r.rtt_ms:.1f}")
         print(f"ended after {ep.end()} steps")
         client.close()

@@ -166,9 +166,9 @@ class PolicyCore:
             return _failed(err)
         return _done({"episode_id": ep.episode_id, "steps": ep.steps})
 
-    def _on_close(self, episode_id: str, reason: str) -> None:
+    def _on_close(self, episode_id: str, kind: str, reason: str) -> None:
         self.metrics.active_episodes.set(len(self.store))
-        self.metrics.episodes_closed.labels(reason.split()[0] if reason.startswith("was") else "expired").inc()
+        self.metrics.episodes_closed.labels(kind).inc()
         log.info("event=close episode=%s reason=%r", episode_id, reason)
 
     # ------------------------------------------------------------ Act

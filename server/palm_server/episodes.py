@@ -98,12 +98,12 @@ class EpisodeStore:
     """Open episodes by id, capped, with TTL expiry and LRU eviction. Thread-safe."""
 
     def __init__(self, max_episodes: int, ttl_s: float, on_full: str = "evict_lru",
-                 clock: Callable[[], float] = time.monotonic, on_close: Callable[[str, str], None] | None = None):
+                 clock: Callable[[], float] = time.monotonic, on_close: Callable[[str, str, str], None] | None = None):
         self.max_episodes = max_episodes
         self.ttl_s = ttl_s
         self.on_full = on_full
         self.clock = clock
-        self.on_close = on_close or (lambda episode_id, reason: None)
+        self.on_close = on_close or (lambda episode_id, kind, reason: None)  # kind: ended, expired, evicted
         self.lock = threading.RLock()
         self._open: OrderedDict[str, Episode] = OrderedDict()  # least recently used first
         self._closed: OrderedDict[str, str] = OrderedDict()    # id -> why it is gone
@@ -160,7 +160,7 @@ class EpisodeStore:
     def remove(self, episode_id: str, reason: str = "was ended by EndEpisode") -> Episode:
         with self.lock:
             ep = self.get(episode_id)
-            self._close(episode_id, reason)
+            self._close(episode_id, "ended", reason)
             return ep
 
     def ids(self) -> list[str]:
@@ -174,19 +174,19 @@ class EpisodeStore:
             now = self.clock()
             for episode_id, ep in list(self._open.items()):
                 if ep.inflight is None and now - ep.last_used > self.ttl_s:
-                    self._close(episode_id, f"expired after {self.ttl_s:g} s without an Act (--episode-ttl-s)")
+                    self._close(episode_id, "expired", f"expired after {self.ttl_s:g} s without an Act (--episode-ttl-s)")
 
     def _evict_one(self) -> bool:
         for episode_id, ep in self._open.items():
             if ep.inflight is None:
-                self._close(episode_id, f"was evicted as least recently used to make room "
+                self._close(episode_id, "evicted", f"was evicted as least recently used to make room "
                                         f"(--max-episodes {self.max_episodes})")
                 return True
         return False
 
-    def _close(self, episode_id: str, reason: str) -> None:
+    def _close(self, episode_id: str, kind: str, reason: str) -> None:
         self._open.pop(episode_id, None)
         self._closed[episode_id] = reason
         while len(self._closed) > _FORGET_AFTER:
             self._closed.popitem(last=False)
-        self.on_close(episode_id, reason)
+        self.on_close(episode_id, kind, reason)

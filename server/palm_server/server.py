@@ -90,6 +90,8 @@ class PolicyServer:
         if self._stopped.is_set():
             return
         self.core.ready = False
+        if self.zmq is not None:
+            self.zmq.stop_accepting()  # no transport takes new work while gRPC drains
         for t in (self.grpc, self.zmq, self.ws):
             if t is not None:
                 t.stop(grace)

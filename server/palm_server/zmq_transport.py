@@ -60,10 +60,14 @@ class ZmqTransport:
     def start(self) -> None:
         self._thread.start()
 
-    def stop(self, grace: float) -> None:
-        """Stop reading requests, send the answers still owed (up to `grace` s), close the socket."""
+    def stop_accepting(self) -> None:
+        """Leave new requests unread (they wait in ZeroMQ's queue and die with the socket)."""
         self._accepting = False
         self.serving = False
+
+    def stop(self, grace: float) -> None:
+        """Stop reading requests, send the answers still owed (up to `grace` s), close the socket."""
+        self.stop_accepting()
         end = time.monotonic() + grace
         while time.monotonic() < end:
             with self._pending_lock:

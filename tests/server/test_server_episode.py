@@ -129,8 +129,10 @@ def test_metrics_endpoint(policy, make_obs):
         ep.act(*make_obs(0))
         with pytest.raises(errors.NotFound):
             client.transport.call("Act", {"episode_id": "nope", "seq": 0}, 5.0)
+        client.reset("a short one").end()
         text = urllib.request.urlopen(f"http://127.0.0.1:{server.metrics_port}/metrics", timeout=5).read().decode()
     for needle in ('palm_act_stage_ms_bucket{le="1000.0",stage="backbone"}', "palm_batch_size_count 1.0",
+                   'palm_episodes_closed_total{reason="ended"}',
                    "palm_queue_depth", "palm_active_episodes 1.0",
                    'palm_errors_total{code="NOT_FOUND",method="Act"} 1.0',
                    'palm_requests_total{method="Act",transport="zmq"} 2.0'):
