@@ -267,6 +267,10 @@ class FruitTableEnv(gym.Env):
         """Both cameras, (H, W, 3) uint8 each, fresh copies."""
         return {k: v.copy() for k, v in self.renderer.rgb(self.data).items()}
 
+    def observe(self) -> dict:
+        """The observation of the current state (after a perturbation, without stepping)."""
+        return self._observation()
+
     def _observation(self) -> dict:
         obs = {"state": self.state(), "joints": self.joints()}
         if self.render_images:

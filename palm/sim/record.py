@@ -31,53 +31,68 @@ def compose_frame(images: dict[str, np.ndarray], text_lines: list[str] | None = 
 
 
 class EpisodeRecorder:
-    """Collects composed frames and the per-step curves of one episode."""
+    """Collects the camera images and per-step curves of one episode; frames are composed when
+    written, so curves known only at the end (the expert's progress labels) still get overlaid."""
 
     def __init__(self, fps: float = 10.0):
         self.fps = fps
-        self.frames: list[np.ndarray] = []
+        self.images: list[dict[str, np.ndarray] | None] = []
         self.progress: list[float] = []  # predicted (or label) progress per step, NaN if unknown
         self.subtask_pred: list[float] = []  # the policy's subtask index, NaN if unknown
         self.subtask_true: list[int] = []  # the simulator's subtask index (detectors)
+        self.captions: list[str] = []
+        self.subtask_count = 0
         self.events: list[tuple[int, str]] = []
 
     def add(self, images: dict[str, np.ndarray] | None, subtask_true: int, subtask_count: int,
             instruction: str, progress: float | None = None, subtask_pred: int | None = None) -> None:
+        self.images.append(None if images is None else {k: np.array(v) for k, v in images.items()})
         self.progress.append(np.nan if progress is None else float(progress))
         self.subtask_pred.append(np.nan if subtask_pred is None else float(subtask_pred))
         self.subtask_true.append(int(subtask_true))
-        if images is not None:
-            step = len(self.subtask_true) - 1
-            head = f"t={step:3d}  subtask {min(subtask_true + 1, subtask_count)}/{subtask_count}: {instruction}"
-            extra = []
-            if progress is not None:
-                extra.append(f"progress {progress:.2f}")
-            if subtask_pred is not None:
-                extra.append(f"policy subtask {subtask_pred + 1}")
-            self.frames.append(compose_frame(images, [head, "  ".join(extra)], progress))
+        self.captions.append(instruction)
+        self.subtask_count = subtask_count
 
     def mark(self, step: int, kind: str) -> None:
         self.events.append((step, kind))
+
+    @property
+    def frames(self) -> list[np.ndarray]:
+        out = []
+        for t, images in enumerate(self.images):
+            if images is None:
+                continue
+            sub, progress, pred = self.subtask_true[t], self.progress[t], self.subtask_pred[t]
+            head = f"t={t:3d}  subtask {min(sub + 1, self.subtask_count)}/{self.subtask_count}: {self.captions[t]}"
+            extra = []
+            if not np.isnan(progress):
+                extra.append(f"progress {progress:.2f}")
+            if not np.isnan(pred):
+                extra.append(f"policy subtask {int(pred) + 1}")
+            extra += [kind for step, kind in self.events if step == t]
+            out.append(compose_frame(images, [head, "  ".join(extra)], None if np.isnan(progress) else progress))
+        return out
 
     def write_video(self, path: str | Path) -> Path:
         """mp4 (mp4v) or GIF by the suffix; returns the path written."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.frames:
+        frames = self.frames
+        if not frames:
             raise ValueError("write_video: no frames recorded (was the episode rendered?)")
         if path.suffix.lower() == ".gif":
             anim = cv2.Animation()
-            anim.frames = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in self.frames]
-            anim.durations = [int(1000 / self.fps)] * len(self.frames)
+            anim.frames = [cv2.cvtColor(f, cv2.COLOR_RGB2BGR) for f in frames]
+            anim.durations = [int(1000 / self.fps)] * len(frames)
             ok = cv2.imwriteanimation(str(path), anim)
             if not ok:
                 raise RuntimeError(f"OpenCV could not write the GIF {path}")
             return path
-        h, w = self.frames[0].shape[:2]
+        h, w = frames[0].shape[:2]
         writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
         if not writer.isOpened():
             raise RuntimeError(f"OpenCV could not open an mp4v writer for {path}")
-        for f in self.frames:
+        for f in frames:
             writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
         writer.release()
         return path
@@ -85,7 +100,8 @@ class EpisodeRecorder:
     def write_frame(self, path: str | Path, index: int | None = None) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        frame = self.frames[len(self.frames) // 2 if index is None else index]
+        frames = self.frames
+        frame = frames[len(frames) // 2 if index is None else index]
         cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
         return path
 

@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)")
     p.add_argument("--encoding", choices=("raw", "jpeg", "png"), default="raw", help="image encoding on the wire")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the server to come up")
+    p.add_argument("--stop-on-server-done", action="store_true",
+                   help="end an episode when the server reports episode_done (default: only the "
+                        "simulator's detectors and --max-steps end it)")
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     return p
 
@@ -119,6 +122,7 @@ def run_episode(env, episode: int, seed: int, args, client=None, recorder_cls=No
         executor = ChunkExecutor(ep, replan=args.replan, ensemble=args.ensemble)
     events = []
     done = False
+    chunk_start = 0  # the tick whose observation produced the chunk being played
     try:
         while not done:
             for step, kind in schedule:
@@ -127,14 +131,17 @@ def run_episode(env, episode: int, seed: int, args, client=None, recorder_cls=No
                     events.append({"kind": ev.kind, "step": ev.step, **ev.detail})
                     if recorder:
                         recorder.mark(ev.step, kind)
-                    obs = env._observation()
+                    obs = env.observe()
             images = obs.get("images")
             progress = subtask_pred = None
             if executor is not None:
+                acts = executor.acts
                 action = executor.step(images, obs["state"])
+                if executor.acts > acts:
+                    chunk_start = executor.tick - 1
                 last = executor.last
-                k = min(executor.tick - 1 - executor._chunks[-1][0], len(last.progress) - 1)
-                progress, subtask_pred = float(last.progress[max(k, 0)]), int(last.subtask_index)
+                k = min(executor.tick - 1 - chunk_start, len(last.progress) - 1)
+                progress, subtask_pred = float(last.progress[k]), int(last.subtask_index)
             else:
                 action = expert.act()
             if recorder:
@@ -159,7 +166,7 @@ def run_episode(env, episode: int, seed: int, args, client=None, recorder_cls=No
         stem = f"episode{episode:03d}_seed{seed}"
         label = "progress label (keyframes)" if expert is not None else "predicted progress"
         title = f"{env.variant.instruction}  [{result.subtasks_completed}/{result.subtask_count} in a row]"
-        if recorder.frames:
+        if any(im is not None for im in recorder.images):
             result.files.append(str(recorder.write_video(out / f"{stem}.{args.video_format}")))
             result.files.append(str(recorder.write_frame(out / f"{stem}_frame.png")))
         result.files.append(str(recorder.write_plot(out / f"{stem}_progress.png", title, label)))
@@ -174,15 +181,15 @@ def summary_table(results: list[EpisodeResult]) -> tuple[str, dict]:
     avg = float(done.mean())
     head = " ".join(f"{k:>6d}" for k in rates) + "  Avg.Len"
     row = " ".join(f"{100 * v:5.1f}%" for v in rates.values()) + f"  {avg:7.2f}"
-    text = f"subtasks in a row (share of {len(results)} episodes with >= k):\n  k: {head}\n     {row}"
-    return text, {"in_a_row": rates, "avg_len": avg, "episodes": len(results),
-                  "all_done": float(np.mean([r.subtasks_completed == r.subtask_count for r in results]))}
+    all_done = float(np.mean([r.subtasks_completed == r.subtask_count for r in results]))
+    text = (f"subtasks in a row (share of {len(results)} episodes with >= k):\n  k: {head}\n     {row}\n"
+            f"episodes with every subtask done: {100 * all_done:.1f}%")
+    return text, {"in_a_row": rates, "avg_len": avg, "episodes": len(results), "all_done": all_done}
 
 
 def run(argv: list[str] | None = None) -> dict:
     """Parse, run every episode, print; returns the summary (also written to --record DIR)."""
     args = build_parser().parse_args(argv)
-    args.stop_on_server_done = False  # the simulator's detectors decide when the task is done
     policy = args.policy or ("server" if args.server else "expert")
     if policy == "server" and not args.server:
         raise SystemExit("palm-sim: --policy server needs --server grpc://HOST:PORT or zmq://HOST:PORT")
