@@ -183,6 +183,7 @@ class EvalConfig:
     video_dir: str | None = None
     videos: str = "none"  # none | all | failures | T:I,T:I,...
     record: bool = False
+    connect_wait_s: float = 60.0
 
 
 def _wants_video(spec: str, task_id: int, init_id: int) -> bool:
@@ -200,7 +201,7 @@ class EpisodeRunner:
         from palm_client import PolicyClient
 
         self.cfg = cfg
-        self.client = PolicyClient.connect(cfg.server)
+        self.client = PolicyClient.connect(cfg.server, wait_s=cfg.connect_wait_s)
         self.sizes = camera_sizes(self.client.metadata)
         self.suite = load_suite(cfg.suite)
         self._task_id: int | None = None
@@ -244,14 +245,22 @@ class EpisodeRunner:
 
 
 _RUNNER: EpisodeRunner | None = None
+_INIT_ERROR: BaseException | None = None
 
 
 def _worker_init(cfg: EvalConfig) -> None:
-    global _RUNNER
-    _RUNNER = EpisodeRunner(cfg)
+    # An initializer that raises makes multiprocessing respawn the worker forever: keep the error
+    # and raise it from the first job instead, which ends the evaluation.
+    global _RUNNER, _INIT_ERROR
+    try:
+        _RUNNER = EpisodeRunner(cfg)
+    except BaseException as e:  # noqa: BLE001 - re-raised in _worker_job
+        _INIT_ERROR = e
 
 
 def _worker_job(job: tuple[int, int]) -> dict:
+    if _INIT_ERROR is not None:
+        raise RuntimeError(f"palm-libero worker could not start: {_INIT_ERROR!r}")
     assert _RUNNER is not None
     return asdict(_RUNNER.run(*job))
 
@@ -392,6 +401,8 @@ delta turned into LIBERO's world-frame axis-angle / 0.5 rad, gripper >= 0.5 -> +
     p.add_argument("--videos", default="failures",
                    help="which episodes get a video with --video-dir: all, failures, none, or TASK:INIT,... (default failures)")
     p.add_argument("--out", default=None, help="write per-episode results and the summary as JSON here")
+    p.add_argument("--connect-wait", type=float, default=60.0,
+                   help="seconds to wait for the server to come up (default 60)")
     p.add_argument("--suite", default=SUITE, help=argparse.SUPPRESS)
     p.add_argument("--record", action="store_true", help="keep the actions and eef positions in --out (replay checks)")
     return p
@@ -410,8 +421,16 @@ def main(argv: list[str] | None = None) -> int:
                      render_size=args.render_size, seed=args.seed, camera_keys=parse_camera_map(args.camera_map),
                      video_dir=args.video_dir, videos=args.videos, record=args.record)
     jobs = [(t, i) for t in tasks for i in inits]
+    # Check the server once here: a wrong URL fails now, not in every worker.
+    from palm_client import PolicyClient
+
+    probe = PolicyClient.connect(args.server, wait_s=args.connect_wait)
+    meta = probe.metadata
+    probe.close()
+    cfg.connect_wait_s = args.connect_wait
     print(f"palm-libero: {len(tasks)} task(s) x {len(inits)} init state(s) = {len(jobs)} episodes, "
-          f"{args.workers} worker(s), server {args.server}", flush=True)
+          f"{args.workers} worker(s), server {args.server} ({meta.get('model_name')}, "
+          f"checkpoint {str(meta.get('checkpoint_hash'))[:12]})", flush=True)
     t0 = time.perf_counter()
     results = evaluate(cfg, jobs, args.workers, log=lambda s: print(s, flush=True))
     wall = time.perf_counter() - t0
