@@ -1,6 +1,7 @@
 """palm-sim against a real `palm-serve --preset tiny --random-init`, over gRPC and over ZeroMQ."""
 
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -19,8 +20,9 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def server():
     grpc_port, zmq_port = _free_port(), _free_port()
-    cmd = [sys.executable, "-c", "from palm_server.cli import main; raise SystemExit(main())",
-           "--preset", "tiny", "--random-init", "--host", "127.0.0.1",
+    exe = shutil.which("palm-serve")  # the console script; the module when it is not on PATH
+    launcher = [exe] if exe else [sys.executable, "-c", "from palm_server.cli import main; raise SystemExit(main())"]
+    cmd = [*launcher, "--preset", "tiny", "--random-init", "--host", "127.0.0.1",
            "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port), "--log-level", "warning"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
