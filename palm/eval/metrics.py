@@ -24,6 +24,10 @@ of episodes with at least one event). Detection rules, on the simulator's ground
   `STILL_MOVE` metres per step, with the gripper state unchanged, for `STILL_STEPS` consecutive
   steps before all subtasks are complete; or the policy declares the episode done (the server's
   `episode_done`) before the simulator does.
+
+A diagnostic beside them, Switch Ahead: the server's subtask index runs ahead of the simulator's
+for `AHEAD_STEPS` consecutive steps (the progress threshold fired before the subtask was done,
+so the policy was switched to a later instruction: the mechanism behind many skips).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ JITTER_PATH = 0.06
 JITTER_SPAN = 0.03
 STILL_MOVE = 0.002
 STILL_STEPS = 30
+AHEAD_STEPS = 10
 # the same anchors as the training labels (palm.data.collect.PROGRESS_ANCHORS)
 PROGRESS_ANCHORS = {"grasp_contact": 0.6, "release": 0.7}
 
@@ -191,14 +196,28 @@ def premature_stop_events(log: EpisodeLog) -> list[dict[str, Any]]:
     return ev
 
 
+def switch_ahead_events(log: EpisodeLog) -> list[dict[str, Any]]:
+    ev, run = [], 0
+    ahead = (np.asarray(log.server_subtask) >= 0) & (np.asarray(log.server_subtask) > np.asarray(log.subtask))
+    for t, a in enumerate(ahead):
+        run = run + 1 if a else 0
+        if run == AHEAD_STEPS:
+            ev.append({"rule": "A", "step": t + 1 - AHEAD_STEPS, "server_subtask": int(log.server_subtask[t]), "subtask": int(log.subtask[t])})
+    return ev
+
+
+MODES = ("repeat", "skip", "premature_stop", "switch_ahead")
+
+
 def failure_modes(log: EpisodeLog) -> dict[str, list[dict[str, Any]]]:
-    return {"repeat": repeat_events(log), "skip": skip_events(log), "premature_stop": premature_stop_events(log)}
+    return {"repeat": repeat_events(log), "skip": skip_events(log), "premature_stop": premature_stop_events(log),
+            "switch_ahead": switch_ahead_events(log)}
 
 
 def failure_rates(logs: Sequence[EpisodeLog]) -> dict[str, float]:
     """Fraction of episodes with >= 1 event of each mode."""
     per = [failure_modes(lg) for lg in logs]
-    return {m: float(np.mean([bool(p[m]) for p in per])) for m in ("repeat", "skip", "premature_stop")}
+    return {m: float(np.mean([bool(p[m]) for p in per])) for m in MODES}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -43,13 +43,14 @@ def markdown(summary: Mapping[str, Any]) -> str:
     for cond, c in conds.items():
         rates = [f"{100 * c['in_a_row'].get(k, c['in_a_row'].get(str(k), 0.0)):.1f}%" for k in range(1, K + 1)]
         lines.append(f"| {cond} | " + " | ".join(rates) + f" | {c['avg_len']:.2f} |")
-    lines += ["", "| Condition | Avg. Len. | Repeat | Skip | Premature Stop | progress MAE |", "|---|---|---|---|---|---|"]
+    lines += ["", "| Condition | Avg. Len. | Repeat | Skip | Premature Stop | Switch Ahead | progress MAE |", "|---|---|---|---|---|---|---|"]
     for cond, c in conds.items():
         f = c["failure_rates"]
         mae = c["progress"]["mae"]
         lines.append(f"| {cond} | {c['avg_len']:.2f} | {100 * f['repeat']:.0f}% | {100 * f['skip']:.0f}% | "
-                     f"{100 * f['premature_stop']:.0f}% | {'-' if mae is None else f'{mae:.3f}'} |")
-    lines += ["", "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py)."]
+                     f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | {'-' if mae is None else f'{mae:.3f}'} |")
+    lines += ["", "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
+              "Switch Ahead (the server's subtask ahead of the simulator's for 10 steps) is a diagnostic, not one of the paper's modes."]
     return "\n".join(lines) + "\n"
 
 

@@ -19,7 +19,7 @@ def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
     for cond in ("none", "relocate"):
         c = res["conditions"][cond]
         assert c["avg_len"] == 6.0 and c["in_a_row"]["6"] == 1.0
-        assert c["failure_rates"] == {"repeat": 0.0, "skip": 0.0, "premature_stop": 0.0}
+        assert c["failure_rates"] == {"repeat": 0.0, "skip": 0.0, "premature_stop": 0.0, "switch_ahead": 0.0}
     assert all(len(e["perturbations"]) == 2 for e in res["conditions"]["relocate"]["episodes_detail"])
     assert [e["seed"] for e in res["conditions"]["relocate"]["episodes_detail"]] == [0, 1]  # in seed order
     md = (out / "results.md").read_text()

@@ -31,7 +31,15 @@ def test_chain_table_known_answer():
 
 
 def test_clean_log_has_no_failures():
-    assert M.failure_modes(make_log()) == {"repeat": [], "skip": [], "premature_stop": []}
+    assert M.failure_modes(make_log()) == {"repeat": [], "skip": [], "premature_stop": [], "switch_ahead": []}
+
+
+def test_switch_ahead_needs_ten_steps_ahead():
+    log = make_log(30)
+    log.server_subtask = np.array([0] * 5 + [1] * 9 + [0] * 2 + [2] * 14)
+    ev = M.switch_ahead_events(log)
+    assert ev == [{"rule": "A", "step": 16, "server_subtask": 2, "subtask": 0}]
+    assert M.switch_ahead_events(make_log(30)) == []  # no server: -1 is never ahead
 
 
 def test_repeat_r1_regrasp_of_a_placed_fruit():
