@@ -196,3 +196,26 @@ def labels_from_annotations(ann: dict[str, np.ndarray], size: tuple[int, int], p
             [dynamic_masks_for_frames(tracks[c], vis[c], params.chunk, params.delta, params.motion_threshold, size, params.track_radius)
              for c in range(tracks.shape[0])], axis=1)
     return out
+
+
+def label_dataset(src: str | Path, annotations: str | Path, out: str | Path, params: LabelParams | None = None,
+                  compression: str = "gzip") -> Path:
+    """Copy dataset `src` to `out`, labelling each episode from its annotation file (when present).
+
+    This is the real-data path: import (e.g. `palm.data.lerobot`), run the annotators offline into
+    `AnnotationFiles(annotations)` keyed by dataset position, then label. Returns out/dataset.json.
+    """
+    from palm.data.format import EpisodeDataset, write_episode, write_index
+
+    ds = EpisodeDataset(src)
+    files = AnnotationFiles(annotations)
+    entries = []
+    for i in range(len(ds)):
+        ep = ds.load(i)
+        h, w = next(iter(ep.images.values())).shape[1:3]
+        if files.path(i).is_file():
+            ep.labels = labels_from_annotations(files.load(i), (h, w), params or LabelParams.for_image_size(h))
+        entries.append(write_episode(out, ep, i, compression))
+    meta = {k: v for k, v in ds.meta.items() if k not in ("episodes", "num_episodes", "num_steps", "format", "format_version")}
+    meta["labelled_from"] = {"dataset": str(Path(src).resolve()), "annotations": str(Path(annotations).resolve())}
+    return write_index(out, entries, meta)

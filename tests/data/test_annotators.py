@@ -55,3 +55,19 @@ def test_annotation_files_round_trip_and_labels(tmp_path):
         files.load(3)
     with pytest.raises(ValueError, match="unknown keys"):
         files.save(1, boxes=np.zeros(3))
+
+
+def test_label_dataset_adds_labels_from_files(tmp_path, episode_factory):
+    from palm.data import EpisodeDataset, WindowSampler, write_dataset
+
+    write_dataset(tmp_path / "raw", [episode_factory(T=6, labels=False), episode_factory(T=4, labels=False)])
+    files = A.AnnotationFiles(tmp_path)
+    masks = np.zeros((6, 2, 16, 16), bool)
+    masks[:, 0, 3, 3] = True
+    files.save(0, masks=masks)  # episode 1 has no annotations: stays unlabelled
+    A.label_dataset(tmp_path / "raw", tmp_path, tmp_path / "lab")
+    ds = EpisodeDataset(tmp_path / "lab")
+    assert ds.episode(0).has_labels and not ds.episode(1).has_labels
+    assert ds.meta["labelled_from"]["annotations"] == str(tmp_path.resolve())
+    x = WindowSampler(ds, map_size=16)[0]
+    assert x["has_labels"] and x["global_mask"][0, 0, 3, 3] == 1 and x["global_mask"][0, 1].max() == 0
