@@ -50,3 +50,14 @@ def test_palm_sim_runs_an_episode_against_palm_serve(server, transport, tmp_path
     assert (tmp_path / "episode000_seed1.mp4").exists()
     assert (tmp_path / "episode000_seed1_progress.png").exists()
     assert json.loads((tmp_path / "summary.json").read_text())["policy"] == "server"
+
+
+def test_palm_sim_reports_an_unreachable_server_in_one_line(capsys):
+    rc = sim_loop.main(["--server", f"grpc://127.0.0.1:{_free_port()}", "--timeout", "0.5"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "palm-sim: policy server error Unavailable" in err
+
+
+def test_palm_sim_needs_a_server_for_the_server_policy():
+    with pytest.raises(SystemExit, match="--server"):
+        sim_loop.run(["--policy", "server"])

@@ -235,7 +235,13 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    run(argv)
+    from palm_client import errors
+
+    try:
+        run(argv)
+    except errors.PolicyError as exc:  # a server that is down or refuses: one line, not a traceback
+        print(f"palm-sim: policy server error {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
