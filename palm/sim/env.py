@@ -98,7 +98,8 @@ class FruitTableEnv(gym.Env):
         self.action_space = gym.spaces.Box(-lim, lim, dtype=np.float32)
         self.action_space.low[6] = 0.0
         obs = {
-            "state": gym.spaces.Box(-np.inf, np.inf, (7,), np.float32),
+            "state": gym.spaces.Box(np.array([-1, -1, -1, -np.pi, -np.pi, -np.pi, 0], np.float32),
+                                    np.array([1, 1, 1, np.pi, np.pi, np.pi, 1], np.float32), dtype=np.float32),
             "joints": gym.spaces.Box(-2 * np.pi, 2 * np.pi, (6,), np.float32),
         }
         if self.render_images:

@@ -27,6 +27,14 @@ def test_gymnasium_make_reset_step_render():
     env.close()
 
 
+def test_gymnasium_env_checker_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make(palm.sim.ENV_ID, image_size=32).unwrapped  # made: it has a spec
+    check_env(env)
+    env.close()
+
+
 def test_paper_variant_and_sampled_variants():
     assert PAPER_VARIANT.subtask_instructions == [
         "pick up the pineapple", "place the pineapple on the white plate", "pick up the grape",
