@@ -47,3 +47,12 @@ def random_obs(cfg: PALMConfig, rng: np.random.Generator) -> tuple[dict, np.ndar
     h = cfg.vision.image_size
     images = {cam: rng.integers(0, 256, (h, h, 3), dtype=np.uint8) for cam in cfg.cameras}
     return images, rng.random(7).astype(np.float32)
+
+
+def micro_model_for_images(image_size: int = 128) -> dict:
+    """`TrainConfig.model` overrides: the micro architecture at a dataset's image size (patch grid 8)."""
+    cfg = micro_config(
+        vision=VisionConfig(kind="tiny_vit", image_size=image_size, patch_size=image_size // 8, width=32, depth=1, heads=2),
+        affordance=AffordanceConfig(queries_per_group=1, decoder_width=32, decoder_depth=1, decoder_heads=2, map_size=16, num_candidates=4, dynamic_latent=4),
+    )
+    return cfg.model_dump(by_alias=True, exclude={"preset"})

@@ -28,7 +28,7 @@ import numpy as np
 
 from palm.data.annotators import LabelParams, labels_from_annotations
 from palm.data.format import INDEX_FILE, Episode, write_episode, write_index
-from palm.data.labels import stage_progress
+from palm.data.labels import project_points, stage_progress
 
 # Fixed semantic progress anchors at the expert's keyframes (paper, appendix "Progress Labels"):
 # progress is 0 on a subtask's first step, this value at its keyframe, 1 on its last step.
@@ -85,8 +85,6 @@ def annotations_from_sim(frames: list[dict], keyframes: list[dict], stage: np.nd
     T, C = len(frames), len(cams)
     world = _grasp_points([f["contact_world"] for f in frames], keyframes, stage, kinds)
     contacts = np.full((T, C, MAX_CONTACTS, 2), np.nan, np.float32)
-    from palm.data.labels import project_points
-
     for t, f in enumerate(frames):
         pts = world[t][:MAX_CONTACTS]
         if len(pts):

@@ -207,29 +207,47 @@ class PALM(nn.Module):
 
         if self.heads is not None:
             q = self.cfg.affordance.queries_per_group
-            group = {name: out.group(i, q).flatten(0, 1) for i, name in enumerate(GROUPS)}  # (b*T, q, D)
+            if self.cfg.affordance.supervised_steps == "last":  # decode only the newest step: 1/T of the decoder cost
+                steps = slice(t - 1, t)
+                head_valid = batch["valid"][:, -1].float()
+            else:
+                steps = slice(0, t)
+                head_valid = valid
+            n_head = head_valid.sum().clamp_min(1)
+
+            def head_mean(per_row: torch.Tensor) -> torch.Tensor:
+                return (per_row.float() * head_valid).sum() / n_head
+
+            def target(name: str) -> torch.Tensor:
+                return batch[name][:, steps].flatten(0, 1)
+
+            group = {name: out.group(i, q)[:, steps].flatten(0, 1) for i, name in enumerate(GROUPS)}  # (b*T', q, D)
             terms = []
             if "global_mask" in batch:
                 h = self.heads.global_
-                terms.append(("global", w.global_, h.loss(h(group["global"]), batch["global_mask"].flatten(0, 1).float())))
+                terms.append(("global", w.global_, h.loss(h(group["global"]), target("global_mask").float())))
             if "local_heatmap" in batch:
                 h = self.heads.local
-                terms.append(("local", w.local, h.loss(h(group["local"]), batch["local_heatmap"].flatten(0, 1).float())))
+                terms.append(("local", w.local, h.loss(h(group["local"]), target("local_heatmap").float())))
             if "spatial_points" in batch:
                 h = self.heads.spatial
-                terms.append(("spatial", w.spatial, h.loss(h(group["spatial"]), batch["spatial_points"].flatten(0, 1).float(), batch["spatial_valid"].flatten(0, 1))))
+                terms.append(("spatial", w.spatial, h.loss(h(group["spatial"]), target("spatial_points").float(), target("spatial_valid"))))
             if "dynamic_mask" in batch and "future_frame" in batch:
                 h = self.heads.dynamic
-                terms.append(("dynamic", w.dynamic, h.loss(group["dynamic"], batch["future_frame"].flatten(0, 1).float(), batch["dynamic_mask"].flatten(0, 1).float())))
+                terms.append(("dynamic", w.dynamic, h.loss(group["dynamic"], target("future_frame").float(), target("dynamic_mask").float())))
             elif "future_frame" in batch:
                 h = self.heads.frame
-                terms.append(("frame", w.frame, h.loss(h(aff), batch["future_frame"].flatten(0, 1).float())))
+                terms.append(("frame", w.frame, h.loss(h(out.affordance[:, steps].flatten(0, 1)), target("future_frame").float())))
             for name, weight, per_row in terms:
-                value = masked_mean(per_row)
+                value = head_mean(per_row)
                 info[name] = value.item()
                 total = total + weight * value
         info["total"] = total.item()
         return total, info
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training forward = the loss (so DistributedDataParallel hooks see it)."""
+        return self.loss(batch)
 
     # ------------------------------------------------------------------------------------------
     def trainable_parameters(self) -> list[nn.Parameter]:

@@ -91,11 +91,10 @@ class ScriptedExpert:
         sub = env.subtask
         if sub is None:
             return self._action(np.zeros(3), 0.0, False)
-        if env.subtask_index != self._subtask:
+        if env.subtask_index != self._subtask:  # a detector fired: plan the next subtask
             self._subtask = env.subtask_index
-            if sub.kind == "pick" or self._phase not in ("lift",):
-                self._new_subtask()
-            if sub.kind == "place":
+            self._new_subtask()
+            if sub.kind == "place":  # the pick just succeeded: the fruit is in the hand
                 self._phase = "transit"
         fruit = sub.obj
         held = is_grasped(env.index, env.data, fruit)
@@ -150,11 +149,8 @@ class ScriptedExpert:
         env = self.env
         spec = CONTAINER_BY_NAME[container]
         cpos, _ = env.body_pose(container)
-        radius = FRUIT_BY_NAME[fruit].size[0]
-        if spec.kind == "plate":
-            release_z = spec.rim_height + 0.012 + radius
-        else:
-            release_z = spec.rim_height + 0.012 + radius
+        # open with the fruit's bottom ~1 cm over the rim: it drops onto the plate / into the bowl
+        release_z = spec.rim_height + 0.012 + FRUIT_BY_NAME[fruit].size[0]
         goal_xy = cpos[:2] + self._offset
         if self._phase == "transit":
             dpos, dist = self._move(np.array([*goal_xy, max(self.hover, release_z + 0.04)]))

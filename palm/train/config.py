@@ -1,0 +1,75 @@
+"""The training configuration: one YAML/JSON file plus `key=value` overrides on the command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
+
+
+class MAEConfig(BaseModel):
+    """Pre-training of the `tiny` image encoder with the MAE objective (how the paper's ViT was trained)."""
+
+    model_config = ConfigDict(extra="forbid")
+    steps: PositiveInt = Field(3000, description="optimizer steps")
+    batch_size: PositiveInt = Field(64, description="frames per step (both cameras pooled)")
+    lr: PositiveFloat = Field(1.5e-3, description="peak learning rate")
+    mask_ratio: float = Field(0.75, gt=0, lt=1, description="fraction of patches hidden from the encoder")
+    decoder_width: PositiveInt = Field(128, description="MAE decoder width")
+    decoder_depth: PositiveInt = Field(2, description="MAE decoder blocks")
+    max_frames: PositiveInt = Field(20000, description="frames drawn from the dataset into memory")
+
+
+class TrainConfig(BaseModel):
+    """Everything `palm-train` needs; the resolved copy is recorded in the checkpoint."""
+
+    model_config = ConfigDict(extra="forbid")
+    data: str = Field(..., description="episode dataset directory (palm-collect output)")
+    out: str = Field("runs/palm", description="output directory: checkpoints in out/ckpt, TensorBoard logs in out/tb")
+    preset: str = Field("tiny", description="model preset to start from")
+    model: dict[str, Any] = Field(default_factory=dict, description="overrides of the preset's PALMConfig fields (nested dicts)")
+    stage: Literal["pretrain", "finetune"] = Field("finetune", description="pretrain: future frame + actions + progress; finetune: four affordance heads + actions + progress")
+    init_from: str | None = Field(None, description="checkpoint to initialise from (e.g. the pretrain stage's)")
+    vision_weights: str | None = Field(None, description="frozen image encoder file: our tiny MAE encoder (safetensors) or the official mae_pretrain_vit_base.pth")
+    instruction_mode: Literal["subtask", "task"] = Field("subtask", description="condition on the subtask instruction (switched by the server) or the whole-task instruction")
+    steps: PositiveInt = Field(2000, description="optimizer steps in total")
+    batch_size: PositiveInt = Field(32, description="windows per step per process")
+    lr: PositiveFloat = Field(1e-3, description="peak learning rate (paper: 1e-4 pretrain, 1e-3 finetune)")
+    weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay, on 2-D weights only (paper: 1e-4)")
+    betas: tuple[float, float] = Field((0.9, 0.95), description="AdamW betas")
+    warmup_steps: int = Field(100, ge=0, description="linear warm-up before the cosine decay")
+    min_lr_ratio: float = Field(0.05, ge=0, le=1, description="cosine floor as a fraction of lr")
+    grad_clip: PositiveFloat = Field(1.0, description="global gradient-norm clip")
+    bf16: bool = Field(True, description="bf16 autocast (AMX CPUs, GPUs)")
+    cache_features: bool = Field(True, description="encode every frame once with the frozen encoder and train on the cached features")
+    workers: int = Field(1, ge=0, description="DataLoader worker processes")
+    save_every: PositiveInt = Field(500, description="steps between checkpoints (and at the end)")
+    log_every: PositiveInt = Field(10, description="steps between TensorBoard points")
+    seed: int = Field(0, description="seed of the model init, the data order and the noise")
+    device: str = Field("cpu", description="cpu or cuda")
+    mae: MAEConfig = Field(default_factory=MAEConfig)
+
+
+def set_dotted(tree: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    node = tree
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+
+
+def load_train_config(path: str | None, overrides: list[str]) -> TrainConfig:
+    """Read YAML/JSON, apply `a.b=value` overrides (values parsed as YAML), validate."""
+    tree: dict[str, Any] = {}
+    if path:
+        text = Path(path).read_text()
+        tree = json.loads(text) if path.endswith(".json") else (yaml.safe_load(text) or {})
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r}: expected key=value, e.g. steps=500 or model.backbone.depth=2")
+        key, raw = item.split("=", 1)
+        set_dotted(tree, key.strip(), yaml.safe_load(raw))
+    return TrainConfig.model_validate(tree)

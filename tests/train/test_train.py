@@ -1,0 +1,92 @@
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from palm.train.config import TrainConfig, load_train_config
+from palm.train.trainer import Trainer
+from palm.testing import micro_model_for_images
+
+
+def _config(data, out, **kw) -> TrainConfig:
+    base = dict(data=str(data), out=str(out), model=micro_model_for_images(128), steps=4, batch_size=4, warmup_steps=1, save_every=2, workers=0, log_every=1)
+    base.update(kw)
+    return TrainConfig.model_validate(base)
+
+
+def test_config_file_and_overrides(tmp_path):
+    path = tmp_path / "train.yaml"
+    path.write_text("data: /data/x\nsteps: 10\nmodel:\n  backbone:\n    depth: 2\n")
+    cfg = load_train_config(str(path), ["steps=20", "model.backbone.width=64", "lr=3e-4"])
+    assert cfg.steps == 20 and cfg.lr == 3e-4 and cfg.model == {"backbone": {"depth": 2, "width": 64}}
+    with pytest.raises(ValueError, match="key=value"):
+        load_train_config(str(path), ["steps"])
+    with pytest.raises(ValueError, match="stepz"):
+        load_train_config(str(path), ["stepz=3"])
+
+
+def test_finetune_and_pretrain_steps_write_a_checkpoint(expert_dataset, tmp_path):
+    for stage in ("pretrain", "finetune"):
+        tr = Trainer(_config(expert_dataset, tmp_path / stage, stage=stage, steps=2))
+        hist = tr.fit()
+        assert len(hist) == 2 and all(np.isfinite(h["total"]) for h in hist)
+        assert ("frame" in hist[0]) == (stage == "pretrain") and ("global" in hist[0]) == (stage == "finetune")
+        meta = json.loads((tmp_path / stage / "ckpt" / "config.json").read_text())
+        assert meta["train"]["stage"] == stage and meta["encoders"]["vision"]["kind"] == "file"
+    assert (tmp_path / "finetune" / "tb").is_dir()
+
+
+def test_resume_continues_from_the_same_step_with_the_same_loss(expert_dataset, tmp_path):
+    straight = Trainer(_config(expert_dataset, tmp_path / "a", steps=4)).fit()
+    first = Trainer(_config(expert_dataset, tmp_path / "b", steps=2)).fit()
+    resumed_trainer = Trainer(_config(expert_dataset, tmp_path / "b", steps=4))
+    assert resumed_trainer.step == 2
+    resumed = resumed_trainer.fit()
+    assert len(resumed) == 2
+    for a, b in zip(straight[:2], first):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-5)
+    for a, b in zip(straight[2:], resumed):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-4)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_gloo_processes(expert_dataset, tmp_path):
+    cfg = tmp_path / "ddp.json"
+    cfg.write_text(json.dumps({"data": str(expert_dataset), "out": str(tmp_path / "ddp"), "model": micro_model_for_images(128),
+                               "steps": 3, "batch_size": 2, "warmup_steps": 1, "workers": 0, "save_every": 3}))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(_free_port()),
+                           "-m", "palm.train.cli", "policy", "--config", str(cfg)], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "step 3" in proc.stdout
+    assert (tmp_path / "ddp" / "ckpt" / "model.safetensors").is_file()
+
+
+def test_trained_checkpoint_is_served(expert_dataset, tmp_path):
+    """palm-train writes a checkpoint that palm-serve loads and answers Acts with."""
+    Trainer(_config(expert_dataset, tmp_path / "run", steps=2)).fit()
+    from palm_client import PolicyClient
+
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--ckpt", str(tmp_path / "run" / "ckpt"), "--grpc-port", str(port), "--zmq-port", "0"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        client = PolicyClient.connect(f"grpc://127.0.0.1:{port}", wait_s=120)
+        cams = {c["name"]: c for c in client.metadata["cameras"]}
+        ep = client.reset("pick up the pineapple")
+        images = {name: np.zeros((c["height"], c["width"], 3), np.uint8) for name, c in cams.items()}
+        res = ep.act(images, np.zeros(7, np.float32))
+        assert res.actions.shape == (3, 7) and np.isfinite(res.actions).all()
+        client.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
