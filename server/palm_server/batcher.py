@@ -3,7 +3,8 @@
 Every call into the policy runs on this one thread (the policy is not thread-safe). Act jobs are
 batched: once one is queued the worker waits until `max_batch` are queued or `max_wait_ms` have
 passed since the first, whichever is sooner, and hands the batch to `run_batch` (one
-`step_batch`). Jobs whose deadline has passed are failed with DEADLINE_EXCEEDED before they cost
+`step_batch`). It never waits for more jobs than `capacity()` says can exist (the server passes the
+number of open episodes: each has at most one Act in flight), so a lone client pays no wait. Jobs whose deadline has passed are failed with DEADLINE_EXCEEDED before they cost
 model time. Other work (opening an episode, warm-up) goes through `call` and runs alone, in order.
 """
 
@@ -41,12 +42,14 @@ class _Call:
 
 class MicroBatcher:
     def __init__(self, run_batch: Callable[[list[Job]], None], max_batch: int = 8, max_wait_ms: float = 2.0,
-                 max_queue: int = 256, on_drop: Callable[[Job, PolicyError], None] | None = None):
+                 max_queue: int = 256, on_drop: Callable[[Job, PolicyError], None] | None = None,
+                 capacity: Callable[[], int] | None = None):
         self.run_batch = run_batch
         self.max_batch = max_batch
         self.max_wait_s = max_wait_ms / 1000.0
         self.max_queue = max_queue
         self.on_drop = on_drop or (lambda job, err: None)
+        self.capacity = capacity or (lambda: max_batch)
         self._queue: deque[Job | _Call] = deque()
         self._cv = threading.Condition()
         self._closing = False
@@ -97,6 +100,7 @@ class MicroBatcher:
             if isinstance(head, _Call):
                 return self._queue.popleft()
             until = head.enqueued + self.max_wait_s
+            target = max(1, min(self.max_batch, self.capacity()))
             while True:  # wait for a fuller batch, but no longer than max_wait after the first job
                 ready = 0
                 for item in self._queue:
@@ -104,7 +108,7 @@ class MicroBatcher:
                         break
                     ready += 1
                 left = until - time.monotonic()
-                if ready >= self.max_batch or left <= 0 or ready < len(self._queue) or self._closing:
+                if ready >= target or left <= 0 or ready < len(self._queue) or self._closing:
                     break
                 self._cv.wait(left)
             batch = []

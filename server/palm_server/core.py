@@ -65,7 +65,8 @@ class PolicyCore:
         self.spec = policy.spec
         c = self.config
         self.store = EpisodeStore(c.max_episodes, c.episode_ttl_s, c.on_full, on_close=self._on_close)
-        self.batcher = MicroBatcher(self._run_batch, c.max_batch, c.max_wait_ms, c.max_queue, on_drop=self._on_drop)
+        self.batcher = MicroBatcher(self._run_batch, c.max_batch, c.max_wait_ms, c.max_queue, on_drop=self._on_drop,
+                                    capacity=self.store.open_count)
         self.cameras = [(name, int(h), int(w)) for name, h, w in self.spec.cameras]
         self.ready = False
         self.metadata = self._build_metadata()

@@ -113,6 +113,10 @@ class EpisodeStore:
         with self.lock:
             return len(self._open)
 
+    def open_count(self) -> int:
+        """Open episodes, read without the lock (for the batcher, which must not wait on it)."""
+        return len(self._open)
+
     # -- opening: reserve an id (checks the cap), build the state elsewhere, then add
     def reserve(self, episode_id: str | None) -> str:
         with self.lock:

@@ -181,6 +181,7 @@ def test_second_act_while_one_is_in_flight(policy, make_obs):
             first_client = PolicyClient.connect(server.urls[transport])
             second_client = PolicyClient.connect(server.urls[transport])
             ep = first_client.reset(INSTRUCTION)
+            idle = first_client.reset(INSTRUCTION)  # a second open episode: the batcher now waits max_wait_ms
             box = {}
             t = threading.Thread(target=lambda: box.update(r=first_client.transport.call(
                 "Act", _good(first_client, ep, 0, make_obs), 10.0)))
@@ -193,6 +194,7 @@ def test_second_act_while_one_is_in_flight(policy, make_obs):
             joined = second_client.transport.call("Act", _good(second_client, ep, 0, make_obs), 10.0)
             t.join()
             assert joined == box["r"]
+            idle.end()
             first_client.close()
             second_client.close()
 
@@ -202,9 +204,11 @@ def test_deadline_passes_in_queue(policy, make_obs):
         for transport in TRANSPORTS:
             client = PolicyClient.connect(server.urls[transport])
             ep = client.reset(INSTRUCTION)
+            idle = client.reset(INSTRUCTION)  # a second open episode: the lone Act waits max_wait_ms for it
             _expect(client, "Act", dict(_good(client, ep, 0, make_obs), deadline_ms=5), "DEADLINE_EXCEEDED",
                     "deadline_ms: the deadline passed")
             assert ep.act(*make_obs(0)).seq == 0  # the dropped seq is free again
+            idle.end()
             client.close()
 
 

@@ -78,6 +78,7 @@ def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
             time.sleep(0.1)
         client.timeout_s = 20.0
         ep = client.reset("put the pineapple on the white plate")
+        client.reset("a second open episode makes the batcher wait max_wait_ms")
         box = {}
         t = threading.Thread(target=lambda: box.update(r=ep.act(*make_obs(0))))
         t.start()

@@ -91,11 +91,12 @@ def test_client_timeout_retries_with_same_seq(policy, make_obs):
         for transport in TRANSPORTS:
             client = PolicyClient.connect(server.urls[transport], timeout_s=0.05, retries=100)
             ep = client.reset("put the pineapple on the white plate", seed=3)
+            idle = client.reset("a second open episode makes the batcher wait max_wait_ms")
             r = ep.act(*make_obs(0))
             assert r.seq == 0 and client.retried >= 1
             assert ep.act(*make_obs(1)).seq == 1
             client.timeout_s = 10.0
-            assert ep.end() == 2
+            assert ep.end() == 2 and idle.end() == 0
             client.close()
 
 

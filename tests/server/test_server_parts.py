@@ -168,3 +168,13 @@ def test_batcher_model_failure_answers_every_job():
         with pytest.raises(Exception, match="model step failed: RuntimeError"):
             f.result(5)
     b.close(5)
+
+
+def test_batcher_waits_for_no_more_jobs_than_can_exist():
+    """capacity() = 1 (one open episode): a lone job runs at once, not after max_wait_ms (10 s here)."""
+    b = MicroBatcher(lambda jobs: [j.future.set_result(len(jobs)) for j in jobs], max_batch=8, max_wait_ms=10_000,
+                     capacity=lambda: 1)
+    t0 = time.monotonic()
+    assert b.submit(Job(payload=0)).result(5) == 1
+    assert time.monotonic() - t0 < 5
+    b.close(5)
