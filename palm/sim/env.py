@@ -31,8 +31,9 @@ WORKSPACE_LOW = np.array([0.15, -0.45, 0.005])
 WORKSPACE_HIGH = np.array([0.70, 0.45, 0.45])
 ROLL_PITCH_LIMIT = 0.6
 YAW_LIMIT = np.pi
-# The tool target may lead the measured tool by at most this much (no wind-up against contacts).
-MAX_TARGET_LEAD = 0.03
+# The commanded tool position may lead the measured one by at most this much (a full step and
+# 3 cm): pressing on the table or a container does not wind up a target deep inside it.
+MAX_TARGET_LEAD = MAX_DELTA_POS + 0.03
 
 # Where objects are placed at reset (object centres) and the home pose of the tool.
 OBJECT_AREA_LOW = np.array([0.30, -0.30])
@@ -199,8 +200,7 @@ class FruitTableEnv(gym.Env):
         self.gripper_closed = bool(a[6] >= 0.5)
         measured_pos, _ = self.tcp_pose()
         target = np.clip(self.target_pos + dpos, WORKSPACE_LOW, WORKSPACE_HIGH)
-        self.target_pos = measured_pos + np.clip(target - measured_pos, -MAX_TARGET_LEAD - MAX_DELTA_POS,
-                                                 MAX_TARGET_LEAD + MAX_DELTA_POS)
+        self.target_pos = measured_pos + np.clip(target - measured_pos, -MAX_TARGET_LEAD, MAX_TARGET_LEAD)
         rpy = self.target_rpy + drot
         rpy[:2] = np.clip(rpy[:2], -ROLL_PITCH_LIMIT, ROLL_PITCH_LIMIT)
         rpy[2] = np.clip(rpy[2], -YAW_LIMIT, YAW_LIMIT)
