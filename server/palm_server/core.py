@@ -174,8 +174,8 @@ class PolicyCore:
 
     # ------------------------------------------------------------ Act
     def act(self, request: dict, received: float | None = None, deadline: float | None = None) -> Future:
-        """Queue one Act. `received` is the transport's perf_counter at receipt; `deadline` an absolute
-        time.monotonic() (e.g. the gRPC deadline); the request's own `deadline_ms` may shorten it."""
+        """Queue one Act. `received` is the transport's perf_counter at receipt; `deadline` an optional
+        absolute time.monotonic() after which the Act is dropped; the request's `deadline_ms` may shorten it."""
         received = time.perf_counter() if received is None else received
         episode_id, seq = request.get("episode_id", ""), int(request.get("seq", 0))
         return self._observed(self._act(request, episode_id, seq, received, deadline), "Act", episode_id, seq)
