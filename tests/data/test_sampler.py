@@ -139,10 +139,15 @@ def test_torch_dataloader(ds):
     torch = pytest.importorskip("torch")
     from palm.data.torch_dataset import WindowDataset
 
-    dl = torch.utils.data.DataLoader(WindowDataset(WindowSampler(ds)), batch_size=4, shuffle=False)
-    b = next(iter(dl))
+    s = WindowSampler(ds)
+    s[0]  # the parent opens a file handle first: workers must not reuse it
+    dl = torch.utils.data.DataLoader(WindowDataset(s), batch_size=4, shuffle=False, num_workers=2)
+    batches = list(dl)
+    b = batches[0]
     assert b["actions"].shape == (4, 7, 3, 7) and b["actions"].dtype == torch.float32
     assert b["valid"].dtype == torch.bool and len(b["instruction"]) == 4
+    assert sum(len(x["episode"]) for x in batches) == len(s)
+    np.testing.assert_array_equal(batches[3]["state"].numpy(), s.batch([12, 13, 14, 15])["state"])
 
 
 def test_importing_palm_data_does_not_import_torch():
