@@ -220,3 +220,27 @@ def test_opencv_camera_fallback_reads_a_real_capture(tmp_path):
     assert sq.shape == (128, 128, 3) and sq.dtype == np.uint8
     with pytest.raises(RuntimeError, match="cameras.wrist.device"):
         OpenCVCamera(CameraConfig(name="wrist", kind="opencv", device=str(tmp_path / "none.avi")))
+
+
+def test_step_log_without_palm_falls_back_to_npz(tmp_path, monkeypatch):
+    """On a torch-free robot PC `palm` is absent: the log is episode_NNNNNN.npz + .json."""
+    import json
+    import sys
+
+    from palm_client.harness.xarm_driver import StepLog
+
+    log = StepLog("pick up the grape", ["base", "wrist"])
+    for t in range(3):
+        img = np.full((16, 16, 3), t, np.uint8)
+        log.add({"base": img, "wrist": img}, np.zeros(7, np.float32), np.full(7, 0.01), np.full(7, 0.5), 0, 0.1 * t,
+                "pick up the grape", {"t": float(t), "obs_time": {"base": 1.0, "wrist": 1.0}, "act_rtt_ms": None,
+                                      "clamps": [], "seq": 0})
+    monkeypatch.setitem(sys.modules, "palm.data", None)  # `from palm.data import format` -> ImportError
+    path = log.write(tmp_path, {"outcome": "max_steps"})
+    assert path.name == "episode_000000.npz"
+    z = np.load(path)
+    assert z["images_base"].shape == (3, 16, 16, 3) and z["action"].shape == (3, 7)
+    np.testing.assert_allclose(z["progress"], [0, 0.1, 0.2], atol=1e-6)
+    meta = json.loads((tmp_path / "episode_000000.json").read_text())
+    assert meta["info"]["outcome"] == "max_steps" and len(meta["info"]["steps"]) == 3
+    assert meta["info"]["policy_action"][0] == [0.5] * 7
