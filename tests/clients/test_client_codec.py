@@ -76,3 +76,18 @@ def test_errors_keep_code_and_message():
     assert isinstance(err, NotFound) and err.code == "NOT_FOUND" and str(err).startswith("NOT_FOUND: episode_id")
     other = from_code("DATA_LOSS", "disk")
     assert other.code == "DATA_LOSS" and str(other) == "DATA_LOSS: disk"
+
+
+def test_committed_stubs_match_the_proto(tmp_path):
+    """protos/ changed without `bash scripts/gen_protos.sh`? Then this fails."""
+    from pathlib import Path
+
+    pytest.importorskip("grpc_tools")
+    from grpc_tools import protoc
+
+    root = Path(__file__).resolve().parents[2]
+    assert protoc.main(["protoc", f"-I{root / 'protos'}", f"--python_out={tmp_path}",
+                        str(root / "protos" / "palm" / "v1" / "policy.proto")]) == 0
+    fresh = (tmp_path / "palm" / "v1" / "policy_pb2.py").read_text()
+    committed = (root / "client" / "palm_client" / "proto" / "palm" / "v1" / "policy_pb2.py").read_text()
+    assert fresh == committed
