@@ -69,3 +69,18 @@ def test_help_and_argument_errors():
         main(["--episodes", "1"])
     with pytest.raises(SystemExit):
         main(["--policy", "expert", "--perturb", "earthquake"])
+
+
+def test_ckpt_starts_palm_serve_on_a_checkpoint(tmp_path):
+    """--ckpt DIR: a real checkpoint directory (a micro model at 32 px) served by a palm-serve it starts."""
+    pytest.importorskip("torch")
+    from palm.checkpoint import save_checkpoint
+    from palm.model.palm import PALM
+    from palm.testing import micro_config
+
+    ckpt = save_checkpoint(PALM(micro_config(), with_heads=False), tmp_path / "ckpt", model_name="palm-micro-test")
+    out = tmp_path / "ev"
+    assert main(["--ckpt", str(ckpt), "--episodes", "1", "--max-steps", "6", "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["policy_name"].startswith("palm-micro-test") and res["image_size"] == 32 and res["ckpt"] == str(ckpt)
+    assert res["conditions"]["none"]["episodes_detail"][0]["steps"] >= 1
