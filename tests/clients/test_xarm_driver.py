@@ -244,3 +244,50 @@ def test_step_log_without_palm_falls_back_to_npz(tmp_path, monkeypatch):
     meta = json.loads((tmp_path / "episode_000000.json").read_text())
     assert meta["info"]["outcome"] == "max_steps" and len(meta["info"]["steps"]) == 3
     assert meta["info"]["policy_action"][0] == [0.5] * 7
+
+
+class CallTrace:
+    """Forwards every method call to the virtual arm and records (name, args, kwargs)."""
+
+    def __init__(self, api):
+        self._api, self.trace = api, []
+
+    def __getattr__(self, name):
+        attr = getattr(self._api, name)
+        if not callable(attr):
+            return attr
+
+        def call(*args, **kwargs):
+            self.trace.append((name, args, kwargs))
+            return attr(*args, **kwargs)
+
+        return call
+
+
+def test_driver_calls_bind_to_the_real_xarm_sdk(palm_serve, tmp_path):
+    """Every call the driver makes (getters included) binds to xarm-python-sdk's XArmAPI signature."""
+    import inspect
+
+    sdk = pytest.importorskip("xarm.wrapper", reason="xarm-python-sdk not installed (pip install xarm-python-sdk)")
+    driver, api, client = make_driver(palm_serve["grpc"], tmp_path)
+    traced = CallTrace(api)
+    driver.robot.api = traced
+    driver.robot.cfg.gripper = "pulse"  # exercise the classic gripper's calls too
+    driver.robot.cfg.gripper_open, driver.robot.cfg.gripper_closed = 850.0, 0.0
+    report = driver.run(INSTRUCTION, max_steps=6)
+    driver.robot.disconnect()
+    client.close()
+    assert report.outcome == "max_steps", report.reason
+    driver.robot.cfg.gripper = "g2"
+    driver.robot._last_gripper_cmd = None
+    driver.robot.gripper()
+    driver.robot.set_gripper(1.0)
+    used = {name for name, _, _ in traced.trace}
+    assert {"get_position", "set_servo_cartesian", "set_state", "set_mode", "motion_enable",
+            "set_gripper_position", "set_gripper_g2_position", "get_gripper_g2_position", "disconnect"} <= used
+    for name, args, kwargs in traced.trace:
+        real = getattr(sdk.XArmAPI, name, None)
+        assert real is not None, f"XArmAPI has no method {name}"
+        inspect.signature(real).bind(None, *args, **kwargs)  # raises TypeError on a mismatch
+    pos_calls = [kw for n, _, kw in traced.trace if n == "get_position"]
+    assert pos_calls and all(kw == {"is_radian": False} for kw in pos_calls)  # mm + degrees, explicitly
