@@ -241,6 +241,7 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     pool = mp.get_context("spawn").Pool(workers, _init_worker, (job,)) if workers > 1 else None
     if pool is None:
         _init_worker(job)
+    finished = False
     try:
         todo, next_slot = list(range(episodes)), episodes
         for _ in range(max_rounds):
@@ -259,11 +260,14 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
             if not again:
                 break
             todo, next_slot = list(range(next_slot, next_slot + again)), next_slot + again
+        finished = True
     finally:
         bar.close()
         if pool is not None:
-            pool.close()
+            pool.close() if finished else pool.terminate()  # an error or Ctrl-C stops the workers now
             pool.join()
+        elif _ENV is not None:
+            _ENV.close()
     elapsed = time.perf_counter() - t0
     size_mb = sum(p.stat().st_size for p in (out / "episodes").glob("*.h5")) / 2**20
     kept = int(sum(e["num_steps"] for e in entries))

@@ -154,6 +154,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         pool = mp.get_context("spawn").Pool(args.workers, _init_worker, (job,)) if args.workers > 1 else None
         if pool is None:
             _init_worker(job)
+        finished = False
         try:
             results = pool.imap(_run_task, tasks) if pool is not None else map(_run_task, tasks)
             for lg in results:
@@ -161,9 +162,10 @@ def evaluate(args: argparse.Namespace) -> dict:
                 if not args.quiet:
                     print(f"[{lg.condition}] seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
                           f"{lg.num_steps} steps, {lg.num_steps / max(lg.wall_s, 1e-9):.1f} steps/s", flush=True)
+            finished = True
         finally:
             if pool is not None:
-                pool.close()
+                pool.close() if finished else pool.terminate()  # an error or Ctrl-C stops the workers now
                 pool.join()
             else:
                 _close_worker()
