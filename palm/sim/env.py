@@ -109,7 +109,6 @@ class FruitTableEnv(gym.Env):
         self.observation_space = gym.spaces.Dict(obs)
         self.variant: TaskVariant = PAPER_VARIANT
         self.events: list[ScheduledEvent] = []
-        self._last_images = None
         self.reset(seed=0)
 
     # ------------------------------------------------------------------ episode
@@ -276,7 +275,6 @@ class FruitTableEnv(gym.Env):
         obs = {"state": self.state(), "joints": self.joints()}
         if self.render_images:
             obs["images"] = self.images()
-            self._last_images = obs["images"]
         return obs
 
     @property
@@ -298,7 +296,8 @@ class FruitTableEnv(gym.Env):
         }
 
     def render(self):
-        images = self._last_images if self._last_images is not None else self.images()
+        """Both cameras side by side, (S, 2 S, 3) uint8, rendered now."""
+        images = self.images()
         return np.concatenate([images[c] for c in CAMERAS], axis=1)
 
     def close(self):
