@@ -157,7 +157,7 @@ def write_episode(root: str | os.PathLike, ep: Episode, index: int, compression:
         a["cameras"] = json.dumps(ep.cameras)
         a["seed"] = -1 if ep.seed is None else int(ep.seed)
         a["variant"] = json.dumps(ep.variant, sort_keys=True)
-        a["info"] = json.dumps(ep.info, sort_keys=True, default=_json_default)
+        a["info"] = json.dumps(ep.info, sort_keys=True, default=json_default)
         for cam, img in ep.images.items():
             f.create_dataset(f"images/{cam}", data=img, chunks=(1, *img.shape[1:]), **comp)
         f.create_dataset("state", data=np.asarray(ep.state, np.float32))
@@ -199,11 +199,12 @@ def write_episode(root: str | os.PathLike, ep: Episode, index: int, compression:
         "seed": ep.seed,
         "variant": ep.variant,
         "has_labels": bool(ep.labels),
-        "info": json.loads(json.dumps(ep.info, default=_json_default)),
+        "info": json.loads(json.dumps(ep.info, default=json_default)),
     }
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """`json.dumps(..., default=json_default)`: numpy scalars and arrays as plain JSON."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -224,7 +225,7 @@ def write_index(root: str | os.PathLike, entries: Sequence[Mapping[str, Any]], m
         "episodes": entries,
     }
     tmp = root / (INDEX_FILE + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, default=_json_default))
+    tmp.write_text(json.dumps(doc, indent=1, default=json_default))
     os.replace(tmp, root / INDEX_FILE)
     return root / INDEX_FILE
 

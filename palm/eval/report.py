@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from palm.data.format import json_default
 from palm.eval.metrics import EpisodeLog, chain_table, failure_modes, failure_rates, progress_error, true_progress
 
 
@@ -117,14 +118,7 @@ def write_report(out: str | Path, logs_by_condition: Mapping[str, Sequence[Episo
         for lg in list(logs)[:plots_per_condition]:
             files.append(str(plot_progress(lg, out / f"progress_{cond}_seed{lg.seed}.png")))
     summary["files"] = files
-    (out / "results.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    (out / "results.json").write_text(json.dumps(summary, indent=1, default=json_default))
     (out / "results.md").write_text(markdown(summary))
     return summary
 
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serializable: {type(o).__name__}")
