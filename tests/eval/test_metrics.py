@@ -135,3 +135,11 @@ def test_progress_error():
     e = M.progress_error([log])
     truth = M.true_progress(log)[:10]
     assert e["steps"] == 10 and e["mae"] == pytest.approx(np.abs(tp_pred[:10] - truth).mean())
+
+
+def test_palm_eval_is_torch_free():
+    import subprocess
+    import sys
+
+    code = "import sys, palm.eval.cli, palm.eval.rollout, palm.eval.report, palm.eval.server; assert 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
