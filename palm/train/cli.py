@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("command", choices=["mae", "policy"], help="mae: pre-train the tiny image encoder; policy: train PALM")
     ap.add_argument("--config", help="YAML or JSON file with the fields below")
     ap.add_argument("overrides", nargs="*", help="key=value overrides applied on top of --config")
-    args = ap.parse_args(argv)
+    args = ap.parse_intermixed_args(argv)  # overrides may come before or after --config
     try:
         cfg = load_train_config(args.config, args.overrides)
     except Exception as e:  # a config error is a usage error: say which field
