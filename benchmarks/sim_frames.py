@@ -6,6 +6,8 @@ Prints, in one run on this machine:
   - ms per step to render both cameras with the default mujoco.Renderer on the same scene built
     with MuJoCo's default visual settings (one Renderer, two update_scene + render per step, as a
     naive loop would);
+  - the same Renderer on the tuned model (small offscreen buffer, no multisampling, no shadows,
+    coarser tessellation), to separate the settings' share from the frame path's;
   - ms per step with FrameRenderer (one GL context, both cameras into one small offscreen strip,
     one readPixels into a reused buffer);
   - control steps per second of the env: expert collection with both cameras rendered, the same
@@ -76,21 +78,32 @@ def main(argv=None) -> None:
     n = max(5, args.steps // 4)
     t_default = _time(default_both, n)
     default.close()
+    # The same Renderer on the tuned model: how much comes from the visual settings alone.
+    tuned = mujoco.Renderer(env.model, args.size, args.size)
+
+    def tuned_both():
+        for cam in CAMERAS:
+            tuned.update_scene(env.data, camera=cam)
+            tuned.render()
+
+    t_tuned = _time(tuned_both, args.steps)
+    tuned.close()
     t_fast = _time(lambda: env.renderer.rgb(env.data), args.steps)
     t_seg = _time(lambda: env.renderer.segmentation(env.data), args.steps)
-    print(f"default mujoco.Renderer, both cameras : {1000 * t_default:7.2f} ms/step  "
+    print(f"default mujoco.Renderer, both cameras  : {1000 * t_default:7.2f} ms/step  "
           f"({1 / t_default:6.1f} steps/s of frames)")
-    print(f"FrameRenderer, both cameras          : {1000 * t_fast:7.2f} ms/step  ({1 / t_fast:6.1f} steps/s)"
+    print(f"mujoco.Renderer on the tuned model     : {1000 * t_tuned:7.2f} ms/step  ({1 / t_tuned:6.1f} steps/s)")
+    print(f"FrameRenderer, both cameras           : {1000 * t_fast:7.2f} ms/step  ({1 / t_fast:6.1f} steps/s)"
           f"  speed-up x{t_default / t_fast:.1f}")
-    print(f"FrameRenderer segmentation, both     : {1000 * t_seg:7.2f} ms/step")
+    print(f"FrameRenderer segmentation, both      : {1000 * t_seg:7.2f} ms/step")
 
     rate_render = rollout_rate(env, args.steps * 3)
     env_blind = FruitTableEnv(image_size=args.size, render_images=False)
     rate_blind = rollout_rate(env_blind, args.steps * 3)
     rate_labels = rollout_rate(env, args.steps, labels=True)
-    print(f"expert collection, both cameras      : {rate_render:7.1f} control steps/s (target >= 15)")
-    print(f"expert without rendering             : {rate_blind:7.1f} control steps/s")
-    print(f"expert + cameras + ground_truth()    : {rate_labels:7.1f} control steps/s")
+    print(f"expert collection, both cameras       : {rate_render:7.1f} control steps/s (target >= 15)")
+    print(f"expert without rendering              : {rate_blind:7.1f} control steps/s")
+    print(f"expert + cameras + ground_truth()     : {rate_labels:7.1f} control steps/s")
     env.close()
     env_blind.close()
 
