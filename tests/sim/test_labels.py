@@ -123,3 +123,18 @@ def test_ground_truth_is_plain_numpy_and_stacks_into_cotracker_layout(render_env
     cam = steps[0]["cameras"]["wrist"]
     assert cam["target_mask"].shape == (96, 96) and cam["target_mask"].dtype == bool
     assert steps[0]["subtask_instruction"] == "pick up the pineapple"
+
+
+def test_wrist_mask_matches_the_pixels_above_the_fruit(render_env):
+    env = render_env
+    env.reset(seed=9)
+    expert = ScriptedExpert(env, 9)
+    while expert._phase != "descend":  # hovering over the pineapple: it fills part of the wrist view
+        env.step(expert.act())
+    gt = env.ground_truth()
+    before = env.images()
+    env.set_object_pose("pineapple", HIDDEN)
+    after = env.images()
+    mask = gt["cameras"]["wrist"]["target_mask"]
+    assert mask.sum() > 100
+    assert _iou(_changed(before["wrist"], after["wrist"]), mask) > 0.9
