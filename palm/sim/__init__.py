@@ -9,7 +9,8 @@ Torch-free by design (a robot PC or a data worker imports it without the model's
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):  # PyOpenGL needs the same headless platform
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import gymnasium as _gym  # noqa: E402
 
