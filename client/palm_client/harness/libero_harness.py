@@ -422,9 +422,12 @@ def main(argv: list[str] | None = None) -> int:
                      video_dir=args.video_dir, videos=args.videos, record=args.record)
     jobs = [(t, i) for t in tasks for i in inits]
     # Check the server once here: a wrong URL fails now, not in every worker.
-    from palm_client import PolicyClient
+    from palm_client import PolicyClient, errors
 
-    probe = PolicyClient.connect(args.server, wait_s=args.connect_wait)
+    try:
+        probe = PolicyClient.connect(args.server, wait_s=args.connect_wait)
+    except errors.PolicyError as e:
+        raise SystemExit(f"palm-libero: cannot use the server at {args.server}: {e}") from None
     meta = probe.metadata
     probe.close()
     cfg.connect_wait_s = args.connect_wait

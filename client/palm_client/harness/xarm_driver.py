@@ -491,16 +491,24 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("server", "config", "instruction"):
         if getattr(args, name) is None:
             raise SystemExit(f"palm-xarm: --{name} is required (see --help)")
-    cfg = DriverConfig.load(args.config)
+    if not Path(args.config).is_file():
+        raise SystemExit(f"palm-xarm: --config: no such file {args.config!r} (palm-xarm --print-config writes an example)")
+    try:
+        cfg = DriverConfig.load(args.config)
+    except ValueError as e:
+        raise SystemExit(f"palm-xarm: {args.config}: {e}") from None
     if args.ip:
         cfg.arm.ip = args.ip
     if args.no_log:
         cfg.log_dir = None
 
-    from palm_client import PolicyClient
+    from palm_client import PolicyClient, errors
 
     # A late chunk is a stale chunk: no retries, and a timeout just above the watchdog's.
-    client = PolicyClient.connect(args.server, timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
+    try:
+        client = PolicyClient.connect(args.server, timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
+    except errors.PolicyError as e:
+        raise SystemExit(f"palm-xarm: cannot use the server at {args.server}: {e}") from None
     sizes = {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     cams = {}
     robot = None
