@@ -56,6 +56,7 @@ def test_one_task_20_steps_then_replay_and_init_states(palm_serve, tmp_path):
     rep = json.loads(check.stdout.strip().splitlines()[-1])
     assert rep["init_states"]["exact"] and rep["init_states"]["repeatable"], rep
     assert rep["replay"]["identical"] and rep["replay"]["steps"] == 20, rep
+    assert all(v["ok"] for v in rep["directions"].values()), rep["directions"]
     print(f"LIBERO timing: harness env.step {ep['env_step_ms']:.0f} ms, Act {ep['act_ms']:.0f} ms; "
           f"replay env.step {rep['timing']['env_step_ms']:.0f} ms, env build {rep['env_build_s']:.1f} s")
 

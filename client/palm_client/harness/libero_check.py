@@ -8,7 +8,9 @@
 2. Replay: the LIBERO actions a `palm-libero --record --out results.json` run sent are replayed
    directly on a fresh env (same init state, same 10 no-op steps, `env.step` only): the
    end-effector trajectory must equal the one recorded through the harness.
-3. Timing: env construction, env.step (with the two 128x128 cameras rendered), episode estimate.
+3. Directions: a +x, +z, +roll, +yaw command moves the end effector that way (signs and frames
+   of the action mapping).
+4. Timing: env construction, env.step (with the two 128x128 cameras rendered), episode estimate.
 
 Prints one JSON object; exits 1 when a check fails.
 """
@@ -47,6 +49,35 @@ def check_init_states(env, init_states: np.ndarray, ids: list[int]) -> dict:
     return out
 
 
+def check_directions(env, init_state: np.ndarray, steps: int = 6) -> dict:
+    """Each PALM delta moves LIBERO's end effector the way it says: a +z, +yaw, +roll command
+    changes that coordinate of the state (as the harness maps it) with the right sign, and more
+    than any other coordinate of the same kind. (LIBERO's OSC moves only part of the way to each
+    step's goal, so the size is a fraction of the command; the mapping is what is checked.)"""
+    from palm_client.harness.libero_harness import controller_output_max
+    from palm_client.harness.libero_mapping import LiberoMapping
+
+    mapping = LiberoMapping({"base": 0}, output_max=controller_output_max(env))
+    out = {}
+    for name, axis in (("dx", 0), ("dz", 2), ("droll", 3), ("dyaw", 5)):
+        env.reset()
+        obs = env.set_init_state(init_state)
+        for _ in range(WAIT_STEPS):  # as the protocol: let the scene settle first
+            obs, _, _, _ = env.step(NOOP_ACTION.tolist())
+        mapping.reset()
+        s0 = mapping.state(obs)
+        action = np.zeros(7)
+        action[axis] = 0.01 if axis < 3 else 0.05
+        for _ in range(steps):
+            obs, _, _, _ = env.step(mapping.to_libero(action, obs).tolist())
+        d = (mapping.state(obs) - s0)[:6].astype(np.float64)
+        d[3:] = (d[3:] + np.pi) % (2 * np.pi) - np.pi
+        group = slice(0, 3) if axis < 3 else slice(3, 6)
+        others = np.delete(np.abs(d[group]), axis % 3)
+        out[name] = {"delta": d.round(5).tolist(), "ok": bool(d[axis] > 0 and d[axis] > 2 * others.max())}
+    return out
+
+
 def replay(env, init_state: np.ndarray, actions: list[list[float]], wait_steps: int) -> tuple[np.ndarray, float]:
     env.reset()
     env.set_init_state(init_state)
@@ -77,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     build_s = time.perf_counter() - t
     result = {"task_id": task_id, "init_id": init_id, "env_build_s": build_s}
     result["init_states"] = check_init_states(env, init_states, [int(i) for i in args.init_checks.split(",")])
+    result["directions"] = check_directions(env, init_states[init_id])
     eef, step_ms = replay(env, init_states[init_id], episode["actions"], rec.get("wait_steps", WAIT_STEPS))
     recorded = np.asarray(episode["eef"])
     result["replay"] = {"steps": len(eef), "max_abs_diff": float(np.abs(eef - recorded).max()) if len(eef) else 0.0,
@@ -85,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
                         "episode_estimate_s": (MAX_STEPS + WAIT_STEPS) * step_ms / 1000.0}
     env.close()
     print(json.dumps(result))
-    ok = result["init_states"]["exact"] and result["init_states"]["repeatable"] and result["replay"]["identical"]
+    ok = (result["init_states"]["exact"] and result["init_states"]["repeatable"] and result["replay"]["identical"]
+          and all(v["ok"] for v in result["directions"].values()))
     return 0 if ok else 1
 
 
