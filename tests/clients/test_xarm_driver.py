@@ -161,6 +161,16 @@ def test_watchdog_stops_the_arm_when_the_server_is_lost(tmp_path, palm_serve_fac
         assert stop_times[0] - hook["cam"].failed_at < 3.0  # well before the client's 5 s timeout
 
 
+def test_episode_ends_when_the_server_says_done(tmp_path, palm_serve_factory):
+    """phi = 0: the first Act completes the only subtask; the driver plays that chunk out and ends."""
+    with palm_serve_factory("--progress-threshold", "0") as (_, urls):
+        driver, api, client = make_driver(urls["grpc"], tmp_path)
+        report = driver.run(INSTRUCTION, max_steps=50)
+        client.close()
+    assert report.outcome == "done" and report.steps == 3 and report.acts == 1, report
+    assert api.state == 4
+
+
 def test_dry_run_sends_nothing(palm_serve, tmp_path, capsys):
     driver, api, client = make_driver(palm_serve["grpc"], tmp_path, dry_run=True)
     printed = []
