@@ -213,6 +213,42 @@ def test_cli_dry_run_on_the_virtual_arm(palm_serve, tmp_path, capsys):
     assert out.count("[dry-run] arm.set_servo_cartesian(") == 6
 
 
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 130)])
+def test_cli_ctrl_c_and_sigterm_stop_cleanly(palm_serve, tmp_path, sig, code):
+    """palm-xarm as its own process on the virtual arm: Ctrl-C (or SIGTERM) mid-episode stops
+    motion, ends the episode, writes the log and exits 130."""
+    import shutil
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "xarm.yaml"
+    cfg.write_text(yaml.safe_dump({"arm": {"ip": "virtual"}, "log_dir": str(tmp_path / "log")}))
+    exe = shutil.which("palm-xarm")
+    cmd = [exe] if exe else [sys.executable, "-m", "palm_client.harness.xarm_driver"]
+    proc = subprocess.Popen(cmd + ["--server", palm_serve["grpc"], "--config", str(cfg), "--instruction",
+                                   INSTRUCTION, "--max-steps", "10000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"})
+    try:
+        first = proc.stdout.readline()
+        assert "palm-xarm: virtual at 10 Hz" in first, first
+        time.sleep(2.0)  # some steps in
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == code, out
+    assert "motion stopped (set_state(4))" in out and "interrupted" in out, out
+    from palm.data.format import EpisodeDataset
+
+    ds = EpisodeDataset(tmp_path / "log")
+    ep = ds.load(0)
+    assert ep.info["outcome"] == "interrupted" and ep.num_steps > 0
+    ds.close()
+
+
 def test_opencv_camera_fallback_reads_a_real_capture(tmp_path):
     path = tmp_path / "cam.avi"
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))

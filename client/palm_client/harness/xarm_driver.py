@@ -422,6 +422,7 @@ class XArmDriver:
         finally:
             watchdog.close()
             self.robot.stop()  # stop motion first ...
+            self.echo(f"palm-xarm: motion stopped (set_state(4)) after {report.steps} steps: {report.outcome}")
             if ep is not None:
                 try:
                     ep.end()
