@@ -142,10 +142,12 @@ class PolicyClient:
             t0 = time.perf_counter()
             try:
                 reply = self._call("Act", request)
-            except _RETRYABLE:
+            except _RETRYABLE as err:
                 if attempt == self.retries:
                     raise
                 self.retried += 1
+                if isinstance(err, errors.Unavailable):
+                    time.sleep(min(0.05 * (attempt + 1), 0.5))  # the server is away: back off a little
                 continue
             return ActResult.from_wire(reply, (time.perf_counter() - t0) * 1000)
         raise AssertionError("unreachable")

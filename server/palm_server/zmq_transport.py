@@ -6,7 +6,9 @@ Reply:    {"request_id": 7, "result": {<ActResponse fields>}}
 
 Replies carry the request's envelope back (DEALER: one frame; REQ: an empty delimiter frame, then
 the payload), so either client socket works. The README ("ZeroMQ wire format") is the full spec.
-One I/O thread owns the socket; answers from the model worker reach it through a wake-up pipe.
+One I/O thread owns the socket and parses messages; a few decode threads validate and decode the
+observations (OpenCV releases the GIL) and queue them; answers reach the I/O thread through a
+wake-up pipe.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import os
 import queue
 import threading
 import time
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import msgpack
 import zmq
@@ -34,8 +36,9 @@ _TOP_KEYS = {"method", "request_id", "params"}
 
 
 class ZmqTransport:
-    def __init__(self, core: PolicyCore, host: str, port: int, max_message_bytes: int):
+    def __init__(self, core: PolicyCore, host: str, port: int, max_message_bytes: int, decode_threads: int = 4):
         self.core = core
+        self._pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="palm-zmq-decode")
         self.max_message_bytes = max_message_bytes
         self.ctx = zmq.Context.instance()
         self.sock = self.ctx.socket(zmq.ROUTER)
@@ -77,6 +80,7 @@ class ZmqTransport:
         self._running = False
         os.write(self._wake_w, b"x")
         self._thread.join(grace + 1)
+        self._pool.shutdown(wait=False)
         os.close(self._wake_r)
         os.close(self._wake_w)
 
@@ -154,13 +158,21 @@ class ZmqTransport:
             params = wire.normalize(msg.get("params") or {}, REQUESTS[method].DESCRIPTOR, "params")
             episode_id = params.get("episode_id") or "-"
             self.core.metrics.requests.labels(method, "zmq").inc()
-            fut = self._dispatch(method, params, received)
         except PolicyError as err:
             self.core.record_error(method if method in REQUESTS else "?", err, episode_id)
             self._reply(envelope, request_id, error=err)
             return
         with self._pending_lock:
             self._pending += 1
+        self._pool.submit(self._serve, envelope, request_id, method, params, received)
+
+    def _serve(self, envelope: list[bytes], request_id, method: str, params: dict, received: float) -> None:
+        """On a decode thread: hand the request to the core; the answer is sent when it is ready."""
+        try:
+            fut = self._dispatch(method, params, received)
+        except Exception as exc:  # noqa: BLE001 - every request gets an answer
+            fut = Future()
+            fut.set_exception(Internal(f"{method}: {exc!r}"))
         fut.add_done_callback(lambda f: self._answer(envelope, request_id, f))
 
     def _dispatch(self, method: str, params: dict, received: float) -> Future:
