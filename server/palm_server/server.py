@@ -46,23 +46,27 @@ class PolicyServer:
             if c.grpc_port != 0:
                 from palm_server.grpc_transport import GrpcTransport
 
-                self.grpc = GrpcTransport(self.core, c.host, self._port(c.grpc_port), c.grpc_workers, c.max_message_bytes)
+                self.grpc = self._bind("grpc_port", c.grpc_port, lambda port: GrpcTransport(
+                    self.core, c.host, port, c.grpc_workers, c.max_message_bytes))
                 self.grpc.start()
                 self.grpc_port = self.grpc.port
             if c.zmq_port != 0:
                 from palm_server.zmq_transport import ZmqTransport
 
-                self.zmq = ZmqTransport(self.core, c.host, self._port(c.zmq_port), c.max_message_bytes)
+                self.zmq = self._bind("zmq_port", c.zmq_port, lambda port: ZmqTransport(
+                    self.core, c.host, port, c.max_message_bytes))
                 self.zmq.start()
                 self.zmq_port = self.zmq.port
             if c.ws_port != 0:
                 from palm_server.ws_transport import WsTransport
 
-                self.ws = WsTransport(self.core, c.host, self._port(c.ws_port), c.max_message_bytes)
+                self.ws = self._bind("ws_port", c.ws_port, lambda port: WsTransport(
+                    self.core, c.host, port, c.max_message_bytes))
                 self.ws.start()
                 self.ws_port = self.ws.port
             if c.metrics_port != 0:
-                self.metrics_port = self.metrics.serve(c.host, self._port(c.metrics_port))
+                self.metrics_port = self._bind("metrics_port", c.metrics_port,
+                                               lambda port: self.metrics.serve(c.host, port))
         except BaseException:
             self.stop(grace=0)
             raise
@@ -72,9 +76,13 @@ class PolicyServer:
             self.warmup()
         return self
 
-    @staticmethod
-    def _port(port: int) -> int:
-        return 0 if port == -1 else port  # -1: let the OS pick a free port (tests, embedding)
+    def _bind(self, field: str, port: int, make):
+        """Build one transport on `port` (-1: any free port); a bind failure names the option."""
+        try:
+            return make(0 if port == -1 else port)
+        except Exception as exc:  # grpc raises RuntimeError, pyzmq ZMQError, the others OSError
+            raise OSError(f"{field}: could not listen on {self.config.host}:{port} ({exc}); "
+                          f"pick another --{field.replace('_', '-')} or 0 to turn it off") from exc
 
     def warmup(self) -> None:
         """Warm the model up, then report SERVING (gRPC health and the ZeroMQ Health call)."""

@@ -97,3 +97,17 @@ def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.parametrize("field", ["grpc_port", "zmq_port", "ws_port"])
+def test_a_port_in_use_is_named(policy, field):
+    import socket
+
+    from palm_server import PolicyServer, ServerConfig
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        ports = {"grpc_port": 0, "zmq_port": 0, "ws_port": 0, field: busy.getsockname()[1]}
+        with pytest.raises(OSError, match=f"{field}: could not listen on 127.0.0.1:{ports[field]}"):
+            PolicyServer(policy, ServerConfig(log_level="warning", **ports)).start()
