@@ -94,10 +94,15 @@ class DriverConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "DriverConfig":
-        import yaml
-
-        with open(path) as f:
-            return cls.from_dict(yaml.safe_load(f) or {})
+        """YAML (needs pyyaml, which the main package has; a client-only install may not) or JSON."""
+        text = Path(path).read_text()
+        if str(path).endswith(".json"):
+            return cls.from_dict(json.loads(text) or {})
+        try:
+            import yaml
+        except ImportError:
+            raise SystemExit(f"palm-xarm: reading {path} needs pyyaml (pip install pyyaml), or give a .json config") from None
+        return cls.from_dict(yaml.safe_load(text) or {})
 
 
 EXAMPLE_CONFIG = """\
