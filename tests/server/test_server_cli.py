@@ -68,7 +68,7 @@ def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
     grpc_port, zmq_port = free_port(), free_port()
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--preset", "tiny", "--random-init",
-                             "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port), "--max-wait-ms", "800"],
+                             "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port), "--max-wait-ms", "2000"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         client = PolicyClient.connect(f"zmq://127.0.0.1:{zmq_port}", wait_s=90, timeout_s=1.0)
@@ -82,7 +82,7 @@ def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
         box = {}
         t = threading.Thread(target=lambda: box.update(r=ep.act(*make_obs(0))))
         t.start()
-        time.sleep(0.3)  # the Act now waits in the batcher (max_wait_ms 800)
+        time.sleep(1.0)  # the Act now waits in the batcher (max_wait_ms 2000, two episodes open)
         proc.send_signal(signal.SIGTERM)
         t.join(30)
         assert box["r"].actions.shape == (3, 7)  # answered, not dropped

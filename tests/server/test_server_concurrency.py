@@ -94,12 +94,12 @@ def test_reflection_lists_the_service(server):
 
 @pytest.mark.parametrize("transport", ["grpc", "zmq"])
 def test_ttl_expiry_gives_not_found(policy, make_obs, transport):
-    with running_server(policy, episode_ttl_s=0.3) as server:
+    with running_server(policy, episode_ttl_s=1.0) as server:
         client = PolicyClient.connect(server.urls[transport])
         ep = client.reset("put the pineapple on the white plate")
         ep.act(*make_obs(0))
-        time.sleep(0.6)
-        with pytest.raises(errors.NotFound, match=r"expired after 0.3 s without an Act"):
+        time.sleep(1.6)
+        with pytest.raises(errors.NotFound, match=r"expired after 1 s without an Act"):
             ep.act(*make_obs(1))
         fresh = client.reset("put the grape in the white bowl")
         assert fresh.act(*make_obs(0)).seq == 0
