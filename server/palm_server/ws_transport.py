@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -80,8 +81,9 @@ class WsTransport:
         episode = {"id": None, "prompt": None, "seq": 0}
         try:
             for message in conn:
+                received = time.perf_counter()  # server total_ms counts from here, as on gRPC and ZeroMQ
                 try:
-                    reply = self._step(episode, message)
+                    reply = self._step(episode, message, received)
                 except PolicyError as err:
                     self.core.record_error("ws.infer", err, episode["id"] or "-")
                     conn.send(f"{err.code}: {err.message}")
@@ -93,7 +95,7 @@ class WsTransport:
             if episode["id"] is not None:
                 self.core.end_episode({"episode_id": episode["id"]})
 
-    def _step(self, episode: dict, message) -> dict:
+    def _step(self, episode: dict, message, received: float) -> dict:
         if isinstance(message, str):
             raise InvalidArgument("message: expected a binary msgpack observation, got a text frame")
         try:
@@ -123,7 +125,7 @@ class WsTransport:
             raise InvalidArgument(f"state: expected a float32 array of shape (7,), got {type(state).__name__}")
         request = {"episode_id": episode["id"], "seq": episode["seq"],
                    "observation": {"images": images, "state": codec.encode_tensor(state)}}
-        res = self.core.act(request).result()
+        res = self.core.act(request, received=received).result()
         episode["seq"] += 1
         t = res["timings"]
         return {

@@ -1,0 +1,330 @@
+"""palm-bench: where every millisecond of an Act goes, for every transport, in one run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+
+from palm_client import codec, wire
+from palm_client.bench import report, runs
+from palm_client.bench.echo import grpc_echo, zmq_echo
+from palm_client.bench.openpi_peer import observation
+from palm_client.bench.procs import start_echo, start_server
+from palm_client.proto.palm.v1 import policy_pb2 as pb
+
+MODES = ("inproc", "grpc", "zmq", "openpi")
+
+DESCRIPTION = """\
+Measure PALM policy latency and throughput in every serving mode in ONE run, so the modes compare
+as ratios on a noisy machine:
+
+  inproc   the policy called directly (policy.step_batch), no transport, no server
+  grpc     full round trips through palm-serve with palm_client.PolicyClient over gRPC
+  zmq      the same over ZeroMQ (DEALER -> ROUTER, msgpack)
+  openpi   the real openpi-client package (its own venv: scripts/setup_openpi_env.sh) against
+           palm-serve's openpi-compatible websocket (--ws-port), the same observation
+
+Unless --server is given, palm-bench starts its own palm-serve (a subprocess, free loopback ports,
+every transport on, log level warning) and stops it at the end. Each episode is a closed loop: it
+sends the newest observation (one synthetic image per camera at the size the server advertises,
+RAW or JPEG, and a float32 (7,) state), waits for the answer, sends the next. --warmup Acts per
+episode are not timed; all episodes start their timed Acts together.
+
+Figures (per mode and concurrency; all times in ms):
+  p50 p90 p99 max   percentiles of the client's latency per Act: the wall time of Episode.act
+                    (image encoding, serialization, the round trip, decoding the answer); for
+                    openpi the wall time of WebsocketClientPolicy.infer
+  Acts/s            timed Acts of all episodes / wall time from the barrier to the last answer
+  queue decode encode backbone sampling total
+                    the server's per-stage timings, p50 over Acts: queue = waiting for the model
+                    worker (micro-batching), decode = request to numpy (images included), encode =
+                    the newest frame through the frozen encoders, backbone = the 7-step window
+                    through the GPT backbone, sampling = the DiT's denoising steps, total = from
+                    the transport's receipt of the request to the answer being ready
+  batch             mean micro-batch size the server ran these Acts in
+  overhead p50/p99  transport overhead: client latency minus server total, per Act (what the wire,
+                    serialization and the client library cost; 0 for inproc)
+  req/resp bytes    bytes of one Act request and of its answer as serialized on that transport
+  GFLOP/s  %mm      achieved model FLOP/s (FLOPs of one step, counted by torch's FLOP counter,
+                    times Acts/s) and that as a share of the matmul throughput (a 1024^3 GEMM in
+                    the served dtype) measured in this run with the same thread count
+  echo floors       a bare echo of the same request bytes over loopback, no server logic:
+                    ZeroMQ DEALER/ROUTER, gRPC unary (bytes in, bytes out), and openpi's client
+                    against a websocket echo (openpi's msgpack-numpy format); "+think": the same
+                    echo busy for the served step's p50 before answering (the think time is
+                    subtracted): after tens of ms idle, waking the threads up costs time a tight
+                    loop never shows, so this is the fair floor for the overhead column
+  targets           the issue's targets with the measured figure, met or not
+
+Threads: --threads sets the torch threads of the server (OMP_NUM_THREADS) and of inproc; on a
+shared machine, more threads than free cores is much slower, not faster.
+"""
+
+EPILOG = """\
+examples:
+  palm-bench --preset tiny --steps 50 --concurrency 1,2,4,8
+  palm-bench --preset paper --dtype bf16 --inproc-variants bf16,fp32-uncached --steps 20
+  palm-bench --server grpc://10.0.0.5:50051 --server zmq://10.0.0.5:5555 --modes grpc,zmq
+  palm-bench --preset tiny --steps 20 --json out/bench.json --plot out/bench.png
+"""
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers like 1,2,4,8, got {text!r}")
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers like 1,2,4,8, got {text!r}")
+    return values
+
+
+def _modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join(MODES)}, got {text!r}")
+    return modes
+
+
+def _variants(text: str) -> list[str]:
+    out = [v.strip() for v in text.split(",") if v.strip()]
+    ok = {"fp32", "bf16", "fp32-uncached", "bf16-uncached"}
+    if not out or any(v not in ok for v in out):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {sorted(ok)}, got {text!r}")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="palm-bench", description=DESCRIPTION, epilog=EPILOG,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    what = p.add_argument_group("model (served by the bench's own palm-serve, and used by inproc)")
+    what.add_argument("--preset", choices=["tiny", "paper"], default="tiny", help="random weights of this preset (default: tiny)")
+    what.add_argument("--ckpt", metavar="DIR", help="a checkpoint directory instead of random weights")
+    what.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32", help="served precision (default: fp32)")
+    what.add_argument("--device", default="cpu", help="torch device for the server and inproc (default: cpu)")
+    what.add_argument("--threads", type=int, default=None,
+                      help="torch threads for the server and inproc (default: the cores this process may use)")
+    what.add_argument("--inproc-variants", type=_variants, default=None, metavar="LIST",
+                      help="inproc configurations to time, e.g. bf16,fp32-uncached (default: the served dtype, "
+                           "cached); 'uncached' re-encodes all 7 frames every step (the baseline of the cache)")
+    srv = p.add_argument_group("server")
+    srv.add_argument("--server", action="append", default=[], metavar="URL",
+                     help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable); "
+                          "modes without a URL are skipped")
+    srv.add_argument("--max-batch", type=int, default=8, help="our palm-serve's --max-batch (default: 8)")
+    srv.add_argument("--max-wait-ms", type=float, default=2.0, help="our palm-serve's --max-wait-ms (default: 2)")
+    load = p.add_argument_group("load")
+    load.add_argument("--modes", type=_modes, default=list(MODES), metavar="LIST",
+                      help=f"modes to run (default: {','.join(MODES)})")
+    load.add_argument("--encoding", type=str.upper, choices=["RAW", "JPEG"], default="RAW",
+                      help="camera image encoding on the wire (default: RAW; openpi always sends raw arrays)")
+    load.add_argument("--concurrency", type=_int_list, default=[1], metavar="N[,N...]",
+                      help="concurrent episodes; a list sweeps, e.g. 1,2,4,8 (default: 1)")
+    load.add_argument("--steps", type=int, default=50, help="timed Acts per episode (default: 50)")
+    load.add_argument("--warmup", type=int, default=5, help="untimed Acts per episode first (default: 5)")
+    load.add_argument("--no-echo", dest="echo", action="store_false", help="skip the loopback echo floors")
+    load.add_argument("--openpi-python", metavar="PATH",
+                      help="python of the openpi venv (default: $OPENPI_VENV/bin/python or .venv-openpi/bin/python)")
+    out = p.add_argument_group("output")
+    out.add_argument("--json", metavar="FILE", help="write every figure (and the raw latencies) as JSON")
+    out.add_argument("--plot", metavar="FILE.png", help="latency CDFs per mode and the concurrency sweep")
+    return p
+
+
+def find_openpi_python(explicit: str | None) -> str | None:
+    """The openpi venv's python: --openpi-python, $OPENPI_VENV, or .venv-openpi in the working tree or repo."""
+    if explicit:
+        return explicit
+    candidates = []
+    if os.environ.get("OPENPI_VENV"):
+        candidates.append(Path(os.environ["OPENPI_VENV"]) / "bin" / "python")
+    candidates += [Path.cwd() / ".venv-openpi/bin/python", Path(__file__).resolve().parents[3] / ".venv-openpi/bin/python"]
+    return next((str(c) for c in candidates if c.exists()), None)
+
+
+def _load_policy(args, threads: int):
+    """The local policy (inproc, FLOP count) and the model bench's helpers; None without torch."""
+    try:
+        import torch
+
+        from palm.model.bench import matmul_gflops, step_flops
+        from palm.policy import PALMPolicy
+    except ImportError as exc:
+        return None, f"torch/palm not importable here ({exc}): no inproc, no FLOP figures"
+    torch.set_num_threads(threads)
+    if args.ckpt:
+        base = PALMPolicy.from_checkpoint(args.ckpt, device=args.device, dtype=args.dtype)
+    else:
+        base = PALMPolicy.random_init(args.preset, device=args.device, dtype=args.dtype)
+    return {"torch": torch, "PALMPolicy": PALMPolicy, "base": base, "matmul_gflops": matmul_gflops,
+            "step_flops": step_flops}, ""
+
+
+def _variant_policy(lib, variant: str):
+    dtype, _, cache = variant.partition("-")
+    base = lib["base"]
+    if dtype == base.dtype and cache != "uncached":
+        return base
+    return lib["PALMPolicy"](base.model, base.text_encoder, device=str(base.device), dtype=dtype,
+                             use_cache=cache != "uncached")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.steps < 1 or args.warmup < 0:
+        print("palm-bench: --steps: expected >= 1 and --warmup >= 0", file=sys.stderr)
+        return 2
+    threads = args.threads or len(os.sched_getaffinity(0))
+    notes: list[str] = []
+    result: dict = {"meta": {
+        "command": "palm-bench " + shlex.join(sys.argv[1:] if argv is None else argv),
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "host": platform.node(),
+        "cpu": report.cpu_name(), "cores": os.cpu_count(), "load_avg_start": list(os.getloadavg()),
+        "threads": threads, "device": args.device, "preset": args.preset, "ckpt": args.ckpt, "dtype": args.dtype,
+        "encoding": args.encoding, "steps": args.steps, "warmup": args.warmup, "concurrency": args.concurrency,
+        "modes": args.modes, "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms},
+        "runs": [], "echo": {}, "notes": notes}
+    urls = {u.split("://")[0]: u for u in args.server}
+    bad = [u for u in urls if u not in ("grpc", "zmq", "ws")]
+    if bad:
+        print(f"palm-bench: --server: expected grpc://, zmq:// or ws:// URLs, got {args.server}", file=sys.stderr)
+        return 2
+    children = []
+    try:
+        if args.server and "inproc" not in args.modes:
+            lib, why = None, "--server without inproc: no local model, so no FLOP figures"
+        else:
+            lib, why = _load_policy(args, threads)
+        if lib is None and why:
+            notes.append(why)
+        flops_by: dict = {}
+        if lib is not None:
+            torch = lib["torch"]
+            report.progress("matmul throughput (1024^3 GEMM, fp32 and bf16)")
+            result["matmul_gflops"] = {"fp32": lib["matmul_gflops"](torch.float32, seconds=0.5),
+                                       "bf16": lib["matmul_gflops"](torch.bfloat16, seconds=0.5)}
+            report.progress("FLOPs of one step (torch FLOP counter)")
+            result["model"] = {"flops_per_act": lib["step_flops"](lib["base"]), "spec": repr(lib["base"].spec)}
+            served = {"flops_per_act": result["model"]["flops_per_act"],
+                      "matmul_gflops": result["matmul_gflops"][args.dtype]}
+            if args.device != "cpu":  # the matmul probe runs on the CPU: no share of it for a GPU
+                served["matmul_gflops"] = None
+                notes.append("matmul throughput is the CPU's: %mm is left out for --device " + args.device)
+                if torch.cuda.is_available():
+                    result["meta"]["gpu"] = torch.cuda.get_device_name(torch.device(args.device))
+            flops_by = {"served": served}
+        if not args.server and set(args.modes) & {"grpc", "zmq", "openpi"}:
+            report.progress(f"starting palm-serve ({args.preset if not args.ckpt else args.ckpt}, {args.dtype}, "
+                            f"{threads} threads)")
+            child, urls = start_server_logged(args, threads, result)
+            children.append(child)
+        sizes = _advertised(urls, lib)
+        result["meta"]["cameras"] = sizes
+        cams, size = list(sizes), next(iter(sizes.values()))
+        openpi_py = find_openpi_python(args.openpi_python) if "openpi" in args.modes else None
+        if "openpi" in args.modes and not openpi_py:
+            notes.append("openpi: skipped, no openpi venv (run scripts/setup_openpi_env.sh or pass --openpi-python)")
+        result["meta"]["openpi_python"] = openpi_py
+        variants = args.inproc_variants or [args.dtype]
+        variant_flops: dict[str, float] = {}
+        for n in args.concurrency:
+            for mode in args.modes:
+                report.progress(f"{mode} x{n}")
+                flops = flops_by.get("served", {})
+                if mode == "inproc" and lib is not None:
+                    for v in variants:
+                        pol = _variant_policy(lib, v)
+                        if v not in variant_flops:  # uncached steps re-encode every frame: more FLOPs
+                            variant_flops[v] = lib["step_flops"](pol) if v.endswith("uncached") else flops["flops_per_act"]
+                        fl = {"flops_per_act": variant_flops[v], "matmul_gflops": flops["matmul_gflops"] and
+                              result["matmul_gflops"][v.split("-")[0]]}
+                        name = "inproc" if v == args.dtype else f"inproc-{v}"
+                        result["runs"].append(runs.run_inproc(pol, n, args.steps, args.warmup, mode=name, **fl))
+                elif mode in ("grpc", "zmq") and mode in urls:
+                    result["runs"].append(runs.run_client(urls[mode], mode, n, args.steps, args.warmup, args.encoding,
+                                                          size, cams, **flops))
+                elif mode == "openpi" and openpi_py and "ws" in urls:
+                    result["runs"].append(runs.run_openpi(openpi_py, urls["ws"], n, args.steps, args.warmup, size, cams,
+                                                          **flops))
+        if args.echo:
+            report.progress("loopback echo floors")
+            served = next((r for r in result["runs"] if r["mode"] in ("zmq", "grpc") and r["concurrency"] == 1), None)
+            think_ms = served["server_ms"]["total"]["p50"] if served else None
+            echo, ports = runs_echo(args, cams, size, openpi_py, think_ms)
+            children.append(echo)
+            result["echo"] = ports
+        result["meta"]["load_avg_end"] = list(os.getloadavg())
+        result["targets"] = report.targets(result)
+    except Exception as exc:  # noqa: BLE001 - one readable line, then the server is stopped
+        print(f"palm-bench: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for child in children:
+            child.stop()
+    report.print_tables(result)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1, default=float))
+        print(f"wrote {args.json}")
+    if args.plot:
+        report.plot(result, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def start_server_logged(args, threads: int, result: dict):
+    child, urls = start_server(args, threads)
+    result["meta"]["server_startup_s"] = float(urls.pop("_startup_s"))
+    result["meta"]["server_urls"] = dict(urls)
+    return child, urls
+
+
+def _advertised(urls: dict, lib) -> dict[str, int]:
+    """Camera name -> image size, from the server's metadata (or the local policy's spec)."""
+    for scheme in ("zmq", "grpc"):
+        if scheme in urls:
+            from palm_client import PolicyClient
+
+            with PolicyClient.connect(urls[scheme], wait_s=30.0) as client:
+                return {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
+    if lib is not None:
+        return {name: h for name, h, _ in lib["base"].spec.cameras}
+    raise ValueError("--server: a grpc:// or zmq:// URL is needed to learn the camera sizes")
+
+
+def runs_echo(args, cams: list[str], size: int, openpi_py: str | None, think_ms: float | None):
+    """The echo floors of one Act request's bytes (concurrency 1), as the transports would send them;
+    with `think_ms` (the served step's p50) also the floors of an echo that is busy that long."""
+    obs = observation(cams, size, 0, runs.PROMPT)
+    request = {"episode_id": "e" * 32, "seq": 1, "observation": {
+        "images": [codec.encode_image(c, im, args.encoding) for c, im in obs["images"].items()],
+        "state": codec.encode_tensor(obs["state"])}}
+    zmq_bytes = msgpack.packb({"method": "Act", "request_id": 1, "params": request}, use_bin_type=True)
+    grpc_bytes = wire.from_dict(request, pb.ActRequest).SerializeToString()
+    child, ports = start_echo()
+    steps, warmup = max(args.steps, 50), max(args.warmup, 10)
+    out = {"zmq": {**runs.percentiles(zmq_echo(ports["zmq"], zmq_bytes, steps, warmup)), "bytes": len(zmq_bytes)},
+           "grpc": {**runs.percentiles(grpc_echo(ports["grpc"], grpc_bytes, steps, warmup)), "bytes": len(grpc_bytes)}}
+    if think_ms:  # the same echo, busy for the server's p50 step time before answering (figures exclude it)
+        t_steps = max(10, min(steps, int(3000 / think_ms)))
+        out["zmq+think"] = {**runs.percentiles(zmq_echo(ports["zmq"], zmq_bytes, t_steps, 2, think_ms)),
+                            "bytes": len(zmq_bytes), "think_ms": think_ms}
+        out["grpc+think"] = {**runs.percentiles(grpc_echo(ports["grpc"], grpc_bytes, t_steps, 2, think_ms)),
+                             "bytes": len(grpc_bytes), "think_ms": think_ms}
+    if openpi_py:
+        r = runs.run_openpi(openpi_py, f"ws://127.0.0.1:{ports['ws']}", 1, steps, warmup, size, cams, echo=True)
+        out["openpi"] = {**r["latency_ms"], "bytes": r["bytes"]["request"]}
+    return child, out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

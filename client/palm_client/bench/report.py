@@ -1,0 +1,179 @@
+"""palm-bench's outputs: the issue's targets, the rich tables and the plot."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+from rich.console import Console
+from rich.table import Table
+
+_err = Console(stderr=True)
+
+
+def progress(what: str) -> None:
+    _err.print(f"[dim]palm-bench: {what} ...[/dim]")
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def _find(result: dict, mode: str, concurrency: int) -> dict | None:
+    return next((r for r in result["runs"] if r["mode"] == mode and r["concurrency"] == concurrency), None)
+
+
+def _target(name: str, target: str, measured: float | None, ok: bool | None, unit: str = "", note: str = "") -> dict:
+    return {"name": name, "target": target, "measured": measured, "unit": unit, "met": ok, "note": note}
+
+
+def targets(result: dict) -> list[dict]:
+    """The issue's targets that this run measured, each with its figure and whether it is met."""
+    meta, out = result["meta"], []
+    cams = meta.get("cameras", {})
+    payload = f"{len(cams)} x {next(iter(cams.values()), 0)}px {meta['encoding']}"
+    if cams and set(cams.values()) != {224} or meta["encoding"] != "RAW":
+        payload += " (the target is for 2 x 224px RAW: run --preset paper)"
+    over = {m: (_find(result, m, 1) or {}).get("overhead_ms", {}).get("p50") for m in ("zmq", "grpc", "openpi")}
+    for mode, limit in (("zmq", 0.4), ("grpc", 1.5)):
+        if over[mode] is not None:
+            out.append(_target(f"{mode} transport overhead p50, 1 episode", f"<= {limit} ms", over[mode],
+                               over[mode] <= limit, "ms", payload))
+    if over["zmq"] is not None and over["openpi"] is not None:
+        ratio = over["zmq"] / over["openpi"] if over["openpi"] > 0 else math.inf
+        out.append(_target("zmq overhead / openpi overhead, 1 episode", "<= 0.5", ratio, ratio <= 0.5, "x",
+                           f"zmq {over['zmq']:.3f} ms vs openpi {over['openpi']:.3f} ms"))
+    if meta["preset"] == "paper" and not meta.get("ckpt"):
+        bf16 = _find(result, "inproc" if meta["dtype"] == "bf16" else "inproc-bf16", 1)
+        base = _find(result, "inproc-fp32-uncached" if meta["dtype"] != "fp32" else "inproc-fp32-uncached", 1)
+        if bf16:
+            p50 = bf16["latency_ms"]["p50"]
+            out.append(_target("paper cached bf16 step p50 (inproc)", "<= 150 ms", p50, p50 <= 150, "ms",
+                               f"{meta['threads']} threads, {meta['device']}"))
+            if base:
+                speed = base["latency_ms"]["p50"] / p50
+                out.append(_target("paper cached bf16 vs uncached fp32", ">= 4x", speed, speed >= 4, "x",
+                                   f"{base['latency_ms']['p50']:.0f} ms -> {p50:.0f} ms"))
+    if meta["device"].startswith("cuda") and meta["preset"] == "paper":
+        step = _find(result, "inproc", 1)
+        if step:
+            p50 = step["latency_ms"]["p50"]
+            out.append(_target(f"paper {meta['dtype']} step p50 on GPU (inproc)", "<= 25 ms", p50, p50 <= 25, "ms",
+                               meta.get("gpu", meta["device"])))
+        for mode in ("zmq", "grpc"):
+            r = _find(result, mode, 1)
+            if r:
+                p50 = r["latency_ms"]["p50"]
+                out.append(_target(f"paper full Act round trip p50 on GPU ({mode})", "<= 30 ms (paper: ~70 ms)", p50,
+                                   p50 <= 30, "ms", meta.get("gpu", meta["device"])))
+    if meta["preset"] == "tiny":
+        for mode in ("zmq", "grpc", "openpi", "inproc"):
+            one, eight = _find(result, mode, 1), _find(result, mode, 8)
+            if one and eight:
+                gain = eight["throughput_acts_s"] / one["throughput_acts_s"]
+                out.append(_target(f"tiny {mode}: Acts/s at 8 episodes / at 1", ">= 3x", gain, gain >= 3, "x",
+                                   f"{one['throughput_acts_s']:.0f} -> {eight['throughput_acts_s']:.0f} Acts/s, "
+                                   f"batch {eight['batch_size_mean']:.1f}"))
+                lat = eight["latency_ms"]
+                tail = lat["p99"] / lat["p50"]
+                out.append(_target(f"tiny {mode}: p99 / p50 at 8 episodes", "<= 2x", tail, tail <= 2, "x",
+                                   f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms"))
+    return out
+
+
+def _f(x, digits: int = 1) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:.{digits}f}"
+
+
+def print_tables(result: dict) -> None:
+    console = Console(file=sys.stdout, width=200)
+    m = result["meta"]
+    console.print(f"[bold]palm-bench[/bold] {m['command']}")
+    console.print(f"{m['time_utc']}  {m['cpu']} ({m['cores']} cores)  device {m['device']}  torch threads {m['threads']}  "
+                  f"load avg {m['load_avg_start'][0]:.2f} -> {m.get('load_avg_end', [float('nan')])[0]:.2f}")
+    if "matmul_gflops" in result:
+        mm = result["matmul_gflops"]
+        console.print(f"matmul throughput: fp32 {mm['fp32']:.0f} GFLOP/s, bf16 {mm['bf16']:.0f} GFLOP/s; "
+                      f"one step = {result['model']['flops_per_act'] / 1e9:.2f} GFLOP")
+    t = Table(title=f"Acts ({m['preset'] if not m.get('ckpt') else m['ckpt']}, {m['dtype']}, {m['encoding']}, "
+                    f"{m['steps']} steps + {m['warmup']} warmup per episode)")
+    cols = ["mode", "eps", "p50", "p90", "p99", "max", "Acts/s", "queue", "decode", "encode", "backbone", "sampling",
+            "total", "batch", "ovh p50", "ovh p99", "req B", "resp B", "GFLOP/s", "%mm"]
+    for c in cols:
+        t.add_column(c, justify="left" if c == "mode" else "right")
+    for r in result["runs"]:
+        s = r["server_ms"]
+        t.add_row(r["mode"], str(r["concurrency"]), *(_f(r["latency_ms"][k]) for k in ("p50", "p90", "p99", "max")),
+                  _f(r["throughput_acts_s"]),
+                  *(_f(s.get(k, {}).get("p50"), 2 if k in ("queue", "decode") else 1)
+                    for k in ("queue", "decode", "encode", "backbone", "sampling", "total")),
+                  _f(r["batch_size_mean"]), _f(r["overhead_ms"]["p50"], 3), _f(r["overhead_ms"]["p99"], 3),
+                  str(r["bytes"]["request"] or "-"), str(r["bytes"]["response"] or "-"),
+                  _f(r.get("model_gflops_per_s")), _f(100 * r["matmul_fraction"], 0) + "%" if "matmul_fraction" in r else "-")
+    console.print(t)
+    if result.get("echo"):
+        e = Table(title="loopback echo floors (same request bytes, no server logic)")
+        for c in ("transport", "p50", "p90", "p99", "max", "bytes", "think ms"):
+            e.add_column(c, justify="left" if c == "transport" else "right")
+        for name, v in result["echo"].items():
+            e.add_row(name, *(_f(v[k], 3) for k in ("p50", "p90", "p99", "max")), str(v["bytes"]),
+                      _f(v.get("think_ms")))
+        console.print(e)
+    if result.get("targets"):
+        tt = Table(title="targets")
+        for c in ("target", "want", "measured", "met", "note"):
+            tt.add_column(c)
+        for g in result["targets"]:
+            met = "[green]met[/green]" if g["met"] else "[red]not met[/red]"
+            tt.add_row(g["name"], g["target"], f"{_f(g['measured'], 3)} {g['unit']}", met, g["note"])
+        console.print(tt)
+    for note in result.get("notes", []):
+        console.print(f"[yellow]note:[/yellow] {note}")
+
+
+def plot(result: dict, path: str) -> None:
+    """Left: latency CDF per mode (lowest concurrency). Right: Acts/s and p50/p99 vs concurrency."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5))
+    levels = sorted({r["concurrency"] for r in result["runs"]})
+    for r in result["runs"]:
+        if r["concurrency"] == levels[0] and r["samples_ms"]:
+            x = np.sort(r["samples_ms"])
+            ax1.plot(x, np.arange(1, x.size + 1) / x.size, label=r["mode"])
+    ax1.set_xscale("log")
+    ax1.set_xlabel("latency per Act (ms, log)")
+    ax1.set_ylabel("fraction of Acts")
+    ax1.set_title(f"latency CDF, {levels[0] if levels else '-'} episode(s)")
+    ax1.grid(alpha=0.3)
+    ax1.legend()
+    ax3 = ax2.twinx()
+    for mode in dict.fromkeys(r["mode"] for r in result["runs"]):
+        rows = sorted((r for r in result["runs"] if r["mode"] == mode), key=lambda r: r["concurrency"])
+        n = [r["concurrency"] for r in rows]
+        (line,) = ax2.plot(n, [r["throughput_acts_s"] for r in rows], "o-", label=f"{mode} Acts/s")
+        ax3.plot(n, [r["latency_ms"]["p99"] for r in rows], "x--", color=line.get_color(), alpha=0.6)
+    ax2.set_xlabel("concurrent episodes")
+    ax2.set_ylabel("Acts/s (solid)")
+    ax3.set_ylabel("p99 latency ms (dashed)")
+    ax2.set_title("concurrency sweep")
+    ax2.grid(alpha=0.3)
+    ax2.legend(loc="upper left", fontsize=8)
+    m = result["meta"]
+    fig.suptitle(f"{m['command']}  ({m['cpu']}, {m['threads']} threads, load {m['load_avg_start'][0]:.1f})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

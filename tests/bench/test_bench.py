@@ -1,0 +1,110 @@
+"""palm-bench end to end: its own palm-serve subprocess, real loopback transports, a real policy.
+
+No timing thresholds: the figures must exist, be finite and positive, and add up consistently.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from palm_client.bench.cli import build_parser, main
+from palm_client.bench.runs import percentiles
+
+FIGURES = ("p50", "p90", "p99", "max", "mean")
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def check_run(r: dict, steps: int) -> None:
+    assert r["acts"] == steps * r["concurrency"], r["mode"]
+    assert len(r["samples_ms"]) == r["acts"]
+    assert all(_positive(r["latency_ms"][k]) for k in FIGURES), r["latency_ms"]
+    lat = r["latency_ms"]
+    assert lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]
+    assert _positive(r["throughput_acts_s"]) and _positive(r["wall_s"])
+    for stage in ("encode", "backbone", "sampling", "total"):
+        assert _positive(r["server_ms"][stage]["p50"]), (r["mode"], stage)
+    assert r["server_ms"]["queue"]["p50"] >= 0 and r["server_ms"]["decode"]["p50"] >= 0
+    assert 1 <= r["batch_size_mean"] <= r["concurrency"]
+    assert _positive(r["model_gflops_per_s"]) and _positive(r["matmul_fraction"])
+
+
+def test_short_run_every_mode_structure(run_bench, tmp_path):
+    plot = tmp_path / "bench.png"
+    steps = 20
+    res = run_bench("--preset", "tiny", "--steps", str(steps), "--warmup", "2", "--concurrency", "1,8",
+                    "--modes", "inproc,grpc,zmq", "--threads", "1", "--plot", str(plot))
+    m = res["meta"]
+    assert m["preset"] == "tiny" and m["threads"] == 1 and m["cameras"] == {"base": 128, "wrist": 128}
+    assert len(m["load_avg_start"]) == 3 and m["server_startup_s"] > 0
+    assert _positive(res["matmul_gflops"]["fp32"]) and _positive(res["matmul_gflops"]["bf16"])
+    assert _positive(res["model"]["flops_per_act"])
+    got = {(r["mode"], r["concurrency"]) for r in res["runs"]}
+    assert got == {(mode, n) for mode in ("inproc", "grpc", "zmq") for n in (1, 8)}
+    for r in res["runs"]:
+        check_run(r, steps)
+        if r["mode"] == "inproc":
+            assert r["overhead_ms"]["p50"] == 0 and r["bytes"]["request"] == 0
+        else:
+            # two 128x128 RAW images are in every request; the answer is a small chunk
+            assert r["bytes"]["request"] > 2 * 128 * 128 * 3 > r["bytes"]["response"] > 0
+            # the client waits at least as long as the server works on the Act
+            assert r["overhead_ms"]["p50"] > 0 and r["latency_ms"]["p50"] >= r["server_ms"]["total"]["p50"]
+    # a server batches concurrent episodes: 8 episodes never all run alone
+    zmq8 = next(r for r in res["runs"] if r["mode"] == "zmq" and r["concurrency"] == 8)
+    assert zmq8["batch_size_mean"] > 1
+    for name in ("zmq", "grpc"):
+        e = res["echo"][name]
+        assert _positive(e["p50"]) and e["bytes"] > 2 * 128 * 128 * 3
+    names = {t["name"] for t in res["targets"]}
+    assert {"zmq transport overhead p50, 1 episode", "grpc transport overhead p50, 1 episode",
+            "tiny zmq: Acts/s at 8 episodes / at 1", "tiny zmq: p99 / p50 at 8 episodes"} <= names
+    for t in res["targets"]:
+        assert _positive(t["measured"]) and isinstance(t["met"], bool), t
+    assert plot.stat().st_size > 10_000
+
+
+def test_against_a_running_server_jpeg(run_bench, policy):
+    """--server: no server of its own, no torch needed on the bench side (no inproc, no FLOPs)."""
+    from palm_server.testing import running_server
+
+    with running_server(policy) as srv:
+        res = run_bench("--server", srv.urls["zmq"], "--server", srv.urls["grpc"], "--modes", "grpc,zmq",
+                        "--encoding", "jpeg", "--steps", "5", "--warmup", "1", "--no-echo")
+    assert {r["mode"] for r in res["runs"]} == {"grpc", "zmq"}
+    assert "server_startup_s" not in res["meta"] and res["meta"]["encoding"] == "JPEG"
+    for r in res["runs"]:
+        assert r["acts"] == 5 and _positive(r["latency_ms"]["p50"]) and "model_gflops_per_s" not in r
+        # JPEG of the synthetic frames is far smaller than the raw pixels
+        assert 0 < r["bytes"]["request"] < 2 * 128 * 128 * 3 / 2
+        assert _positive(r["server_ms"]["decode"]["p50"])
+    assert any("no FLOP figures" in n for n in res["notes"])
+
+
+def test_help_explains_every_figure(capsys):
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for word in ("p50 p90 p99 max", "Acts/s", "queue decode encode backbone sampling", "batch", "overhead",
+                 "bytes", "GFLOP/s", "echo floors", "targets", "--concurrency", "--inproc-variants", "openpi"):
+        assert word in text, word
+
+
+@pytest.mark.parametrize("argv, field", [(["--concurrency", "0"], "--concurrency"), (["--modes", "udp"], "--modes"),
+                                         (["--inproc-variants", "fp8"], "--inproc-variants")])
+def test_bad_arguments_name_the_flag(argv, field, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert field in capsys.readouterr().err
+
+
+def test_percentiles_are_numpy_percentiles():
+    x = np.arange(1, 101, dtype=float)
+    p = percentiles(x)
+    assert p["p50"] == pytest.approx(50.5) and p["p99"] == pytest.approx(99.01) and p["max"] == 100 and p["mean"] == 50.5
+    assert all(math.isnan(v) for v in percentiles([]).values())
