@@ -10,6 +10,7 @@ Noise: the DiT's initial noise for an episode's k-th step comes from a generator
 
 from __future__ import annotations
 
+import copy
 import time
 from collections import deque
 from contextlib import nullcontext
@@ -66,6 +67,21 @@ class EpisodeState:
     step_index: int = 0
 
 
+def bf16_matmul_weights(model: PALM) -> PALM:
+    """A copy of `model` whose Linear and Conv weights are stored in bf16.
+
+    Autocast runs those ops in bf16 anyway, but casts an fp32 weight again on every call (its cast
+    cache is off under inference_mode): for the DiT's 10 steps that re-cast cost more than the
+    matmuls. Stored in bf16, the cast is a no-op and the results are the same bits. The rest (norms,
+    embeddings, the normalizer's statistics) stays fp32. A copy, so an fp32 policy can share `model`.
+    """
+    model = copy.deepcopy(model)
+    for module in model.modules():
+        if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
+            module.to(torch.bfloat16)
+    return model
+
+
 class PALMPolicy:
     def __init__(self, model: PALM, text_encoder: TextEncoder, device: str = "cpu", dtype: str = "fp32",
                  use_cache: bool = True, model_name: str | None = None, checkpoint_hash: str = "random-init"):
@@ -74,6 +90,8 @@ class PALMPolicy:
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device: {device!r} requested but CUDA is not available")
         self.cfg: PALMConfig = model.cfg
+        if dtype == "bf16":
+            model = bf16_matmul_weights(model)
         self.model = model.to(device).eval()
         self.text_encoder = text_encoder
         self.device = torch.device(device)

@@ -97,7 +97,7 @@ class PALM(nn.Module):
         """ViT tokens (..., C, 1 + P, Dv) -> context tokens of the views (..., C * (L + 1), D)."""
         lead = feats.shape[:-3]
         c, n, dv = feats.shape[-3:]
-        flat = feats.reshape(-1, n, dv).to(self.latent_proj.weight.dtype)  # (m*C, 1 + P, Dv)
+        flat = feats.reshape(-1, n, dv).to(self.view_embed.dtype)  # (m*C, 1 + P, Dv)
         latents = self.latent_proj(self.resampler(flat))  # (m*C, L, D)
         cls = self.cls_proj(flat[:, :1])  # (m*C, 1, D)
         view = torch.cat([latents, cls], dim=1).view(-1, c, latents.shape[1] + 1, latents.shape[2])  # (m, C, L+1, D)
