@@ -40,8 +40,8 @@ def _venv_run(args: list[str], timeout: float = 420) -> subprocess.CompletedProc
 def test_one_task_20_steps_then_replay_and_init_states(palm_serve, tmp_path):
     out = tmp_path / "results.json"
     run = _venv_run(["palm_client.harness.libero_harness", "--server", palm_serve["grpc"], "--tasks", "0",
-                     "--init-states", "0", "--max-steps", "20", "--record", "--out", str(out),
-                     "--video-dir", str(tmp_path / "videos"), "--videos", "all"])
+                     "--init-states", "0-1", "--max-steps", "20", "--record", "--out", str(out),
+                     "--video-dir", str(tmp_path / "videos"), "--videos", "0:1"])
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "Paper layout (Table 2" in run.stdout and "Long" in run.stdout
     res = json.loads(out.read_text())
@@ -49,13 +49,16 @@ def test_one_task_20_steps_then_replay_and_init_states(palm_serve, tmp_path):
     assert (ep["task_id"], ep["init_id"]) == (0, 0)
     assert ep["steps"] == 20 and ep["acts"] == 7  # ceil(20 / 3) chunks
     assert len(ep["actions"]) == 20 and all(len(a) == 7 and all(-1 <= v <= 1 for v in a) for a in ep["actions"])
-    assert ep["video"] and Path(ep["video"]).stat().st_size > 1000
+    assert ep["video"] is None and len(ep["seen"]) == 7  # image digests of its 7 Acts
+    video = res["episodes"][1]["video"]
+    assert video and Path(video).stat().st_size > 1000 and "task00_init01" in video
     # The replay through env.step alone, and the exactness of the official init states.
     check = _venv_run(["palm_client.harness.libero_check", "--replay", str(out)])
     assert check.returncode == 0, check.stdout[-3000:] + check.stderr[-3000:]
     rep = json.loads(check.stdout.strip().splitlines()[-1])
     assert rep["init_states"]["exact"] and rep["init_states"]["repeatable"], rep
     assert rep["replay"]["identical"] and rep["replay"]["steps"] == 20, rep
+    assert rep["replay"]["images_identical"] and rep["replay"]["acts"] == 7, rep
     assert all(v["ok"] for v in rep["directions"].values()), rep["directions"]
     print(f"LIBERO timing: harness env.step {ep['env_step_ms']:.0f} ms, Act {ep['act_ms']:.0f} ms; "
           f"replay env.step {rep['timing']['env_step_ms']:.0f} ms, env build {rep['env_build_s']:.1f} s")

@@ -7,7 +7,8 @@
    elsewhere, gives identical observations (images included).
 2. Replay: the LIBERO actions a `palm-libero --record --out results.json` run sent are replayed
    directly on a fresh env (same init state, same 10 no-op steps, `env.step` only): the
-   end-effector trajectory must equal the one recorded through the harness.
+   end-effector trajectory must equal the one recorded through the harness, and the images the
+   harness sent at each Act must equal the direct env's, pixel for pixel.
 3. Directions: a +x, +z, +roll, +yaw command moves the end effector that way (signs and frames
    of the action mapping).
 4. Timing: env construction, env.step (with the two 128x128 cameras rendered), episode estimate.
@@ -19,13 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 
 import numpy as np
 
-from palm_client.harness.libero_harness import MAX_STEPS, WAIT_STEPS, load_suite, make_env
-from palm_client.harness.libero_mapping import NOOP_ACTION
+from palm_client.harness.libero_harness import MAX_STEPS, WAIT_STEPS, image_digest, load_suite, make_env
+from palm_client.harness.libero_mapping import LIBERO_CAMERAS, NOOP_ACTION, upright
 
 OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "agentview_image", "robot0_eye_in_hand_image")
 
@@ -78,18 +80,24 @@ def check_directions(env, init_state: np.ndarray, steps: int = 6) -> dict:
     return out
 
 
-def replay(env, init_state: np.ndarray, actions: list[list[float]], wait_steps: int) -> tuple[np.ndarray, float]:
+def replay(env, init_state: np.ndarray, actions: list[list[float]], wait_steps: int,
+           chunk: int) -> tuple[np.ndarray, list[dict[str, str]], float]:
+    """The actions straight into env.step, cameras always on. Returns the eef trajectory, the
+    digests of the images the policy would see at every chunk-th step (upright, as sent), and the
+    mean step time."""
     env.reset()
-    env.set_init_state(init_state)
+    obs = env.set_init_state(init_state)
     for _ in range(wait_steps):
-        env.step(NOOP_ACTION.tolist())
-    eef = []
+        obs, _, _, _ = env.step(NOOP_ACTION.tolist())
+    eef, seen = [], []
     t = time.perf_counter()
-    for a in actions:
+    for i, a in enumerate(actions):
+        if i % chunk == 0:
+            seen.append({name: image_digest(upright(obs[key])) for name, key in LIBERO_CAMERAS.items()})
         obs, _, _, _ = env.step(list(a))
         eef.append(np.asarray(obs["robot0_eef_pos"]))
     step_ms = 1000.0 * (time.perf_counter() - t) / max(len(actions), 1)
-    return np.asarray(eef), step_ms
+    return np.asarray(eef), seen, step_ms
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,15 +117,19 @@ def main(argv: list[str] | None = None) -> int:
     result = {"task_id": task_id, "init_id": init_id, "env_build_s": build_s}
     result["init_states"] = check_init_states(env, init_states, [int(i) for i in args.init_checks.split(",")])
     result["directions"] = check_directions(env, init_states[init_id])
-    eef, step_ms = replay(env, init_states[init_id], episode["actions"], rec.get("wait_steps", WAIT_STEPS))
+    chunk = max(1, math.ceil(len(episode["actions"]) / max(len(episode["seen"]), 1)))
+    eef, seen, step_ms = replay(env, init_states[init_id], episode["actions"], rec.get("wait_steps", WAIT_STEPS), chunk)
     recorded = np.asarray(episode["eef"])
     result["replay"] = {"steps": len(eef), "max_abs_diff": float(np.abs(eef - recorded).max()) if len(eef) else 0.0,
-                        "identical": bool(np.array_equal(eef, recorded))}
+                        "identical": bool(np.array_equal(eef, recorded)),
+                        # the pixels the harness sent are the env's own (upright), Act by Act
+                        "acts": len(seen), "images_identical": seen == episode["seen"]}
     result["timing"] = {"env_step_ms": step_ms,
                         "episode_estimate_s": (MAX_STEPS + WAIT_STEPS) * step_ms / 1000.0}
     env.close()
     print(json.dumps(result))
     ok = (result["init_states"]["exact"] and result["init_states"]["repeatable"] and result["replay"]["identical"]
+          and result["replay"]["images_identical"]
           and all(v["ok"] for v in result["directions"].values()))
     return 0 if ok else 1
 

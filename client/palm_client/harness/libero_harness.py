@@ -14,6 +14,7 @@ server runs anywhere (`palm-serve ...`). LIBERO is imported only when an evaluat
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -102,6 +103,7 @@ class EpisodeOutcome:
     video: str | None = None
     actions: list[list[float]] = field(default_factory=list)  # LIBERO actions sent (record mode)
     eef: list[list[float]] = field(default_factory=list)  # eef pos after each step (record mode)
+    seen: list[dict[str, str]] = field(default_factory=list)  # sha1 of each image sent, per Act (record mode)
 
 
 def run_episode(env, episode_factory, mapping: LiberoMapping, instruction: str, init_state: np.ndarray,
@@ -114,20 +116,22 @@ def run_episode(env, episode_factory, mapping: LiberoMapping, instruction: str, 
     record: keep the LIBERO actions and end-effector positions (for the replay check).
     """
     t0 = time.perf_counter()
-    env.reset()
-    obs = env.set_init_state(init_state)
-    mapping.reset()
-    for _ in range(wait_steps):
-        obs, _, _, _ = env.step(NOOP_ACTION.tolist())
-    out = EpisodeOutcome(task_id, init_id, False, 0, 0, 0.0, 0.0, 0.0)
-    env_time = act_time = 0.0
-    ep = episode_factory(instruction, seed)
-    executor = ChunkExecutor(ep, replan="chunk", control_hz=CONTROL_HZ)
+    ep = None
     try:
+        env.reset()
+        obs = env.set_init_state(init_state)
+        mapping.reset()
+        for _ in range(wait_steps):
+            obs, _, _, _ = env.step(NOOP_ACTION.tolist())
+        out = EpisodeOutcome(task_id, init_id, False, 0, 0, 0.0, 0.0, 0.0)
+        env_time = act_time = 0.0
+        ep = episode_factory(instruction, seed)
+        executor = ChunkExecutor(ep, replan="chunk", control_hz=CONTROL_HZ)
         while out.steps < max_steps:
             acting = executor.needs_act()
             t = time.perf_counter()
-            action = executor.step(mapping.images(obs), mapping.state(obs))
+            images = mapping.images(obs) if acting else {}
+            action = executor.step(images, mapping.state(obs))
             if acting:
                 act_time += time.perf_counter() - t
             libero_action = mapping.to_libero(action, obs)
@@ -136,6 +140,8 @@ def run_episode(env, episode_factory, mapping: LiberoMapping, instruction: str, 
             env_time += time.perf_counter() - t
             out.steps += 1
             if record:
+                if acting:
+                    out.seen.append({k: image_digest(v) for k, v in images.items()})
                 out.actions.append(libero_action.tolist())
                 out.eef.append(np.asarray(obs["robot0_eef_pos"]).tolist())
             if frames is not None:
@@ -146,11 +152,16 @@ def run_episode(env, episode_factory, mapping: LiberoMapping, instruction: str, 
                 break
         out.acts = executor.acts
     finally:
-        ep.end()
+        if ep is not None:
+            ep.end()
     out.episode_s = time.perf_counter() - t0
     out.env_step_ms = 1000.0 * env_time / max(out.steps, 1)
     out.act_ms = 1000.0 * act_time / max(out.acts, 1)
     return out
+
+
+def image_digest(img: np.ndarray) -> str:
+    return hashlib.sha1(np.ascontiguousarray(img).tobytes()).hexdigest()
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = CONTROL_HZ) -> None:
