@@ -67,6 +67,19 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
     assert plot.stat().st_size > 10_000
 
 
+def test_inproc_variants_share_one_model(run_bench):
+    """bf16 served, fp32 and uncached fp32 beside it: each its own policy over the same weights."""
+    res = run_bench("--preset", "tiny", "--dtype", "bf16", "--modes", "inproc", "--inproc-variants",
+                    "bf16,fp32,fp32-uncached", "--steps", "2", "--warmup", "1", "--threads", "1", "--no-echo")
+    runs = {r["mode"]: r for r in res["runs"]}
+    assert set(runs) == {"inproc", "inproc-fp32", "inproc-fp32-uncached"}
+    for r in runs.values():
+        check_run(r, 2)
+    # uncached re-encodes all 7 frames of the window every step
+    assert runs["inproc-fp32-uncached"]["flops_per_act"] > 3 * runs["inproc-fp32"]["flops_per_act"]
+    assert runs["inproc"]["flops_per_act"] == runs["inproc-fp32"]["flops_per_act"] == res["model"]["flops_per_act"]
+
+
 def test_against_a_running_server_jpeg(run_bench, policy):
     """--server: no server of its own, no torch needed on the bench side (no inproc, no FLOPs)."""
     from palm_server.testing import running_server

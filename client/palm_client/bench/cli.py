@@ -161,21 +161,25 @@ def _load_policy(args, threads: int):
     except ImportError as exc:
         return None, f"torch/palm not importable here ({exc}): no inproc, no FLOP figures"
     torch.set_num_threads(threads)
+    # fp32 weights: every variant (bf16 keeps its own copy) is built on this one model
     if args.ckpt:
-        base = PALMPolicy.from_checkpoint(args.ckpt, device=args.device, dtype=args.dtype)
+        base = PALMPolicy.from_checkpoint(args.ckpt, device=args.device, dtype="fp32")
     else:
-        base = PALMPolicy.random_init(args.preset, device=args.device, dtype=args.dtype)
-    return {"torch": torch, "PALMPolicy": PALMPolicy, "base": base, "matmul_gflops": matmul_gflops,
-            "step_flops": step_flops}, ""
+        base = PALMPolicy.random_init(args.preset, device=args.device, dtype="fp32")
+    lib = {"torch": torch, "PALMPolicy": PALMPolicy, "base": base, "matmul_gflops": matmul_gflops,
+           "step_flops": step_flops, "variants": {}}
+    lib["served"] = _variant_policy(lib, args.dtype)
+    return lib, ""
 
 
 def _variant_policy(lib, variant: str):
-    dtype, _, cache = variant.partition("-")
-    base = lib["base"]
-    if dtype == base.dtype and cache != "uncached":
-        return base
-    return lib["PALMPolicy"](base.model, base.text_encoder, device=str(base.device), dtype=dtype,
-                             use_cache=cache != "uncached")
+    """The policy of an --inproc-variants entry ("bf16", "fp32-uncached", ...), built once."""
+    if variant not in lib["variants"]:
+        dtype, _, cache = variant.partition("-")
+        base = lib["base"]
+        lib["variants"][variant] = base if variant == "fp32" else lib["PALMPolicy"](
+            base.model, base.text_encoder, device=str(base.device), dtype=dtype, use_cache=cache != "uncached")
+    return lib["variants"][variant]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -213,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             result["matmul_gflops"] = {"fp32": lib["matmul_gflops"](torch.float32, seconds=0.5),
                                        "bf16": lib["matmul_gflops"](torch.bfloat16, seconds=0.5)}
             report.progress("FLOPs of one step (torch FLOP counter)")
-            result["model"] = {"flops_per_act": lib["step_flops"](lib["base"]), "spec": repr(lib["base"].spec)}
+            result["model"] = {"flops_per_act": lib["step_flops"](lib["served"]), "spec": repr(lib["served"].spec)}
             served = {"flops_per_act": result["model"]["flops_per_act"],
                       "matmul_gflops": result["matmul_gflops"][args.dtype]}
             if args.device != "cpu":  # the matmul probe runs on the CPU: no share of it for a GPU
@@ -297,7 +301,7 @@ def _advertised(urls: dict, lib) -> dict[str, int]:
             with PolicyClient.connect(urls[scheme], wait_s=30.0) as client:
                 return {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     if lib is not None:
-        return {name: h for name, h, _ in lib["base"].spec.cameras}
+        return {name: h for name, h, _ in lib["served"].spec.cameras}
     raise ValueError("--server: a grpc:// or zmq:// URL is needed to learn the camera sizes")
 
 

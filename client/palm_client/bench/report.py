@@ -141,19 +141,31 @@ def print_tables(result: dict) -> None:
 
 
 def plot(result: dict, path: str) -> None:
-    """Left: latency CDF per mode (lowest concurrency). Right: Acts/s and p50/p99 vs concurrency."""
+    """Latency CDF and transport-overhead CDF per mode (lowest concurrency); Acts/s and p99 vs concurrency."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5))
+    fig, (ax1, ax0, ax2) = plt.subplots(1, 3, figsize=(18, 5))
     levels = sorted({r["concurrency"] for r in result["runs"]})
     for r in result["runs"]:
         if r["concurrency"] == levels[0] and r["samples_ms"]:
             x = np.sort(r["samples_ms"])
             ax1.plot(x, np.arange(1, x.size + 1) / x.size, label=r["mode"])
+        if r["concurrency"] == levels[0] and r.get("overhead_samples_ms") and r["mode"] != "inproc" \
+                and not r["mode"].startswith("inproc-"):
+            x = np.sort(r["overhead_samples_ms"])
+            ax0.plot(x, np.arange(1, x.size + 1) / x.size, label=r["mode"])
+    for name, e in result.get("echo", {}).items():
+        ax0.axvline(e["p50"], ls=":", lw=1, color="gray")
+        ax0.text(e["p50"], 0.02, f" {name} echo p50", rotation=90, fontsize=7, color="gray", va="bottom")
+    ax0.set_xscale("log")
+    ax0.set_xlabel("transport overhead per Act: client latency - server total (ms, log)")
+    ax0.set_title("transport overhead CDF (dotted: echo floors)")
+    ax0.grid(alpha=0.3)
+    ax0.legend()
     ax1.set_xscale("log")
     ax1.set_xlabel("latency per Act (ms, log)")
     ax1.set_ylabel("fraction of Acts")

@@ -49,10 +49,12 @@ def summarize(mode: str, concurrency: int, latency_ms: list[float], server: list
         "overhead_ms": percentiles([lat - tot for lat, tot in zip(latency_ms, totals)]) if server else percentiles([]),
         "bytes": {"request": int(request_bytes), "response": int(response_bytes)},
         "samples_ms": [round(x, 4) for x in latency_ms],
+        "overhead_samples_ms": [round(lat - tot, 4) for lat, tot in zip(latency_ms, totals)] if server else [],
     }
     if rtt_ms is not None:
         out["rtt_ms"] = percentiles(rtt_ms)
     if flops_per_act:
+        out["flops_per_act"] = flops_per_act
         rate = flops_per_act * out["throughput_acts_s"] / 1e9
         out["model_gflops_per_s"] = rate
         if matmul_gflops:
