@@ -53,29 +53,43 @@ def default_checkpoint_dir() -> Path:
     return DEFAULT_CHECKPOINT
 
 
-def _contiguous(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    return {k: v.detach().contiguous().cpu() for k, v in state.items()}
+def _contiguous(state: dict[str, torch.Tensor], dtype: torch.dtype | None = None) -> dict[str, torch.Tensor]:
+    """CPU, contiguous; floats cast to `dtype` when given, except the normalizer's statistics."""
+    out = {}
+    for k, v in state.items():
+        v = v.detach().contiguous().cpu()
+        if dtype is not None and v.is_floating_point() and not k.startswith("normalizer."):
+            v = v.to(dtype)
+        out[k] = v
+    return out
 
 
 def save_checkpoint(model: PALM, directory: str | Path, text_encoder: TextEncoder | None = None, train_config: dict | None = None,
-                    model_name: str | None = None, vision_source: dict | None = None, with_heads: bool = True) -> Path:
-    """Write a checkpoint directory; returns its path."""
+                    model_name: str | None = None, vision_source: dict | None = None, with_heads: bool = True,
+                    storage_dtype: torch.dtype | None = None) -> Path:
+    """Write a checkpoint directory; returns its path.
+
+    `storage_dtype=torch.bfloat16` halves the files (weights are cast back to fp32 on load).
+    """
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
-    save_file(_contiguous(model.serving_state_dict()), str(out / WEIGHTS_FILE))
+    save_file(_contiguous(model.serving_state_dict(), storage_dtype), str(out / WEIGHTS_FILE))
     if model.cfg.vision.frozen and vision_source is None:
-        save_file(_contiguous(model.vision.state_dict()), str(out / VISION_FILE))
+        save_file(_contiguous(model.vision.state_dict(), storage_dtype), str(out / VISION_FILE))
         vision_source = {"kind": "file", "file": VISION_FILE, "sha256": file_sha256(out / VISION_FILE)}
     if with_heads and model.heads is not None:
         save_file(_contiguous(model.heads.state_dict()), str(out / HEADS_FILE))
     meta = {
         "format": FORMAT,
+        "storage_dtype": str(storage_dtype or torch.float32).replace("torch.", ""),
         "model_name": model_name or f"palm-{model.cfg.preset}",
         "config": model.cfg.model_dump(by_alias=True),
         "encoders": {"vision": vision_source or {"kind": "trainable"}, "text": text_encoder.source() if text_encoder else {"kind": model.cfg.text.kind}},
         "train": train_config,
     }
     (out / CONFIG_FILE).write_text(json.dumps(meta, indent=2))
+    for f in out.glob("*.safetensors"):
+        f.chmod(0o644)  # safetensors writes 0600; a packaged or shared checkpoint must be readable
     return out
 
 
@@ -126,3 +140,30 @@ def weights_hash(directory: str | Path) -> str:
 
 def load_text_encoder(cfg: PALMConfig) -> TextEncoder:
     return build_text_encoder(cfg.text)
+
+
+def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dtype = torch.bfloat16) -> Path:
+    """A serving-only copy of a checkpoint: no training heads, no optimizer state, smaller floats."""
+    model, meta = load_checkpoint(src, with_heads=False)
+    return save_checkpoint(model, dst, load_text_encoder(model.cfg), train_config=meta.get("train"), model_name=meta["model_name"],
+                           vision_source=None if meta["encoders"]["vision"]["kind"] == "file" else meta["encoders"]["vision"],
+                           with_heads=False, storage_dtype=storage_dtype)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m palm.checkpoint", description="Export a training checkpoint for serving: "
+                                 "drops the training-only heads and optimizer state, stores floats in bf16 (normalizer stays fp32).")
+    ap.add_argument("src", help="training checkpoint directory (e.g. runs/fruit-tiny/ckpt)")
+    ap.add_argument("dst", help="output directory")
+    ap.add_argument("--dtype", choices=["bf16", "fp16", "fp32"], default="bf16", help="storage dtype of the weights (default bf16)")
+    args = ap.parse_args(argv)
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[args.dtype]
+    out = export_for_serving(args.src, args.dst, dtype)
+    size = sum(f.stat().st_size for f in out.iterdir()) / 1e6
+    print(f"wrote {out} ({size:.1f} MB)")
+
+
+if __name__ == "__main__":
+    main()

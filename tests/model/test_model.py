@@ -107,6 +107,21 @@ def test_save_load_round_trip_gives_identical_outputs(micro_cfg, tmp_path):
     assert len(p2.spec.checkpoint_hash) == 64
 
 
+def test_bf16_export_serves_close_to_the_original(micro_cfg, tmp_path):
+    from palm.checkpoint import export_for_serving
+
+    torch.manual_seed(0)
+    save_checkpoint(PALM(micro_cfg), tmp_path / "train", HashTextEncoder(micro_cfg.text.dim))
+    out = export_for_serving(tmp_path / "train", tmp_path / "serve")
+    assert not (out / "heads.safetensors").exists()
+    assert (out / "model.safetensors").stat().st_size < 0.6 * (tmp_path / "train" / "model.safetensors").stat().st_size
+    a, b = PALMPolicy.from_checkpoint(tmp_path / "train"), PALMPolicy.from_checkpoint(out)
+    ea, eb = a.new_episode("x", 1), b.new_episode("x", 1)
+    obs = random_obs(micro_cfg, np.random.default_rng(0))
+    ra, rb = a.step(ea, *obs), b.step(eb, *obs)
+    assert np.abs(ra.actions - rb.actions).max() < 0.05 * (np.abs(ra.actions).max() + 1e-3) + 1e-3
+
+
 def test_tampered_vision_file_is_refused(micro_cfg, tmp_path):
     save_checkpoint(PALM(micro_cfg), tmp_path / "c", HashTextEncoder(micro_cfg.text.dim))
     with open(tmp_path / "c" / "vision_encoder.safetensors", "r+b") as f:
