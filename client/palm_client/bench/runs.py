@@ -151,6 +151,7 @@ def run_openpi(python: str, url: str, concurrency: int, steps: int, warmup: int,
     for t in sum(data["server_timing"], []):
         row = {k[:-3]: v for k, v in t.items() if k.endswith("_ms")}
         row["total"] = row.pop("infer", float("nan"))
+        row["batch_size"] = t.get("batch_size", 1)
         server.append(row)
     rtt = sum(data["rtt_ms"], [])
     return summarize(mode, concurrency, rtt, server, data["wall_s"], data["bytes"].get("request", 0),
