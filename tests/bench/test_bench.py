@@ -56,9 +56,12 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
     # a server batches concurrent episodes: 8 episodes never all run alone
     zmq8 = next(r for r in res["runs"] if r["mode"] == "zmq" and r["concurrency"] == 8)
     assert zmq8["batch_size_mean"] > 1
-    for name in ("zmq", "grpc"):
+    for name in ("zmq", "grpc", "zmq+think", "grpc+think"):
         e = res["echo"][name]
         assert _positive(e["p50"]) and e["bytes"] > 2 * 128 * 128 * 3
+    # the thinking echo is busy for the served step's p50 (grpc, the first served mode), excluded from its figures
+    assert res["echo"]["zmq+think"]["think_ms"] == res["runs"][1]["server_ms"]["total"]["p50"]
+    assert res["echo"]["zmq+think"]["p50"] < res["echo"]["zmq+think"]["think_ms"]
     names = {t["name"] for t in res["targets"]}
     assert {"zmq transport overhead p50, 1 episode", "grpc transport overhead p50, 1 episode",
             "tiny zmq: Acts/s at 8 episodes / at 1", "tiny zmq: p99 / p50 at 8 episodes"} <= names

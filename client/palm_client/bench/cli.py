@@ -13,7 +13,7 @@ from pathlib import Path
 
 import msgpack
 
-from palm_client import codec, wire
+from palm_client import PolicyClient, codec, wire
 from palm_client.bench import report, runs
 from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
@@ -263,9 +263,9 @@ def main(argv: list[str] | None = None) -> int:
             report.progress("loopback echo floors")
             served = next((r for r in result["runs"] if r["mode"] in ("zmq", "grpc") and r["concurrency"] == 1), None)
             think_ms = served["server_ms"]["total"]["p50"] if served else None
-            echo, ports = runs_echo(args, cams, size, openpi_py, think_ms)
+            echo, ports = start_echo()
             children.append(echo)
-            result["echo"] = ports
+            result["echo"] = runs_echo(args, ports, cams, size, openpi_py, think_ms)
         result["meta"]["load_avg_end"] = list(os.getloadavg())
         result["targets"] = report.targets(result)
     except Exception as exc:  # noqa: BLE001 - one readable line, then the server is stopped
@@ -296,8 +296,6 @@ def _advertised(urls: dict, lib) -> dict[str, int]:
     """Camera name -> image size, from the server's metadata (or the local policy's spec)."""
     for scheme in ("zmq", "grpc"):
         if scheme in urls:
-            from palm_client import PolicyClient
-
             with PolicyClient.connect(urls[scheme], wait_s=30.0) as client:
                 return {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     if lib is not None:
@@ -305,7 +303,8 @@ def _advertised(urls: dict, lib) -> dict[str, int]:
     raise ValueError("--server: a grpc:// or zmq:// URL is needed to learn the camera sizes")
 
 
-def runs_echo(args, cams: list[str], size: int, openpi_py: str | None, think_ms: float | None):
+def runs_echo(args, ports: dict[str, int], cams: list[str], size: int, openpi_py: str | None,
+              think_ms: float | None) -> dict:
     """The echo floors of one Act request's bytes (concurrency 1), as the transports would send them;
     with `think_ms` (the served step's p50) also the floors of an echo that is busy that long."""
     obs = observation(cams, size, 0, runs.PROMPT)
@@ -314,7 +313,6 @@ def runs_echo(args, cams: list[str], size: int, openpi_py: str | None, think_ms:
         "state": codec.encode_tensor(obs["state"])}}
     zmq_bytes = msgpack.packb({"method": "Act", "request_id": 1, "params": request}, use_bin_type=True)
     grpc_bytes = wire.from_dict(request, pb.ActRequest).SerializeToString()
-    child, ports = start_echo()
     steps, warmup = max(args.steps, 50), max(args.warmup, 10)
     out = {"zmq": {**runs.percentiles(zmq_echo(ports["zmq"], zmq_bytes, steps, warmup)), "bytes": len(zmq_bytes)},
            "grpc": {**runs.percentiles(grpc_echo(ports["grpc"], grpc_bytes, steps, warmup)), "bytes": len(grpc_bytes)}}
@@ -327,7 +325,7 @@ def runs_echo(args, cams: list[str], size: int, openpi_py: str | None, think_ms:
     if openpi_py:
         r = runs.run_openpi(openpi_py, f"ws://127.0.0.1:{ports['ws']}", 1, steps, warmup, size, cams, echo=True)
         out["openpi"] = {**r["latency_ms"], "bytes": r["bytes"]["request"]}
-    return child, out
+    return out
 
 
 if __name__ == "__main__":
