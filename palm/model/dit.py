@@ -24,8 +24,9 @@ class DiTBlock(nn.Module):
         self.mlp = MLP(width, 4 * width)
         self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(width, 6 * width))
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        s1, sc1, g1, s2, sc2, g2 = self.adaLN(c).chunk(6, dim=-1)
+    def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        """x (b, chunk, w); mod = adaLN(c) (b, 6w), computed by the caller (see DiT.modulations)."""
+        s1, sc1, g1, s2, sc2, g2 = mod.chunk(6, dim=-1)
         x = x + g1[:, None] * self.attn(modulate(self.norm1(x), s1, sc1))
         return x + g2[:, None] * self.mlp(modulate(self.norm2(x), s2, sc2))
 
@@ -37,8 +38,8 @@ class FinalLayer(nn.Module):
         self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
         self.linear = nn.Linear(width, out_dim)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        shift, scale = self.adaLN(c).chunk(2, dim=-1)
+    def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        shift, scale = mod.chunk(2, dim=-1)  # mod = adaLN(c) (b, 2w)
         return self.linear(modulate(self.norm(x), shift, scale))
 
 
@@ -83,9 +84,30 @@ class DiT(nn.Module):
         """Timestep-independent part of the condition, computed once per sample: (b, w), (b, chunk, w)."""
         return self.query_pool(queries.flatten(1)) + stage_emb, self.query_in(queries)
 
-    def forward(self, y: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-        c = cond + self.t_mlp(timestep_embedding(t, self.width))  # (b, w)
+    def _adaln(self, c: torch.Tensor) -> list[torch.Tensor]:
+        """The condition (n, w) through every block's adaLN and the final one's: [(n, 6w)..., (n, 2w)]."""
+        return [blk.adaLN(c) for blk in self.blocks] + [self.final.adaLN(c)]
+
+    def modulations(self, cond: torch.Tensor, timesteps: list[int]) -> list[list[torch.Tensor]]:
+        """Every sampling step's adaLN modulations at once: one matmul per layer for all the steps.
+
+        At inference the condition is fixed and the timesteps are known up front, so the adaLN
+        weights (a third of the DiT's) are read once per chunk instead of once per denoising step
+        (at batch 1 the DiT is bound by reading its weights). Returns, per timestep, the `mods` for
+        `forward`.
+        """
+        b, n = cond.shape[0], len(timesteps)
+        t = torch.tensor(timesteps, device=cond.device).repeat_interleave(b)  # (n*b,)
+        c = cond.repeat(n, 1) + self.t_mlp(timestep_embedding(t, self.width))  # (n*b, w)
+        layers = self._adaln(c)
+        return [[m[i * b:(i + 1) * b] for m in layers] for i in range(n)]
+
+    def forward(self, y: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, tokens: torch.Tensor,
+                mods: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """`mods`: this step's precomputed modulations (`modulations`); given, `t` and `cond` are not read."""
+        if mods is None:
+            mods = self._adaln(cond + self.t_mlp(timestep_embedding(t, self.width)))  # c: (b, w)
         x = self.y_in(y) + self.pos + tokens  # (b, chunk, w)
-        for blk in self.blocks:
-            x = blk(x, c)
-        return self.final(x, c)  # (b, chunk, y_dim)
+        for blk, mod in zip(self.blocks, mods):
+            x = blk(x, mod)
+        return self.final(x, mods[-1])  # (b, chunk, y_dim)

@@ -143,7 +143,9 @@ class PALM(nn.Module):
         aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)
         logits = self.stage_logits(aff)
         cond, tokens = self.dit_condition(act, logits)
-        y = self.diffusion.sample(noise, lambda y, t: self.dit(y.to(cond.dtype), t, cond, tokens))  # (b, chunk, y_dim)
+        mods = iter(self.dit.modulations(cond, [int(t) for t in self.diffusion.sampler.timesteps]))
+        # sample() calls the model once per timestep, in that order: each call takes the next step's modulations
+        y = self.diffusion.sample(noise, lambda y, t: self.dit(y.to(cond.dtype), t, cond, tokens, next(mods)))  # (b, chunk, y_dim)
         actions = self.normalizer.unnormalize_action(y[..., : self.cfg.action_dim])
         if self.cfg.predict_progress:
             progress = ((y[..., self.cfg.action_dim] + 1) / 2).clamp(0, 1)

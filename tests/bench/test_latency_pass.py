@@ -35,3 +35,33 @@ def test_bf16_weights_cast_once_match_autocast_bits():
         ref = base.step_batch(eps, [o["images"] for o in obs], [o["state"] for o in obs])
     # (random weights saturate the actions at +-1; the stage probabilities are not saturated)
     assert not np.array_equal(ref[0].stage_probs, out["fast"][0].stage_probs)
+
+
+def test_dit_modulations_precomputed_for_all_steps_match_per_step():
+    """sample_chunk reads each adaLN weight once per chunk; the per-step path gives the same sample."""
+    from palm.model.layers import timestep_embedding
+    from palm.model.palm import PALM
+    from palm.testing import micro_config
+
+    torch.manual_seed(0)
+    m = PALM(micro_config(), with_heads=False).eval()
+    for p in m.dit.parameters():  # adaLN-Zero starts every modulation at zero: give them values
+        p.data.normal_(0, 0.2)
+    b, d = 3, m.cfg.backbone.width
+    aff = torch.randn(b, 4 * m.cfg.affordance.queries_per_group, d)
+    act = torch.randn(b, m.cfg.chunk, d)
+    noise = torch.randn(b, m.cfg.chunk, m.y_dim)
+    with torch.inference_mode():
+        cond, tokens = m.dit_condition(act, m.stage_logits(aff))
+        per_step = m.diffusion.sample(noise, lambda y, t: m.dit(y, t, cond, tokens))
+        steps = [int(t) for t in m.diffusion.sampler.timesteps]
+        mods = m.dit.modulations(cond, steps)
+        # each step's modulations are that timestep's, in the sampler's order
+        t = torch.full((b,), steps[-1])
+        np.testing.assert_allclose(mods[-1][0], m.dit.blocks[0].adaLN(cond + m.dit.t_mlp(
+            timestep_embedding(t, m.dit.width))),
+            atol=1e-6)
+        it = iter(mods)
+        cached = m.diffusion.sample(noise, lambda y, t: m.dit(y, t, cond, tokens, next(it)))
+    assert not torch.allclose(per_step, noise, atol=1e-3)  # the sampler did move the sample
+    torch.testing.assert_close(cached, per_step, atol=1e-5, rtol=1e-5)
