@@ -4,7 +4,7 @@ out: runs/fruit-tiny
 preset: tiny
 stage: finetune
 instruction_mode: subtask
-steps: 3000
+steps: 1200
 batch_size: 32
 lr: 1.0e-3
 weight_decay: 1.0e-4
@@ -13,7 +13,7 @@ grad_clip: 1.0
 bf16: true
 cache_features: true
 workers: 1
-save_every: 250
+save_every: 200
 seed: 0
 mae:
   steps: 1500

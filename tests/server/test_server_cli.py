@@ -61,7 +61,19 @@ def test_bare_palm_serve_serves_the_default_checkpoint_or_says_how():
         assert r.returncode == 2
         assert "--preset tiny --random-init" in r.stderr and "--ckpt DIR" in r.stderr
     else:
-        pytest.skip("a default checkpoint is installed; test_sigterm covers serving")
+        from palm.checkpoint import weights_hash
+
+        port = free_port()
+        proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--grpc-port", str(port), "--zmq-port", "0"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+        try:
+            client = PolicyClient.connect(f"grpc://127.0.0.1:{port}", wait_s=120)
+            assert client.metadata["checkpoint_hash"] == weights_hash(default_checkpoint_dir())
+            assert [c["name"] for c in client.metadata["cameras"]] == ["base", "wrist"]
+            client.close()
+        finally:
+            proc.terminate()
+            proc.wait(30)
 
 
 def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
