@@ -119,6 +119,20 @@ def test_bad_arguments_name_the_flag(argv, field, capsys):
     assert field in capsys.readouterr().err
 
 
+def test_missing_openpi_python_names_the_flag(tmp_path, capsys):
+    assert main(["--modes", "openpi", "--openpi-python", str(tmp_path / "no-venv/bin/python")]) == 2
+    assert "--openpi-python" in capsys.readouterr().err
+
+
+def test_openpi_mode_without_venv_is_skipped_with_a_note(run_bench, monkeypatch):
+    import palm_client.bench.cli as cli
+
+    monkeypatch.setattr(cli, "find_openpi_python", lambda explicit: None)
+    res = run_bench("--preset", "tiny", "--modes", "openpi", "--steps", "2", "--warmup", "1", "--threads", "1",
+                    "--no-echo")
+    assert res["runs"] == [] and any("openpi: skipped" in n for n in res["notes"])
+
+
 def test_percentiles_are_numpy_percentiles():
     x = np.arange(1, 101, dtype=float)
     p = percentiles(x)

@@ -187,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1 or args.warmup < 0:
         print("palm-bench: --steps: expected >= 1 and --warmup >= 0", file=sys.stderr)
         return 2
+    if args.openpi_python and not Path(args.openpi_python).exists():
+        print(f"palm-bench: --openpi-python: expected the openpi venv's python, {args.openpi_python} does not exist "
+              "(make it with scripts/setup_openpi_env.sh)", file=sys.stderr)
+        return 2
     threads = args.threads or len(os.sched_getaffinity(0))
     notes: list[str] = []
     result: dict = {"meta": {
