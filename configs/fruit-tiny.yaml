@@ -16,7 +16,7 @@ workers: 1
 save_every: 200
 seed: 0
 mae:
-  steps: 1500
+  steps: 800
   batch_size: 64
   lr: 1.5e-3
   max_frames: 20000
