@@ -22,13 +22,18 @@ class Normalizer(nn.Module):
     @torch.no_grad()
     def fit(self, actions: torch.Tensor, poses: torch.Tensor) -> None:
         """actions (n, action_dim), poses (n, pose_dim)."""
-        lo, hi = actions.min(0).values, actions.max(0).values
+        self.set_stats(actions.min(0).values, actions.max(0).values, poses.mean(0), poses.std(0))
+
+    @torch.no_grad()
+    def set_stats(self, action_min, action_max, pose_mean, pose_std) -> None:
+        """From precomputed statistics (e.g. `EpisodeDataset.stats()`); degenerate spans are widened."""
+        lo, hi = torch.as_tensor(action_min, dtype=torch.float32), torch.as_tensor(action_max, dtype=torch.float32)
         span = (hi - lo).clamp_min(1e-4)
         mid = (hi + lo) / 2
         self.action_min.copy_(mid - span / 2)
         self.action_max.copy_(mid + span / 2)
-        self.pose_mean.copy_(poses.mean(0))
-        self.pose_std.copy_(poses.std(0).clamp_min(1e-3))
+        self.pose_mean.copy_(torch.as_tensor(pose_mean, dtype=torch.float32))
+        self.pose_std.copy_(torch.as_tensor(pose_std, dtype=torch.float32).clamp_min(1e-3))
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
         return 2 * (a - self.action_min) / (self.action_max - self.action_min) - 1

@@ -21,7 +21,7 @@ from safetensors.torch import load_file
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from palm.checkpoint import HEADS_FILE, file_sha256, load_checkpoint, save_checkpoint
+from palm.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from palm.config import PALMConfig, preset
 from palm.data.format import EpisodeDataset
 from palm.data.sampler import WindowSampler
@@ -49,7 +49,7 @@ def model_config(cfg: TrainConfig) -> PALMConfig:
     return PALMConfig.model_validate(tree)
 
 
-def load_vision_weights(model: PALM, path: str) -> dict:
+def load_vision_weights(model: PALM, path: str) -> dict | None:
     """Our encoder file (safetensors) or the official MAE `.pth`; returns the checkpoint's vision source."""
     if path.endswith(".pth"):
         load_mae_into(model.vision, path)
@@ -125,16 +125,16 @@ class Trainer:
 
         self.ds = EpisodeDataset(cfg.data)
         if cfg.init_from:
-            self.model, _ = load_checkpoint(cfg.init_from, with_heads=True)
-            self.vision_source = json.loads((Path(cfg.init_from) / "config.json").read_text())["encoders"]["vision"]
-            self.vision_source = None if self.vision_source.get("kind") == "file" else self.vision_source
-            if self.model.heads is None:
-                raise ValueError(f"init_from: {cfg.init_from} built without heads")
+            self.model, meta = load_checkpoint(cfg.init_from, with_heads=True)
+            source = meta["encoders"]["vision"]
+            self.vision_source = None if source.get("kind") == "file" else source  # a "file" encoder is re-saved beside ours
         else:
             mcfg = model_config(cfg)
             self.model = PALM(mcfg, with_heads=True)
             self.vision_source = load_vision_weights(self.model, cfg.vision_weights) if cfg.vision_weights else None
-            self.model.normalizer.fit(torch.tensor(stats_rows(self.ds, "action")), torch.tensor(stats_rows(self.ds, "state"))[:, : mcfg.pose_dim])
+            stats = self.ds.stats()
+            self.model.normalizer.set_stats(stats["action"]["min"], stats["action"]["max"],
+                                            stats["state"]["mean"][: mcfg.pose_dim], stats["state"]["std"][: mcfg.pose_dim])
         self.mcfg = self.model.cfg
         self.model.to(self.device)
         self.text = build_text_encoder(self.mcfg.text)
@@ -259,6 +259,3 @@ class Trainer:
             writer.close()
         return history
 
-
-def stats_rows(ds: EpisodeDataset, key: str) -> np.ndarray:
-    return np.concatenate([getattr(ds.episode(i), key)[:] for i in range(len(ds))]).astype(np.float32)
