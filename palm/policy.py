@@ -136,6 +136,50 @@ class PALMPolicy:
         ep.instruction = instruction
         ep.text_emb = self.text_encoder.embed(instruction)
 
+    # moving an episode to another server of the same checkpoint ----------------------------------
+    def frame_shape(self) -> tuple[int, ...]:
+        """The shape of one cached frame: tokens (Nf, D), or the raw images (C, H, W, 3) without the cache."""
+        c = self.cfg
+        if self.use_cache:
+            return (c.context_tokens - 2, c.backbone.width)
+        return (len(c.cameras), c.vision.image_size, c.vision.image_size, 3)
+
+    def export_state(self, ep: EpisodeState) -> dict:
+        """The episode as plain numpy arrays and numbers: `import_state` rebuilds it exactly."""
+        shape = self.frame_shape()
+        frames = torch.stack(list(ep.frames)) if ep.frames else torch.zeros((0, *shape))  # (n, *frame_shape)
+        kind = "uint8" if not self.use_cache else str(frames.dtype).removeprefix("torch.")
+        # float32 holds bf16/fp16 tokens exactly; raw frames stay uint8
+        frames = frames.cpu().numpy() if not self.use_cache else frames.float().cpu().numpy()
+        states = torch.stack(list(ep.states)).numpy() if ep.states else np.zeros((0, self.spec.state_dim), np.float32)
+        return {"seed": ep.seed, "instruction": ep.instruction, "step_index": ep.step_index,
+                "frames": frames, "frames_dtype": kind, "states": states.astype(np.float32)}
+
+    def import_state(self, exported: dict) -> EpisodeState:
+        """An `export_state` dict -> a live EpisodeState; a wrong shape or dtype is a ValueError naming it."""
+        h, shape = self.cfg.history, self.frame_shape()
+        frames, states = np.asarray(exported["frames"]), np.asarray(exported["states"])
+        n = frames.shape[0] if frames.ndim else -1
+        kinds = ("uint8",) if not self.use_cache else ("float32", "bfloat16", "float16")
+        if exported["frames_dtype"] not in kinds:
+            raise ValueError(f"frames_dtype: expected one of {list(kinds)}, got {str(exported['frames_dtype'])[:40]!r}")
+        want = np.uint8 if not self.use_cache else np.float32
+        if frames.dtype != want or frames.shape[1:] != shape or not 0 <= n <= h:
+            raise ValueError(f"frames: expected (0..{h}, {', '.join(map(str, shape))}) {np.dtype(want).name}, "
+                             f"got {tuple(frames.shape)} {frames.dtype.name}")
+        if states.dtype != np.float32 or states.shape != (n, self.spec.state_dim) or not np.isfinite(states).all():
+            raise ValueError(f"states: expected ({n}, {self.spec.state_dim}) finite float32 (one per frame), "
+                             f"got {tuple(states.shape)} {states.dtype.name}")
+        if self.use_cache and not np.isfinite(frames).all():
+            raise ValueError("frames: expected finite values")
+        ep = self.new_episode(str(exported["instruction"]), int(exported["seed"]))
+        ep.step_index = int(exported["step_index"])
+        dtype = getattr(torch, exported["frames_dtype"])
+        for f, s in zip(frames, states):
+            ep.frames.append(torch.from_numpy(f.copy()).to(self.device, dtype))
+            ep.states.append(torch.from_numpy(s.copy()))
+        return ep
+
     def step(self, ep: EpisodeState, images: dict[str, np.ndarray], state: np.ndarray) -> StepResult:
         return self.step_batch([ep], [images], [state])[0]
 

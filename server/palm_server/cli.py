@@ -29,7 +29,9 @@ format"); an openpi-compatible websocket with --ws-port; Prometheus /metrics wit
 
 A --config FILE (YAML or JSON) may set any of these options by its long name (dashes or
 underscores); flags given on the command line win. SIGTERM/SIGINT finish the requests in flight,
-then exit.
+then exit. SIGUSR1 drains: no new episodes (Reset answers UNAVAILABLE "draining", the gRPC health
+name palm.v1.Placement turns NOT_SERVING), the open ones are served until they end or expire, then
+the server exits 0.
 """
 
 EPILOG = """\
@@ -79,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     add(eps, "max_subtasks", type=int, metavar="N")
     add(eps, "progress_threshold", type=float, metavar="PHI")
     add(eps, "min_subtask_steps", type=int, metavar="N")
+    many = p.add_argument_group("one replica of many (README \"Scaling out\")")
+    add(many, "replica_id", metavar="NAME")
     p.add_argument("--config", metavar="FILE", help="YAML or JSON file of the options above")
     add(p, "log_level", choices=["debug", "info", "warning", "error"])
     return p
@@ -125,16 +129,24 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("palm_server").info("event=signal signal=%s", signal.Signals(signum).name)
         stop.set()
 
+    drain = threading.Event()  # set by SIGUSR1; acted on by the loop below, not in the handler
+
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGUSR1, lambda signum, frame: drain.set())
     try:
         server.start()
     except OSError as exc:
         print(f"palm-serve: {exc}", file=sys.stderr)
         return 1
     print("palm-serve: serving " + " ".join(server.urls.values()), flush=True)
-    while not stop.wait(0.5):
-        pass
+    while not stop.wait(0.2):
+        if drain.is_set() and not server.core.draining:
+            logging.getLogger("palm_server").info("event=signal signal=SIGUSR1")
+            server.drain()
+        if server.drained():
+            logging.getLogger("palm_server").info("event=drained replica=%s", server.replica_id)
+            break
     server.stop(grace=10.0)
     return 0
 

@@ -44,6 +44,9 @@ class ServerConfig(BaseModel):
     # subtask tracking
     progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask")
     min_subtask_steps: int = Field(1, ge=1, description="Acts an episode spends in a subtask before it may advance")
+    # running as one replica of many
+    replica_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_:-]{1,64}$", description="this replica's name, "
+                                   "the prefix of the episode ids it makes (default: host name and port)")
     # logging
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log verbosity")
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from palm_client import codec
-from palm_client.errors import FailedPrecondition, Internal, InvalidArgument, PolicyError
+from palm_client.errors import FailedPrecondition, Internal, InvalidArgument, PolicyError, Unavailable
 from palm_server import __version__
 from palm_server.batcher import Job, MicroBatcher
 from palm_server.config import ServerConfig
@@ -69,6 +69,8 @@ class PolicyCore:
                                     capacity=self.store.open_count)
         self.cameras = [(name, int(h), int(w)) for name, h, w in self.spec.cameras]
         self.ready = False
+        self.replica_id = ""
+        self.draining = False
         self.metadata = self._build_metadata()
 
     # ------------------------------------------------------------ lifecycle
@@ -83,6 +85,37 @@ class PolicyCore:
         """Finish the queued requests, then stop the model worker."""
         self.ready = False
         self.batcher.close(timeout)
+
+    # ------------------------------------------------------------ one replica of many
+    def set_replica_id(self, name: str) -> None:
+        """Name this replica: server-chosen episode ids become `NAME.<random>`."""
+        self.replica_id = name
+        self.store.id_prefix = name + "."
+        self.metadata = self._build_metadata()
+
+    def drain(self) -> None:
+        """Open no new episodes (Reset and import answer UNAVAILABLE "draining"); serve the open ones."""
+        if not self.draining:
+            self.draining = True
+            log.info("event=drain replica=%s open=%d", self.replica_id, len(self.store))
+
+    def drained(self) -> bool:
+        """Draining, and every episode has ended or expired (the caller may stop the server)."""
+        if not self.draining:
+            return False
+        self.store.sweep()
+        return self.store.occupied() == 0
+
+    def _refuse_if_draining(self) -> None:
+        if self.draining:
+            raise Unavailable(f"draining: replica {self.replica_id!r} opens no new episodes; open it on another "
+                              "replica")
+
+    def load(self) -> dict[str, Any]:
+        """What a router or the client pool needs to place a new episode; cheap (no model work)."""
+        return {"replica_id": self.replica_id, "open_episodes": len(self.store),
+                "max_episodes": int(self.config.max_episodes), "queue_depth": self.batcher.depth(),
+                "draining": self.draining, "serving": self.ready and not self.draining}
 
     # ------------------------------------------------------------ GetMetadata
     def _build_metadata(self) -> dict[str, Any]:
@@ -117,6 +150,7 @@ class PolicyCore:
 
     def _reset(self, request: dict) -> Future:
         try:
+            self._refuse_if_draining()
             instruction = self._check_text(request.get("instruction", ""), "instruction")
             subtasks = [self._check_text(t, f"subtasks[{i}]") for i, t in enumerate(request.get("subtasks") or [])]
             if len(subtasks) > self.config.max_subtasks:

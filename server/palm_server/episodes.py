@@ -108,6 +108,7 @@ class EpisodeStore:
         self._open: OrderedDict[str, Episode] = OrderedDict()  # least recently used first
         self._closed: OrderedDict[str, str] = OrderedDict()    # id -> why it is gone
         self._reserved: set[str] = set()
+        self.id_prefix = ""  # "REPLICA." once the server knows its name: ids say where they were opened
 
     def __len__(self) -> int:
         with self.lock:
@@ -117,12 +118,17 @@ class EpisodeStore:
         """Open episodes, read without the lock (for the batcher, which must not wait on it)."""
         return len(self._open)
 
+    def occupied(self) -> int:
+        """Open episodes plus those being opened."""
+        with self.lock:
+            return len(self._open) + len(self._reserved)
+
     # -- opening: reserve an id (checks the cap), build the state elsewhere, then add
     def reserve(self, episode_id: str | None) -> str:
         with self.lock:
             self.sweep()
             if episode_id is None:
-                episode_id = uuid.uuid4().hex
+                episode_id = self.id_prefix + uuid.uuid4().hex
             elif not EPISODE_ID_RE.match(episode_id):
                 raise InvalidArgument(f"episode_id: expected 1-128 characters of [A-Za-z0-9_.:-], got {episode_id!r}")
             if episode_id in self._open or episode_id in self._reserved:

@@ -16,6 +16,8 @@ from palm_client.proto.palm.v1 import policy_pb2_grpc as pb_grpc
 from palm_server.core import PolicyCore
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
+# Health name a router checks before placing a new episode here: NOT_SERVING while draining
+PLACEMENT_HEALTH_NAME = "palm.v1.Placement"
 
 
 class _Servicer(pb_grpc.PolicyServiceServicer):
@@ -81,6 +83,12 @@ class GrpcTransport:
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
         for name in ("", SERVICE_NAME):
             self.health.set(name, status)
+        self.set_placement(serving and not self.core.draining)
+
+    def set_placement(self, open_to_new: bool) -> None:
+        """SERVING on PLACEMENT_HEALTH_NAME while this replica takes new episodes."""
+        status = health_pb2.HealthCheckResponse.SERVING if open_to_new else health_pb2.HealthCheckResponse.NOT_SERVING
+        self.health.set(PLACEMENT_HEALTH_NAME, status)
 
     def start(self) -> None:
         self.server.start()

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import re
+import socket
 import threading
 
 from palm_server.config import ServerConfig
@@ -25,6 +27,7 @@ class PolicyServer:
         self.metrics = ServerMetrics()
         self.core = PolicyCore(policy, self.config, self.metrics)
         self.grpc = self.zmq = self.ws = None
+        self.replica_id = ""
         self.grpc_port = self.zmq_port = self.ws_port = self.metrics_port = 0
         self._stopped = threading.Event()
 
@@ -70,8 +73,10 @@ class PolicyServer:
         except BaseException:
             self.stop(grace=0)
             raise
-        log.info("event=listening %s metrics_port=%s", " ".join(f"{k}={v}" for k, v in self.urls.items()),
-                 self.metrics_port or "off")
+        self.replica_id = c.replica_id or default_replica_id(self.grpc_port or self.zmq_port or self.ws_port)
+        self.core.set_replica_id(self.replica_id)
+        log.info("event=listening replica=%s %s metrics_port=%s", self.replica_id,
+                 " ".join(f"{k}={v}" for k, v in self.urls.items()), self.metrics_port or "off")
         if warmup:
             self.warmup()
         return self
@@ -92,6 +97,16 @@ class PolicyServer:
         if self.zmq:
             self.zmq.serving = True
         log.info("event=serving %s", " ".join(self.urls.values()))
+
+    def drain(self) -> None:
+        """Open no new episodes here (routers see NOT_SERVING on the placement health name); serve the
+        open ones. `drained()` turns true once they have all ended or expired."""
+        self.core.drain()
+        if self.grpc:
+            self.grpc.set_placement(False)
+
+    def drained(self) -> bool:
+        return self.core.drained()
 
     def stop(self, grace: float = 5.0) -> None:
         """Refuse new requests, finish those in flight (up to `grace` s each transport), stop the worker."""
@@ -116,3 +131,9 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.stop(grace=1.0)
+
+
+def default_replica_id(port: int) -> str:
+    """HOST-PORT, with the host name's characters outside [A-Za-z0-9_-] (its dots) made dashes."""
+    host = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:48] or "palm"
+    return f"{host}-{port}"
