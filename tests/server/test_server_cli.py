@@ -123,3 +123,50 @@ def test_a_port_in_use_is_named(policy, field):
         ports = {"grpc_port": 0, "zmq_port": 0, "ws_port": 0, field: busy.getsockname()[1]}
         with pytest.raises(OSError, match=f"{field}: could not listen on 127.0.0.1:{ports[field]}"):
             PolicyServer(policy, ServerConfig(log_level="warning", **ports)).start()
+
+
+def _placement_health(port: int) -> str:
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from palm_server.grpc_transport import PLACEMENT_HEALTH_NAME
+
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+        reply = health_pb2_grpc.HealthStub(channel).Check(
+            health_pb2.HealthCheckRequest(service=PLACEMENT_HEALTH_NAME), timeout=5)
+    return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+
+
+def test_sigusr1_drains_then_exits_0_when_the_last_episode_ends(make_obs):
+    grpc_port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--preset", "tiny", "--random-init",
+                             "--grpc-port", str(grpc_port), "--zmq-port", "0", "--replica-id", "r7"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        client = PolicyClient.connect(f"grpc://127.0.0.1:{grpc_port}", wait_s=90)
+        end = time.monotonic() + 90
+        while client.health() != "SERVING":
+            assert time.monotonic() < end and proc.poll() is None
+            time.sleep(0.1)
+        assert _placement_health(grpc_port) == "SERVING"
+        ep = client.reset("put the pineapple on the white plate")
+        assert ep.episode_id.startswith("r7.")
+        proc.send_signal(signal.SIGUSR1)
+        end = time.monotonic() + 10
+        while _placement_health(grpc_port) != "NOT_SERVING":
+            assert time.monotonic() < end
+            time.sleep(0.1)
+        with pytest.raises(errors.Unavailable, match="draining"):
+            client.reset("a new episode goes elsewhere")
+        assert client.health() == "SERVING"  # the open episode is still served
+        assert ep.act(*make_obs(0)).actions.shape == (3, 7)
+        assert proc.poll() is None
+        ep.end()
+        assert proc.wait(30) == 0
+        err = proc.communicate()[1]
+        assert "event=drain replica=r7 open=1" in err and "event=drained replica=r7" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
