@@ -2,7 +2,7 @@
 
 Runs N seeded episodes (episode i uses seed SEED+i: scene layout, perturbation steps, policy
 noise) through a running server (--server URL), a server it starts itself (--ckpt DIR, or
---random-init PRESET), or the scripted expert (--policy expert, a check of the harness). Each
+--preset PRESET --random-init), or the scripted expert (--policy expert, a check of the harness). Each
 episode ends when the simulator's detectors report every subtask done, after --max-steps, or when
 the server declares the episode done (the policy's own decision to stop; --no-stop-on-done runs on).
 
@@ -11,8 +11,8 @@ Reports, in --out DIR (results.json, results.md, PNGs):
     k = 1..6, and Avg. Len. (the mean completed in a row);
   - failure-mode rates, Repeat / Skip / Premature Stop: the fraction of episodes with at least
     one event (detection rules in palm/eval/metrics.py);
-  - each --perturb condition beside the unperturbed one (the perturbation strikes twice per
-    episode at seeded random steps in [10, 120));
+  - each --perturb condition beside the unperturbed one (--perturb relocate: the perturbation
+    strikes twice per episode at seeded random steps in [10, 120), the paper's protocol);
   - predicted against true progress per episode (true progress: the training labels' keyframe
     anchors, recomputed from the roll-out), with its MAE and Pearson r.
 
@@ -31,54 +31,60 @@ import time
 from pathlib import Path
 
 from palm.eval.report import markdown, write_report
-from palm.eval.rollout import PERTURBATIONS, EvalOptions, run_episode
+from palm.eval.rollout import EpisodeOptions, run_episode
+from palm.sim.perturb import SPEC_HELP, Perturbation, parse_perturbations
+from palm_client.contract import IMAGE_SIZE
+from palm_client.usage import ArgumentParser, UsageError, at_least, connect, lower_choice, run_cli
 
+PROG = "palm-eval"
 EPILOG = """\
 examples:
   palm-eval --ckpt runs/fruit/ckpt --episodes 100 --out out/eval
-  palm-eval --server grpc://127.0.0.1:50051 --episodes 20 --perturb relocate,lighting,distractors
+  palm-eval --server grpc://127.0.0.1:50051 --episodes 20 --perturb relocate --perturb lighting --perturb distractors
   palm-eval --ckpt runs/fruit-noprog/ckpt --no-progress --episodes 100 --out out/eval-noprog
-  palm-eval --random-init tiny --episodes 2 --max-steps 40      # smoke test of the whole loop
-  palm-eval --policy expert --episodes 20                       # the harness on the expert
+  palm-eval --preset tiny --random-init --episodes 2 --max-steps 40    # smoke test of the whole loop
+  palm-eval --policy expert --episodes 20                             # the harness on the expert
 """
 
 
-def _perturbs(text: str) -> list[str]:
-    out = []
-    for k in (s.strip() for s in text.split(",")):
-        k = "distractors" if k == "distractor" else k
-        if k not in PERTURBATIONS:
-            raise argparse.ArgumentTypeError(f"--perturb: expected a comma list of {', '.join(PERTURBATIONS)}, got {k!r}")
-        out.append(k)
-    return out
+def _perturb_arg(text: str) -> list[Perturbation]:
+    try:
+        return parse_perturbations(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="palm-eval", description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(prog=PROG, description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_argument_group("policy (one of)")
     src.add_argument("--server", metavar="URL", help="a running server: grpc://HOST:PORT or zmq://HOST:PORT")
     src.add_argument("--ckpt", metavar="DIR", help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end")
-    src.add_argument("--random-init", metavar="PRESET", choices=["tiny", "paper"], help="start palm-serve --preset PRESET --random-init")
+    src.add_argument("--preset", choices=["tiny", "paper"], help="with --random-init: the model size preset")
+    src.add_argument("--random-init", nargs="?", const=True, default=None, metavar="PRESET",
+                     help="start palm-serve --preset PRESET --random-init (random weights; as in palm-serve, the preset "
+                          "comes from --preset; the older form --random-init PRESET still works)")
     src.add_argument("--policy", choices=["server", "expert"], default="server", help="'expert': the scripted expert, no server (default server)")
     src.add_argument("--serve-arg", action="append", default=[], metavar="ARG", help="extra argument for the started palm-serve (repeat), e.g. --serve-arg=--device=cuda")
     run = p.add_argument_group("episodes")
-    run.add_argument("--episodes", type=int, default=10, help="episodes per condition (default 10)")
-    run.add_argument("--workers", type=int, default=1,
+    run.add_argument("--episodes", type=at_least(1), default=10, help="episodes per condition (default 10)")
+    run.add_argument("--workers", type=at_least(1), default=1,
                      help="simulator processes running episodes in parallel, each with its own connection; the server "
                           "micro-batches their Acts (default 1)")
     run.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed + i (default 0)")
     run.add_argument("--variant", default="paper", help="task variant: paper (six subtasks), random, chain1..chain3 (default paper)")
-    run.add_argument("--max-steps", type=int, default=400, help="control steps per episode at 10 Hz (default 400)")
-    run.add_argument("--perturb", type=_perturbs, action="append", default=[], metavar="KINDS",
-                     help="also run each of these perturbations (comma list of relocate, lighting, distractors), each its own condition")
+    run.add_argument("--max-steps", type=at_least(1), default=400, help="control steps per episode at 10 Hz (default 400)")
+    run.add_argument("--perturb", type=_perturb_arg, action="append", default=[], metavar="KIND[@STEP]",
+                     help=f"also run this perturbation as its own condition beside the unperturbed one (repeatable, or a "
+                          f"comma list). {SPEC_HELP}")
     run.add_argument("--no-progress", action="store_true", help="the no-progress ablation: whole instruction, no subtask switching (see above)")
     run.add_argument("--no-stop-on-done", action="store_true", help="keep running after the server declares the episode done")
     run.add_argument("--replan", choices=["chunk", "step"], default="chunk", help="play whole chunks (default) or re-ask every step")
     run.add_argument("--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)")
-    run.add_argument("--encoding", choices=["raw", "jpeg", "png"], default="raw", help="image encoding on the wire (default raw)")
+    run.add_argument("--encoding", type=lower_choice(("raw", "jpeg", "png")), default="raw",
+                     help="image encoding on the wire: raw, jpeg or png (default raw)")
     out = p.add_argument_group("output")
     out.add_argument("--out", default="out/eval", help="output directory (default out/eval)")
-    out.add_argument("--plots", type=int, default=4, help="progress plots per condition (default 4)")
+    out.add_argument("--plots", type=at_least(0), default=4, help="progress plots per condition (default 4)")
     out.add_argument("--quiet", action="store_true", help="no per-episode lines")
     return p
 
@@ -99,9 +105,9 @@ def _init_worker(job: dict) -> None:
     _WORKER.update(env=env, client=client, opts=job["opts"])
 
 
-def _run_task(task: tuple[str, int]):
-    cond, seed = task
-    return run_episode(_WORKER["env"], seed, cond, _WORKER["opts"], _WORKER["client"])
+def _run_task(task: tuple[str, list[Perturbation], int]):
+    cond, perturbations, seed = task
+    return run_episode(_WORKER["env"], seed, _WORKER["opts"], _WORKER["client"], perturbations, condition=cond)
 
 
 def _close_worker() -> None:
@@ -112,43 +118,62 @@ def _close_worker() -> None:
     _WORKER.clear()
 
 
-def evaluate(args: argparse.Namespace) -> dict:
-    """Run every condition; returns the summary written to args.out."""
+def _serve_args(args: argparse.Namespace) -> list[str]:
+    """The palm-serve arguments of --ckpt or --random-init (and --serve-arg)."""
+    if args.ckpt:
+        return ["--ckpt", args.ckpt, *args.serve_arg]
+    return ["--preset", args.preset, "--random-init", *args.serve_arg]
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if isinstance(args.random_init, str):  # the older form --random-init PRESET
+        if args.random_init not in ("tiny", "paper"):
+            raise UsageError("--random-init", f"expected the preset tiny or paper, got {args.random_init!r}")
+        if args.preset and args.preset != args.random_init:
+            raise UsageError("--random-init", f"names preset {args.random_init}, --preset says {args.preset}")
+        args.preset, args.random_init = args.random_init, True
+    if args.random_init and not args.preset:
+        raise UsageError("--random-init", "needs a model size: add --preset tiny (or paper)")
+    if args.preset and not args.random_init:
+        raise UsageError("--preset", f"{args.preset} needs --random-init (or serve a checkpoint with --ckpt DIR)")
     started = [x for x in (args.server, args.ckpt, args.random_init) if x]
     if args.policy == "expert" and started:
-        raise SystemExit("palm-eval: --policy expert takes no --server/--ckpt/--random-init")
+        raise UsageError("--policy", "expert takes no --server/--ckpt/--random-init")
     if args.policy == "server" and len(started) != 1:
-        raise SystemExit("palm-eval: give exactly one of --server URL, --ckpt DIR or --random-init PRESET (or --policy expert)")
-    if args.episodes < 1 or args.workers < 1:
-        raise SystemExit(f"palm-eval: --episodes and --workers expected >= 1, got {args.episodes} and {args.workers}")
-    conditions = ["none"] + [k for group in args.perturb for k in group if k != "none"]
-    conditions = list(dict.fromkeys(conditions))
+        raise UsageError(None, "give exactly one of --server URL, --ckpt DIR or --preset PRESET --random-init "
+                               "(or --policy expert)")
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    """Run every condition; returns the summary written to args.out."""
+    _check_args(args)
+    specs = {p.label: [p] for group in args.perturb for p in group}
+    conditions = {"none": [], **specs}
     out = Path(args.out)
-    opts = EvalOptions(max_steps=args.max_steps, variant=args.variant, progress=not args.no_progress,
-                       stop_on_done=not (args.no_stop_on_done or args.no_progress), replan=args.replan,
-                       ensemble=args.ensemble, encoding=args.encoding)
+    opts = EpisodeOptions(max_steps=args.max_steps, variant=args.variant, progress=not args.no_progress,
+                          stop_on_done=not (args.no_stop_on_done or args.no_progress), replan=args.replan,
+                          ensemble=args.ensemble)
     server = client = None
     name, url = "scripted expert", None
     try:
         if args.policy == "server":
-            from palm_client import PolicyClient
-
             url = args.server
             if not url:
-                from palm.eval.server import ServerProcess
+                from palm_client.serve_process import ServeProcess
 
-                serve = ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.random_init, "--random-init"]
-                server = ServerProcess([*serve, *args.serve_arg], out / "server.log").start()
+                print(f"{PROG}: starting palm-serve {' '.join(_serve_args(args))} (log: {out / 'server.log'})",
+                      file=sys.stderr, flush=True)
+                server = ServeProcess(_serve_args(args), out / "server.log").start()
                 url = server.url
-            client = PolicyClient.connect(url, wait_s=60.0, encoding=args.encoding)
+            client = connect(url, 60.0, prog=PROG, encoding=args.encoding)
             m = client.metadata
             name = f"{m.get('model_name', 'PALM')} ({m.get('preset', '?')}, {str(m.get('checkpoint_hash', ''))[:12]})"
-            size = int(client.cameras.get("base", (128, 128))[0])
+            size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])
         else:
-            size = 128
+            size = IMAGE_SIZE
         job = {"url": url if args.policy == "server" else None, "encoding": args.encoding, "size": size, "variant": args.variant,
                "max_steps": args.max_steps, "opts": opts}
-        tasks = [(cond, args.seed + i) for cond in conditions for i in range(args.episodes)]
+        tasks = [(cond, specs_, args.seed + i) for cond, specs_ in conditions.items() for i in range(args.episodes)]
         logs: dict[str, list] = {cond: [] for cond in conditions}
         t0 = time.perf_counter()
         pool = mp.get_context("spawn").Pool(args.workers, _init_worker, (job,)) if args.workers > 1 else None
@@ -169,7 +194,8 @@ def evaluate(args: argparse.Namespace) -> dict:
                 pool.join()
             else:
                 _close_worker()
-        meta = {"policy_name": name, "policy": args.policy, "server": args.server, "ckpt": args.ckpt, "random_init": args.random_init,
+        meta = {"policy_name": name, "policy": args.policy, "server": args.server, "ckpt": args.ckpt,
+                "random_init": args.preset if args.random_init else None,
                 "episodes": args.episodes, "seed": args.seed, "variant": args.variant, "max_steps": args.max_steps,
                 "no_progress": args.no_progress, "stop_on_done": opts.stop_on_done, "replan": args.replan,
                 "image_size": size, "workers": args.workers, "wall_s": round(time.perf_counter() - t0, 1), "command": sys.argv}
@@ -178,16 +204,20 @@ def evaluate(args: argparse.Namespace) -> dict:
         if client is not None:
             client.close()
         if server is not None:
-            server.stop()
+            server.close()
     return summary
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     summary = evaluate(args)
     print(markdown(summary))
     print(f"wrote {Path(args.out) / 'results.json'}, results.md and {len(summary['files'])} PNGs")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(PROG, _main, argv)
 
 
 if __name__ == "__main__":

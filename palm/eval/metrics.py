@@ -2,8 +2,9 @@
 
 Pure functions over `EpisodeLog`s (plain numpy), so the rules are testable on hand-built logs.
 
-The paper's table (Table "Real-world experimental results"): the share of episodes that completed
-at least k subtasks in a row, k = 1..K, and Avg. Len., the mean number completed in a row.
+The paper's table (Table "Real-world experimental results"), the share of episodes that completed
+at least k subtasks in a row and Avg. Len., is `palm_client.chain.chain_table` (shared with
+palm-sim and the CALVIN adapter).
 
 Failure modes (the paper's Table "Quantifying real-robot failure modes"; a rate is the fraction
 of episodes with at least one event). Detection rules, on the simulator's ground truth:
@@ -39,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from palm.data.labels import stage_progress
+from palm_client.contract import GRIPPER_THRESHOLD
 
 REPEAT_GRASPS = 3
 JITTER_WINDOW = 20
@@ -91,25 +93,6 @@ class EpisodeLog:
 
 
 # ---------------------------------------------------------------------------------------------
-# The paper's table
-# ---------------------------------------------------------------------------------------------
-
-
-def chain_table(completed: Sequence[int], num_subtasks: int) -> dict[str, Any]:
-    """{"in_a_row": {k: share with >= k done}, "avg_len": mean done, "episodes": n}."""
-    done = np.asarray(completed, dtype=np.int64)
-    if done.size == 0:
-        raise ValueError("completed: expected at least one episode")
-    if done.min() < 0 or done.max() > num_subtasks:
-        raise ValueError(f"completed: expected values in [0, {num_subtasks}], got [{done.min()}, {done.max()}]")
-    return {
-        "in_a_row": {k: float(np.mean(done >= k)) for k in range(1, num_subtasks + 1)},
-        "avg_len": float(done.mean()),
-        "episodes": int(done.size),
-    }
-
-
-# ---------------------------------------------------------------------------------------------
 # Failure modes
 # ---------------------------------------------------------------------------------------------
 
@@ -139,7 +122,7 @@ def repeat_events(log: EpisodeLog) -> list[dict[str, Any]]:
             ev.append({"rule": "R1", "step": t, "fruit": fruit})
     # A perturbation spoils the attempt under way: R2 and R3 start counting afresh after one.
     perturbed = sorted(int(e["step"]) for e in log.events)
-    g = np.asarray(log.gripper) >= 0.5  # R2: close -> open cycles within one incomplete subtask
+    g = np.asarray(log.gripper) >= GRIPPER_THRESHOLD  # R2: close -> open cycles within one incomplete subtask
     cycles, since = 0, (-1, -1)
     for t in range(1, len(g)):
         key = (int(log.subtask[t]), sum(p <= t for p in perturbed))
@@ -183,7 +166,7 @@ def premature_stop_events(log: EpisodeLog) -> list[dict[str, Any]]:
     ev: list[dict[str, Any]] = []
     end = log.completion_steps[-1] if log.success else log.num_steps
     tcp = np.asarray(log.tcp, dtype=np.float64)[: end + 1]
-    g = np.asarray(log.gripper)[: end + 1] >= 0.5
+    g = np.asarray(log.gripper)[: end + 1] >= GRIPPER_THRESHOLD
     if len(tcp) > 1:
         still = (np.linalg.norm(np.diff(tcp, axis=0), axis=1) < STILL_MOVE) & (g[1:] == g[:-1])
         run = 0
@@ -238,7 +221,7 @@ def true_progress(log: EpisodeLog) -> np.ndarray:
     if not ends:
         return out
     starts = [0] + [e + 1 for e in ends[:-1]]
-    g = np.asarray(log.gripper) >= 0.5
+    g = np.asarray(log.gripper) >= GRIPPER_THRESHOLD
     anchors: list[list[tuple[int, float]]] = []
     for s, (a, e) in enumerate(zip(starts, ends)):
         kf: list[tuple[int, float]] = []

@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 
 from palm.data.format import json_default
-from palm.eval.metrics import EpisodeLog, chain_table, failure_modes, failure_rates, progress_error, true_progress
+from palm.eval.metrics import EpisodeLog, failure_modes, failure_rates, progress_error, true_progress
+from palm_client.chain import chain_table
 
 
 def summarize(logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mapping[str, Any]) -> dict[str, Any]:

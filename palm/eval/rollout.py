@@ -1,47 +1,37 @@
-"""One closed-loop evaluation episode in the fruit-table simulator, logged for the metrics.
+"""The closed-loop episode runner over the fruit table: palm-sim and palm-eval both run on it.
 
 The policy is a PALM server reached through `palm_client` (chunks played by its
-`ChunkExecutor`), or the scripted expert (`policy=None`), which checks the harness and the
-failure detectors against behaviour known to be right.
+`ChunkExecutor`), or the scripted expert (`client=None`), which checks the harness and the
+failure detectors against behaviour known to be right. Perturbations strike on the schedule of
+`palm.sim.perturb`; an `EpisodeRecorder` (palm-sim --record) gets every step's cameras and curves.
+Torch-free: it imports palm_client and palm.sim only.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from palm.eval.metrics import EpisodeLog
-
-PERTURBATIONS = ("relocate", "lighting", "distractors")
-PERTURB_EVENTS = 2  # the paper injects each perturbation twice per episode
-PERTURB_WINDOW = (10, 120)  # ... at random control steps in this range
+from palm.sim.perturb import Perturbation, apply_perturbation, perturbation_schedule
+from palm_client.contract import GRIPPER_INDEX, gripper_closed
 
 
 @dataclass
-class EvalOptions:
-    """How episodes run. `progress=False` is the no-progress ablation (see palm/eval/cli.py)."""
+class EpisodeOptions:
+    """How episodes run. `progress=False` is the no-progress ablation (see palm/eval/cli.py): the
+    server gets the whole instruction and no subtask list."""
 
     max_steps: int = 400
     variant: str = "paper"
     progress: bool = True
-    stop_on_done: bool = True
+    stop_on_done: bool = True  # end when the server declares the episode done
     replan: str = "chunk"
     ensemble: bool = False
-    encoding: str = "raw"
-
-
-def perturbation_schedule(kind: str, seed: int) -> list[tuple[int, str]]:
-    """Where the `kind` perturbation strikes in episode `seed`: PERTURB_EVENTS distinct steps."""
-    if kind == "none":
-        return []
-    if kind not in PERTURBATIONS:
-        raise ValueError(f"perturbation: expected one of {['none', *PERTURBATIONS]}, got {kind!r}")
-    rng = np.random.default_rng([seed, 7331])
-    steps = rng.choice(np.arange(*PERTURB_WINDOW), size=PERTURB_EVENTS, replace=False)
-    return [(int(s), kind) for s in sorted(steps)]
 
 
 def _held_fruit(env: Any) -> str | None:
@@ -54,25 +44,17 @@ def _held_fruit(env: Any) -> str | None:
     return None
 
 
-def _perturb(env: Any, kind: str, remaining: int) -> Any:
-    """One perturbation event; distractors are shared out so that every event adds some."""
-    if kind == "distractors":
-        from palm.sim.scene import DISTRACTORS
-
-        parked = sum(1 for d in DISTRACTORS if env.data.xpos[env.model.body(d.name).id][2] < -0.1)
-        return env.add_distractors(n=max(1, -(-parked // remaining)))
-    return env.perturb(kind)
-
-
-def run_episode(env: Any, seed: int, condition: str, opts: EvalOptions, client: Any = None) -> EpisodeLog:
-    """Reset `env` with `seed`, run the policy until success, the step budget, or (with
-    `opts.stop_on_done`) the server's episode_done; returns the per-step log."""
+def run_episode(env: Any, seed: int, opts: EpisodeOptions, client: Any = None,
+                perturbations: Sequence[Perturbation] = (), condition: str = "none",
+                recorder: Any = None) -> EpisodeLog:
+    """Reset `env` with `seed`, run the policy until every subtask is done, the step budget ends,
+    or (with `opts.stop_on_done`) the server says episode_done; returns the per-step log."""
     from palm.sim.expert import ScriptedExpert
 
     t0 = time.perf_counter()
-    obs, _ = env.reset(seed=seed, options={"variant": opts.variant})
+    obs, info = env.reset(seed=seed, options={"variant": opts.variant})
     variant = env.variant
-    schedule = perturbation_schedule(condition, seed)
+    schedule = perturbation_schedule(perturbations, seed)
     expert = executor = episode = None
     if client is None:
         expert = ScriptedExpert(env, seed)
@@ -90,28 +72,33 @@ def run_episode(env: Any, seed: int, condition: str, opts: EvalOptions, client: 
         for t in range(opts.max_steps):
             for j, (step, kind) in enumerate(schedule):
                 if step == t:
-                    ev = _perturb(env, kind, len(schedule) - j)
+                    ev = apply_perturbation(env, kind, schedule, j)
                     events.append({"kind": ev.kind, "step": ev.step, **ev.detail})
-                    obs = {**obs, "state": env.state(), **({"images": env.images()} if env.render_images else {})}
+                    if recorder is not None:
+                        recorder.mark(ev.step, kind)
+                    obs = env.observe()
             tcp.append(obs["state"][:3].copy())
             held.append(_held_fruit(env))
             sub.append(env.subtask_index)
+            progress = subtask_pred = None
             if executor is None:
                 action = expert.act()
-                pred.append(np.nan)
-                srv.append(-1)
             else:
                 action = executor.step(obs["images"], obs["state"])
                 k = 0 if executor.acts != acts else k + 1  # position of this tick in its chunk
                 acts = executor.acts
                 r = executor.last
-                pred.append(float(r.progress[min(k, len(r.progress) - 1)]))
-                srv.append(int(r.subtask_index))
+                progress, subtask_pred = float(r.progress[min(k, len(r.progress) - 1)]), int(r.subtask_index)
                 if r.episode_done and server_done is None:
                     server_done = t
-            grip.append(float(action[6] >= 0.5))
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or (opts.stop_on_done and server_done is not None):
+            pred.append(np.nan if progress is None else progress)
+            srv.append(-1 if subtask_pred is None else subtask_pred)
+            if recorder is not None:
+                recorder.add(obs.get("images"), env.subtask_index, len(variant.subtasks),
+                             info["subtask_instruction"], progress, subtask_pred)
+            grip.append(float(gripper_closed(action[GRIPPER_INDEX])))
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated or (opts.stop_on_done and server_done is not None):
                 break
     finally:
         if episode is not None:
@@ -119,6 +106,10 @@ def run_episode(env: Any, seed: int, condition: str, opts: EvalOptions, client: 
                 episode.end()
             except Exception:  # the result stands even if the server already dropped the episode
                 pass
+    if recorder is not None and expert is not None:  # the expert has no progress of its own: show the labels
+        from palm.sim import progress_labels
+
+        recorder.progress = list(progress_labels(np.array(recorder.subtask_true), expert.keyframes))
     return EpisodeLog(
         seed=seed,
         condition=condition,

@@ -18,9 +18,9 @@ from palm.sim.scene import (CONTAINER_BY_NAME, CONTAINERS, DISTRACTOR_PARK, DIST
                             FINGER_TRAVEL, FRUIT_BY_NAME, FRUITS, JOINT_NAMES, build_mjcf)
 from palm.sim.task import (PAPER_VARIANT, STABLE_STEPS, SceneIndex, TaskVariant, pick_done,
                            place_done, variant_from_name)
+from palm_client.contract import CAMERA_NAMES, CONTROL_HZ, GRIPPER_INDEX, IMAGE_SIZE, gripper_closed
 
-CAMERAS = ("base", "wrist")
-CONTROL_HZ = 10.0
+CAMERAS = CAMERA_NAMES
 PHYSICS_DT = 0.002
 SUBSTEPS = int(round(1.0 / CONTROL_HZ / PHYSICS_DT))
 
@@ -70,7 +70,7 @@ class FruitTableEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(CONTROL_HZ)}
 
-    def __init__(self, image_size: int = 128, render_images: bool = True,
+    def __init__(self, image_size: int = IMAGE_SIZE, render_images: bool = True,
                  variant: str | TaskVariant = "paper", max_steps: int = 400,
                  render_mode: str | None = "rgb_array"):
         if image_size < 16:
@@ -196,7 +196,7 @@ class FruitTableEnv(gym.Env):
             raise ValueError(f"action: expected 7 finite floats (dxyz, drpy, gripper), got {a!r}")
         dpos = np.clip(a[:3], -MAX_DELTA_POS, MAX_DELTA_POS)
         drot = np.clip(a[3:6], -MAX_DELTA_ROT, MAX_DELTA_ROT)
-        self.gripper_closed = bool(a[6] >= 0.5)
+        self.gripper_closed = gripper_closed(a[GRIPPER_INDEX])
         measured_pos, _ = self.tcp_pose()
         target = np.clip(self.target_pos + dpos, WORKSPACE_LOW, WORKSPACE_HIGH)
         self.target_pos = measured_pos + np.clip(target - measured_pos, -MAX_TARGET_LEAD, MAX_TARGET_LEAD)

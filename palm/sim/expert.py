@@ -16,6 +16,7 @@ from palm.sim.arm import wrap_angle
 from palm.sim.env import FruitTableEnv
 from palm.sim.scene import CONTAINER_BY_NAME, FRUIT_BY_NAME
 from palm.sim.task import is_grasped
+from palm_client.contract import EXPERT_SEED_OFFSET
 
 REACHED = 0.006  # metres
 YAW_REACHED = 0.06  # radians
@@ -32,7 +33,7 @@ class ScriptedExpert:
     def reset(self, seed: int | None = None) -> None:
         if seed is not None:
             self.seed = int(seed)
-        rng = np.random.default_rng(self.seed + 7919)
+        rng = np.random.default_rng(self.seed + EXPERT_SEED_OFFSET)
         self.rng = rng
         self.speed = float(rng.uniform(0.038, 0.05))  # metres per control step, far from goals
         self.hover = float(rng.uniform(0.14, 0.17))

@@ -19,6 +19,20 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):  # PyOpenGL needs the same head
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from palm_client.usage import UsageError  # noqa: E402
+
+GL_HELP = ("install the system GL libraries (Debian/Ubuntu: apt-get install libegl1 libgl1; Mesa renders on the CPU) "
+           "or choose another backend: MUJOCO_GL=egl (headless, default), osmesa (libosmesa6) or glfw (a display)")
+
+
+class GLUnavailable(UsageError):
+    """No OpenGL context for offscreen rendering: one line naming the packages and MUJOCO_GL choices."""
+
+    def __init__(self, cause: BaseException):
+        backend = os.environ.get("MUJOCO_GL", "egl")
+        reason = (str(cause).strip().splitlines() or [type(cause).__name__])[0][:160]
+        super().__init__(f"MUJOCO_GL={backend}", f"cannot render offscreen ({type(cause).__name__}: {reason}); {GL_HELP}")
+
 # Scene flags that cost time and do not read at 128 px.
 _OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
               mujoco.mjtRndFlag.mjRND_SKYBOX)
@@ -34,7 +48,7 @@ def _gl_context_class():
     elif backend == "glfw":
         from mujoco.glfw import GLContext
     else:
-        raise ValueError(f"MUJOCO_GL: expected egl, osmesa or glfw, got {backend!r}")
+        raise UsageError("MUJOCO_GL", f"expected egl, osmesa or glfw, got {backend!r}")
     return GLContext
 
 
@@ -54,9 +68,14 @@ class FrameRenderer:
         self.model = model
         self.cameras = tuple(cameras)
         self.size = size
-        self._gl = _gl_context_class()(model.vis.global_.offwidth, model.vis.global_.offheight)
-        self._gl.make_current()
-        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        try:
+            self._gl = _gl_context_class()(model.vis.global_.offwidth, model.vis.global_.offheight)
+            self._gl.make_current()
+            self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        except UsageError:
+            raise
+        except Exception as exc:  # ImportError, RuntimeError, mujoco.FatalError, PyOpenGL's errors
+            raise GLUnavailable(exc) from exc
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._scene = mujoco.MjvScene(model, maxgeom=2000)
         for flag in _OFF_FLAGS:

@@ -10,6 +10,7 @@ import threading
 
 from pydantic import ValidationError
 
+from palm_client.contract import READY_PREFIX
 from palm_server.config import ServerConfig
 
 DESCRIPTION = """\
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"palm-serve: {exc}", file=sys.stderr)
         return 1
-    print("palm-serve: serving " + " ".join(server.urls.values()), flush=True)
+    print(f"{READY_PREFIX} " + " ".join(server.urls.values()), flush=True)
     while not stop.wait(0.2):
         if drain.is_set() and not server.core.draining:
             logging.getLogger("palm_server").info("event=signal signal=SIGUSR1")

@@ -10,7 +10,6 @@ server is stopped when the block ends.
 from __future__ import annotations
 
 import contextlib
-import socket
 from typing import Iterator
 
 from palm_server.config import ServerConfig
@@ -28,10 +27,3 @@ def running_server(policy, warmup: bool = True, **overrides) -> Iterator[PolicyS
         yield server
     finally:
         server.stop(grace=2.0)
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A port that was free a moment ago (for servers started in another process)."""
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]

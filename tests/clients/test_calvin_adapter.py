@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from palm_client import PolicyClient
-from palm_client.harness.calvin_adapter import (PalmCalvinModel, calvin_images, calvin_rollout, calvin_state,
-                                                chain_stats, format_chain_table, goal_text, run_chain,
-                                                to_calvin_action)
+from palm_client.chain import chain_table, format_chain_table
+from palm_client.harness.calvin_adapter import (CHAIN_LEN, PalmCalvinModel, calvin_images, calvin_rollout,
+                                                calvin_state, goal_text, run_chain, to_calvin_action)
 
 REL_POS, REL_ORN = 0.05, 0.25  # the fruit table's per-step limits play CALVIN's max_rel_pos / max_rel_orn
 
@@ -68,19 +68,14 @@ def test_goal_forms():
         goal_text(np.zeros(384))
 
 
-def test_chain_stats_and_table():
-    stats = chain_stats([5, 0, 2, 3, 5, 1])
-    np.testing.assert_allclose(stats["success_rates"], [5 / 6, 4 / 6, 3 / 6, 2 / 6, 2 / 6])
-    assert stats["avg_len"] == pytest.approx(16 / 6)
-    from palm.eval.metrics import chain_table  # the evaluator's own metric agrees
-
-    ref = chain_table([5, 0, 2, 3, 5, 1], 5)
-    assert list(ref["in_a_row"].values()) == pytest.approx(stats["success_rates"])
-    assert ref["avg_len"] == pytest.approx(stats["avg_len"])
-    table = format_chain_table(stats)
-    assert "Avg. Len." in table and "83.3%" in table and "2.67" in table
-    with pytest.raises(ValueError, match=r"lengths: expected values in \[0, 5\]"):
-        chain_stats([6])
+def test_chain_table_of_calvin_chains():
+    stats = chain_table([5, 0, 2, 3, 5, 1], CHAIN_LEN)
+    np.testing.assert_allclose(list(stats["in_a_row"].values()), [5 / 6, 4 / 6, 3 / 6, 2 / 6, 2 / 6])
+    assert stats["avg_len"] == pytest.approx(16 / 6) and stats["all_done"] == pytest.approx(2 / 6)
+    table = format_chain_table(stats, unit="chains")
+    assert "Avg. Len." in table and "83.3%" in table and "2.67" in table and "6 chains" in table
+    with pytest.raises(ValueError, match=r"completed: expected values in \[0, 5\]"):
+        chain_table([6], CHAIN_LEN)
     attempted = []
     assert run_chain(["a", "b", "c", "d", "e"], lambda s: attempted.append(s) or s != "c") == 2
     assert attempted == ["a", "b", "c"]  # nothing after the first failure
@@ -167,8 +162,8 @@ def test_chain_protocol_on_fruit_table_chains():
         assert model.resets == (5 if stall is None else 3)  # reset before each subtask tried
         env.env.close()
     assert lengths == [5, 2]
-    stats = chain_stats(lengths)
-    assert stats["success_rates"] == [1.0, 1.0, 0.5, 0.5, 0.5] and stats["avg_len"] == 3.5
+    stats = chain_table(lengths, CHAIN_LEN)
+    assert list(stats["in_a_row"].values()) == [1.0, 1.0, 0.5, 0.5, 0.5] and stats["avg_len"] == 3.5
 
 
 def test_palm_model_over_a_real_server_in_calvins_rollout(palm_serve):

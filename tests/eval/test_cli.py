@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("mujoco")
 
 from palm.eval.cli import main
-from palm.eval.server import ServerProcess
+from palm_client.serve_process import ServeProcess
 
 
 def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
@@ -32,7 +32,7 @@ def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
 def live_server(tmp_path_factory):
     """A real palm-serve --preset tiny --random-init on a free port (stopped after the module)."""
     log = tmp_path_factory.mktemp("srv") / "server.log"
-    with ServerProcess(["--preset", "tiny", "--random-init"], log) as srv:
+    with ServeProcess(["--preset", "tiny", "--random-init"], log) as srv:
         yield srv
 
 
@@ -57,7 +57,7 @@ def test_no_progress_ablation_against_a_live_server(live_server, tmp_path):
 
 def test_starts_and_stops_its_own_server(tmp_path):
     out = tmp_path / "ev"
-    assert main(["--random-init", "tiny", "--episodes", "1", "--max-steps", "6", "--out", str(out), "--quiet"]) == 0
+    assert main(["--preset", "tiny", "--random-init", "--episodes", "1", "--max-steps", "6", "--out", str(out), "--quiet"]) == 0
     log = (out / "server.log").read_text()
     assert "serving" in log and "event=stopped" in log
 
@@ -65,10 +65,10 @@ def test_starts_and_stops_its_own_server(tmp_path):
 def test_help_and_argument_errors():
     r = subprocess.run([sys.executable, "-m", "palm.eval.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "Avg. Len." in r.stdout and "--no-progress" in r.stdout and "Premature Stop" in r.stdout
-    with pytest.raises(SystemExit, match="exactly one of"):
-        main(["--episodes", "1"])
-    with pytest.raises(SystemExit):
+    assert main(["--episodes", "1"]) == 2
+    with pytest.raises(SystemExit) as exc:
         main(["--policy", "expert", "--perturb", "earthquake"])
+    assert exc.value.code == 2
 
 
 def test_ckpt_starts_palm_serve_on_a_checkpoint(tmp_path):

@@ -23,11 +23,14 @@ def make_log(T=60, subtask=None, held=None, gripper=None, tcp=None, completion=(
 
 
 def test_chain_table_known_answer():
-    t = M.chain_table([0, 2, 6, 3], 6)
+    from palm_client.chain import chain_table, format_chain_table
+
+    t = chain_table([0, 2, 6, 3], 6)
     assert t["in_a_row"] == {1: 0.75, 2: 0.75, 3: 0.5, 4: 0.25, 5: 0.25, 6: 0.25}
-    assert t["avg_len"] == pytest.approx(11 / 4) and t["episodes"] == 4
+    assert t["avg_len"] == pytest.approx(11 / 4) and t["episodes"] == 4 and t["all_done"] == 0.25
+    assert "75.0%" in format_chain_table(t) and "2.75" in format_chain_table(t)
     with pytest.raises(ValueError, match=r"completed: expected values in \[0, 6\]"):
-        M.chain_table([7], 6)
+        chain_table([7], 6)
 
 
 def test_clean_log_has_no_failures():
@@ -141,5 +144,5 @@ def test_palm_eval_is_torch_free():
     import subprocess
     import sys
 
-    code = "import sys, palm.eval.cli, palm.eval.rollout, palm.eval.report, palm.eval.server; assert 'torch' not in sys.modules"
+    code = "import sys, palm.eval.cli, palm.eval.sim_cli, palm.eval.rollout, palm.eval.report; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,7 +1,6 @@
 """palm-serve as a user runs it: --help, config files, the bare command, SIGTERM during an Act."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -12,7 +11,7 @@ import pytest
 
 from palm_client import PolicyClient, errors
 from palm_server.cli import build_parser, load_config
-from palm_server.testing import free_port
+from palm_client.serve_process import ServeProcess
 
 
 def test_help_reads_like_documentation():
@@ -63,52 +62,33 @@ def test_bare_palm_serve_serves_the_default_checkpoint_or_says_how():
     else:
         from palm.checkpoint import weights_hash
 
-        port = free_port()
-        proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--grpc-port", str(port), "--zmq-port", "0"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-        try:
-            client = PolicyClient.connect(f"grpc://127.0.0.1:{port}", wait_s=120)
-            assert client.metadata["checkpoint_hash"] == weights_hash(default_checkpoint_dir())
-            assert [c["name"] for c in client.metadata["cameras"]] == ["base", "wrist"]
-            client.close()
-        finally:
-            proc.terminate()
-            proc.wait(30)
+        with ServeProcess([], env={"OMP_NUM_THREADS": "1"}) as srv:
+            with PolicyClient.connect(srv.url) as client:
+                assert client.metadata["checkpoint_hash"] == weights_hash(default_checkpoint_dir())
+                assert [c["name"] for c in client.metadata["cameras"]] == ["base", "wrist"]
 
 
 def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
-    grpc_port, zmq_port = free_port(), free_port()
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--preset", "tiny", "--random-init",
-                             "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port), "--max-wait-ms", "2000"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        client = PolicyClient.connect(f"zmq://127.0.0.1:{zmq_port}", wait_s=90, timeout_s=1.0)
-        end = time.monotonic() + 90
-        while client.health() != "SERVING":
-            assert time.monotonic() < end and proc.poll() is None
-            time.sleep(0.1)
-        client.timeout_s = 20.0
+    with ServeProcess(["--preset", "tiny", "--random-init", "--max-wait-ms", "2000"],
+                      env={"OMP_NUM_THREADS": "1"}) as srv:
+        assert srv.ready_line.startswith("palm-serve: serving grpc://127.0.0.1:") and set(srv.urls) == {"grpc", "zmq"}
+        client = PolicyClient.connect(srv.urls["zmq"], timeout_s=20.0)
+        assert client.health() == "SERVING"  # the ready line comes after the warm-up
         ep = client.reset("put the pineapple on the white plate")
         client.reset("a second open episode makes the batcher wait max_wait_ms")
         box = {}
         t = threading.Thread(target=lambda: box.update(r=ep.act(*make_obs(0))))
         t.start()
         time.sleep(1.0)  # the Act now waits in the batcher (max_wait_ms 2000, two episodes open)
-        proc.send_signal(signal.SIGTERM)
+        srv.proc.send_signal(signal.SIGTERM)
         t.join(30)
         assert box["r"].actions.shape == (3, 7)  # answered, not dropped
-        assert proc.wait(30) == 0
-        out, err = proc.communicate()
-        assert "serving grpc://127.0.0.1:" in out
-        assert "event=signal signal=SIGTERM" in err and "event=stopped" in err
-        assert f"event=act episode={ep.episode_id} seq=0" in err
+        assert srv.proc.wait(30) == 0
+        log = srv.output()
+        assert "event=signal signal=SIGTERM" in log and "event=stopped" in log
+        assert f"event=act episode={ep.episode_id} seq=0" in log
         with pytest.raises(errors.DeadlineExceeded):
-            PolicyClient(f"zmq://127.0.0.1:{zmq_port}", timeout_s=0.3).health()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+            PolicyClient(srv.urls["zmq"], timeout_s=0.3).health()
 
 
 @pytest.mark.parametrize("field", ["grpc_port", "zmq_port", "ws_port"])

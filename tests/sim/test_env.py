@@ -104,7 +104,7 @@ def test_a_fresh_env_replays_the_same_episode(env):
 
 
 def test_the_sim_and_the_sim_loop_never_import_torch():
-    code = ("import sys, palm.sim, palm.sim.record, palm_client.harness.sim_loop; "
+    code = ("import sys, palm.sim, palm.sim.record, palm.eval.sim_cli; "
             "from palm.sim import FruitTableEnv; FruitTableEnv(image_size=32, render_images=False); "
             "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

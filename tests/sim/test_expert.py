@@ -1,10 +1,10 @@
 """The scripted expert through `palm-sim --policy expert` (no rendering: fast)."""
 
-from palm_client.harness import sim_loop
+from palm.eval import sim_cli
 
 
 def test_expert_completes_all_six_subtasks_on_95_percent_of_20_seeds(capsys):
-    summary = sim_loop.run(["--policy", "expert", "--episodes", "20", "--seed", "0"])
+    summary = sim_cli.run(["--policy", "expert", "--episodes", "20", "--seed", "0"])
     out = capsys.readouterr().out
     assert "subtasks in a row" in out
     assert summary["episodes"] == 20
@@ -15,7 +15,7 @@ def test_expert_completes_all_six_subtasks_on_95_percent_of_20_seeds(capsys):
 
 
 def test_expert_solves_random_variants():
-    summary = sim_loop.run(["--policy", "expert", "--episodes", "6", "--seed", "100", "--variant", "random",
+    summary = sim_cli.run(["--policy", "expert", "--episodes", "6", "--seed", "100", "--variant", "random",
                             "--quiet"])
     assert summary["all_done"] >= 5 / 6
     counts = {ep["subtask_count"] for ep in summary["episodes_detail"]}

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from palm.sim.scene import DISTRACTORS, FRUITS
-from palm_client.harness import sim_loop
+from palm.eval import sim_cli
 
 
 def _snapshot(env):
@@ -94,7 +94,7 @@ def test_distractors_appear_near_the_target_and_nothing_else_moves(scene):
 
 
 def test_palm_sim_injects_perturbations_at_the_given_steps(tmp_path):
-    summary = sim_loop.run(["--policy", "expert", "--episodes", "1", "--seed", "3", "--quiet",
+    summary = sim_cli.run(["--policy", "expert", "--episodes", "1", "--seed", "3", "--quiet",
                             "--perturb", "relocate@4", "--perturb", "lighting@6", "--perturb", "distractors@random"])
     events = summary["episodes_detail"][0]["events"]
     kinds = {e["kind"]: e["step"] for e in events}
@@ -103,6 +103,29 @@ def test_palm_sim_injects_perturbations_at_the_given_steps(tmp_path):
     assert summary["all_done"] == 1.0
 
 
-def test_bad_perturbation_flag_names_the_choices():
-    with pytest.raises(SystemExit):
-        sim_loop.build_parser().parse_args(["--perturb", "earthquake@3"])
+def test_bad_perturbation_flag_names_the_choices(capsys):
+    with pytest.raises(SystemExit) as exc:
+        sim_cli.build_parser().parse_args(["--perturb", "earthquake@3"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.count("\n") == 1
+    assert err.startswith("palm-sim: --perturb: kind must be one of relocate, lighting, distractors, got 'earthquake'")
+
+
+def test_one_perturbation_vocabulary_and_schedule():
+    from palm.sim.perturb import PERTURB_WINDOW, Perturbation, parse_perturbations, perturbation_schedule
+
+    specs = parse_perturbations("relocate,lighting@7, distractors@random")
+    assert [p.label for p in specs] == ["relocate", "lighting@7", "distractors@random"]
+    sched = perturbation_schedule(specs, seed=5)
+    assert sched == perturbation_schedule(specs, seed=5) != perturbation_schedule(specs, seed=6)
+    kinds = [k for _, k in sched]
+    assert kinds.count("relocate") == 2 and kinds.count("lighting") == 1 and kinds.count("distractors") == 1
+    assert (7, "lighting") in sched and sched == sorted(sched)
+    assert all(PERTURB_WINDOW[0] <= s < PERTURB_WINDOW[1] for s, k in sched if k != "lighting")
+    # KIND alone is the paper's protocol, at the steps palm-eval has always drawn for a seed
+    rng = np.random.default_rng([3, 7331])
+    assert perturbation_schedule([Perturbation("relocate")], 3) == [
+        (int(s), "relocate") for s in sorted(rng.choice(np.arange(*PERTURB_WINDOW), size=2, replace=False))]
+    for bad in ("relocate@soon", "earthquake"):
+        with pytest.raises(ValueError, match="KIND|kind must be one of"):
+            Perturbation.parse(bad)

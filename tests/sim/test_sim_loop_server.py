@@ -1,49 +1,26 @@
 """palm-sim against a real `palm-serve --preset tiny --random-init`, over gRPC and over ZeroMQ."""
 
 import json
-import shutil
-import socket
-import subprocess
-import sys
 
 import pytest
 
-from palm_client.harness import sim_loop
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from palm.eval import sim_cli
+from palm_client.serve_process import ServeProcess, free_port
 
 
 @pytest.fixture(scope="module")
 def server():
-    grpc_port, zmq_port = _free_port(), _free_port()
-    exe = shutil.which("palm-serve")  # the console script; the module when it is not on PATH
-    launcher = [exe] if exe else [sys.executable, "-c", "from palm_server.cli import main; raise SystemExit(main())"]
-    cmd = [*launcher, "--preset", "tiny", "--random-init", "--host", "127.0.0.1",
-           "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port), "--log-level", "warning"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        yield {"grpc": f"grpc://127.0.0.1:{grpc_port}", "zmq": f"zmq://127.0.0.1:{zmq_port}", "proc": proc}
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    with ServeProcess(["--preset", "tiny", "--random-init", "--log-level", "warning"],
+                      env={"OMP_NUM_THREADS": "1"}) as srv:
+        yield srv
 
 
 @pytest.mark.parametrize("transport", ["grpc", "zmq"])
 def test_palm_sim_runs_an_episode_against_palm_serve(server, transport, tmp_path, capsys):
-    if server["proc"].poll() is not None:
-        pytest.fail(f"palm-serve exited early: {server['proc'].stdout.read().decode()[-2000:]}")
-    summary = sim_loop.run(["--server", server[transport], "--episodes", "1", "--seed", "1", "--max-steps", "6",
-                            "--timeout", "120", "--record", str(tmp_path)])
+    summary = sim_cli.run(["--server", server.urls[transport], "--episodes", "1", "--seed", "1", "--max-steps", "6",
+                           "--timeout", "120", "--record", str(tmp_path)])
     out = capsys.readouterr().out
-    assert "episode 0 seed 1:" in out and "subtasks in a row" in out
+    assert "episode 0 seed 1:" in out and "Subtasks completed in a row" in out
     assert summary["policy"] == "server"
     ep = summary["episodes_detail"][0]
     assert ep["steps"] == 6 and ep["subtask_count"] == 6
@@ -53,11 +30,13 @@ def test_palm_sim_runs_an_episode_against_palm_serve(server, transport, tmp_path
 
 
 def test_palm_sim_reports_an_unreachable_server_in_one_line(capsys):
-    rc = sim_loop.main(["--server", f"grpc://127.0.0.1:{_free_port()}", "--timeout", "0.5"])
-    err = capsys.readouterr().err
-    assert rc == 2 and "palm-sim: policy server error Unavailable" in err
+    url = f"grpc://127.0.0.1:{free_port()}"
+    rc = sim_cli.main(["--server", url, "--timeout", "0.5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0].startswith(f"palm-sim: --server: no policy server answered at {url} within 0.5 s")
 
 
-def test_palm_sim_needs_a_server_for_the_server_policy():
-    with pytest.raises(SystemExit, match="--server"):
-        sim_loop.run(["--policy", "server"])
+def test_palm_sim_needs_a_server_for_the_server_policy(capsys):
+    assert sim_cli.main(["--policy", "server"]) == 2
+    assert capsys.readouterr().err.startswith("palm-sim: --server: --policy server needs")

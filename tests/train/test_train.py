@@ -1,6 +1,5 @@
 import json
 import os
-import socket
 import subprocess
 import sys
 
@@ -53,18 +52,12 @@ def test_resume_continues_from_the_same_step_with_the_same_loss(expert_dataset, 
         assert a["total"] == pytest.approx(b["total"], rel=1e-4)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_ddp_two_gloo_processes(expert_dataset, tmp_path):
     cfg = tmp_path / "ddp.json"
     cfg.write_text(json.dumps({"data": str(expert_dataset), "out": str(tmp_path / "ddp"), "model": micro_model_for_images(128),
                                "steps": 3, "batch_size": 2, "warmup_steps": 1, "workers": 0, "save_every": 3}))
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(_free_port()),
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
                            "-m", "palm.train.cli", "policy", "--config", str(cfg)], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "step 3" in proc.stdout
@@ -75,18 +68,13 @@ def test_trained_checkpoint_is_served(expert_dataset, tmp_path):
     """palm-train writes a checkpoint that palm-serve loads and answers Acts with."""
     Trainer(_config(expert_dataset, tmp_path / "run", steps=2)).fit()
     from palm_client import PolicyClient
+    from palm_client.serve_process import ServeProcess
 
-    port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--ckpt", str(tmp_path / "run" / "ckpt"), "--grpc-port", str(port), "--zmq-port", "0"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        client = PolicyClient.connect(f"grpc://127.0.0.1:{port}", wait_s=120)
+    with ServeProcess(["--ckpt", str(tmp_path / "run" / "ckpt"), "--zmq-port", "0"]) as srv:
+        client = PolicyClient.connect(srv.url)
         cams = {c["name"]: c for c in client.metadata["cameras"]}
         ep = client.reset("pick up the pineapple")
         images = {name: np.zeros((c["height"], c["width"], 3), np.uint8) for name, c in cams.items()}
         res = ep.act(images, np.zeros(7, np.float32))
         assert res.actions.shape == (3, 7) and np.isfinite(res.actions).all()
         client.close()
-    finally:
-        server.terminate()
-        server.wait(timeout=30)

@@ -277,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         for child in children:
-            child.stop()
+            child.close()
     report.print_tables(result)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ and plays the returned chunk (3 actions) back, one per step, as CALVIN's relativ
 delta / max_rel_pos (0.02 m), Euler delta / max_rel_orn (0.05 rad), clipped to [-1, 1], gripper
 1 open / -1 close. `action_mode="absolute"` returns CALVIN's absolute form ((x,y,z), (r,p,y), g).
 
-The chain protocol (`run_chain`, `chain_stats`, `format_chain_table`): each of the 1,000
+The chain protocol (`run_chain`, then `palm_client.chain`'s `chain_table` and `format_chain_table`): each of the 1,000
 evaluation sequences is 5 instructions in a row from one initial state; a sequence scores the
 number of instructions completed before the first failure; the table reports the share of
 sequences with at least 1..5 completed and the average length (Avg. Len.), as Table 1 of the paper.
@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from palm_client import ChunkExecutor
+from palm_client.chain import chain_table, format_chain_table
 from palm_client.codec import resize_image
 
 CALVIN_CAMERAS = {"base": "rgb_static", "wrist": "rgb_gripper"}
@@ -178,23 +179,6 @@ def run_chain(subtasks: Sequence[str], rollout: Callable[[str], bool]) -> int:
     return done
 
 
-def chain_stats(lengths: Sequence[int], chain_len: int = CHAIN_LEN) -> dict:
-    """Share of chains with at least k = 1..chain_len tasks completed in a row, and Avg. Len."""
-    lengths = np.asarray(lengths, np.int64)
-    if lengths.size and (lengths.min() < 0 or lengths.max() > chain_len):
-        raise ValueError(f"lengths: expected values in [0, {chain_len}], got [{lengths.min()}, {lengths.max()}]")
-    n = max(len(lengths), 1)
-    rates = [float((lengths >= k).sum()) / n for k in range(1, chain_len + 1)]
-    return {"n": int(len(lengths)), "success_rates": rates, "avg_len": float(lengths.mean()) if lengths.size else 0.0}
-
-
-def format_chain_table(stats: dict, name: str = "PALM (this server)") -> str:
-    k = len(stats["success_rates"])
-    head = f"{'Method':<28}" + "".join(f"{i:>9}" for i in range(1, k + 1)) + f"{'Avg. Len.':>11}"
-    row = f"{name:<28}" + "".join(f"{100 * r:>8.1f}%" for r in stats["success_rates"]) + f"{stats['avg_len']:>11.2f}"
-    return f"Task completed in a row ({stats['n']} chains)\n{head}\n{row}"
-
-
 # ------------------------------------------------------------------------------------------------
 # CALVIN's own evaluation loop, on the adapter (needs calvin_agent + calvin_env)
 # ------------------------------------------------------------------------------------------------
@@ -232,10 +216,10 @@ def evaluate_calvin(model, env, num_sequences: int = NUM_SEQUENCES, ep_len: int 
         robot_obs, scene_obs = get_env_state_for_initial_condition(initial_state)
         env.reset(robot_obs=robot_obs, scene_obs=scene_obs)
         lengths.append(run_chain(sequence, lambda s: calvin_rollout(env, model, task_oracle, s, annotations[s][0], ep_len)))
-        stats = chain_stats(lengths)
-        log(f"[{i + 1}/{num_sequences}] " + " ".join(f"{k + 1}/5: {100 * r:.1f}%" for k, r in enumerate(stats["success_rates"]))
+        stats = chain_table(lengths, CHAIN_LEN)
+        log(f"[{i + 1}/{num_sequences}] " + " ".join(f"{k}/5: {100 * r:.1f}%" for k, r in stats["in_a_row"].items())
             + f" | Avg. Len. {stats['avg_len']:.2f}")
-    return chain_stats(lengths)
+    return chain_table(lengths, CHAIN_LEN)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         model.close()
         client.close()
-    print(format_chain_table(stats))
+    print(format_chain_table(stats, name="PALM (this server)", unit="chains"))
     return 0
 
 
