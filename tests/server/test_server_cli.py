@@ -118,21 +118,15 @@ def _placement_health(port: int) -> str:
 
 
 def test_sigusr1_drains_then_exits_0_when_the_last_episode_ends(make_obs):
-    grpc_port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "palm_server.cli", "--preset", "tiny", "--random-init",
-                             "--grpc-port", str(grpc_port), "--zmq-port", "0", "--replica-id", "r7"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS="1"))
-    try:
-        client = PolicyClient.connect(f"grpc://127.0.0.1:{grpc_port}", wait_s=90)
-        end = time.monotonic() + 90
-        while client.health() != "SERVING":
-            assert time.monotonic() < end and proc.poll() is None
-            time.sleep(0.1)
+    with ServeProcess(["--preset", "tiny", "--random-init", "--zmq-port", "0", "--replica-id", "r7"],
+                      env={"OMP_NUM_THREADS": "1"}) as srv:
+        grpc_port = int(srv.url.rsplit(":", 1)[1])
+        client = PolicyClient.connect(srv.url)
+        assert client.health() == "SERVING"
         assert _placement_health(grpc_port) == "SERVING"
         ep = client.reset("put the pineapple on the white plate")
         assert ep.episode_id.startswith("r7.")
-        proc.send_signal(signal.SIGUSR1)
+        srv.proc.send_signal(signal.SIGUSR1)
         end = time.monotonic() + 10
         while _placement_health(grpc_port) != "NOT_SERVING":
             assert time.monotonic() < end
@@ -141,12 +135,8 @@ def test_sigusr1_drains_then_exits_0_when_the_last_episode_ends(make_obs):
             client.reset("a new episode goes elsewhere")
         assert client.health() == "SERVING"  # the open episode is still served
         assert ep.act(*make_obs(0)).actions.shape == (3, 7)
-        assert proc.poll() is None
+        assert srv.proc.poll() is None
         ep.end()
-        assert proc.wait(30) == 0
-        err = proc.communicate()[1]
-        assert "event=drain replica=r7 open=1" in err and "event=drained replica=r7" in err
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        assert srv.proc.wait(30) == 0
+        log = srv.output()
+        assert "event=drain replica=r7 open=1" in log and "event=drained replica=r7" in log
