@@ -100,6 +100,8 @@ class AffordanceConfig(_Strict):
     focal_gamma: float = Field(2.0, ge=0, description="focal loss gamma")
     focal_alpha: float = Field(0.25, ge=0, le=1, description="focal loss alpha (weight of positives)")
     kl_beta: float = Field(1e-3, ge=0, description="beta on the dynamic head's KL term")
+    object_feature_weight: float = Field(1.0, ge=0, description="weight, inside the Global loss, of the cosine distance to the object's masked-pooled frozen feature at t+n")
+    dynamic_map_weight: float = Field(1.0, ge=0, description="weight, inside the Dynamic loss, of the per-pixel BCE of the dynamic probability map")
     supervised_steps: Literal["last", "all"] = Field("last", description="window steps whose affordance queries the heads decode in training: the newest (the one served) or all 7")
 
     @model_validator(mode="after")

@@ -40,6 +40,7 @@ def random_batch(cfg: PALMConfig, b: int = 2, seed: int = 0) -> dict:
         spatial_valid=torch.ones(b, t, c, 3, dtype=torch.bool),
         dynamic_mask=(torch.rand(b, t, c, s, s, generator=g) > 0.5).float(),
         future_frame=torch.rand(b, t, c, s, s, 3, generator=g),
+        future_images=torch.randint(0, 256, (b, t, c, h, h, 3), generator=g, dtype=torch.uint8),
     )
 
 

@@ -81,7 +81,7 @@ class PALM(nn.Module):
         self.normalizer = Normalizer(cfg.action_dim, cfg.pose_dim)
 
         # training-only heads -------------------------------------------------------------------
-        self.heads = AffordanceHeads(cfg.affordance, d, n_cams, cfg.vision.grid) if with_heads else None
+        self.heads = AffordanceHeads(cfg.affordance, d, n_cams, cfg.vision.grid, cfg.vision.width) if with_heads else None
 
     # ------------------------------------------------------------------------------------------
     # per-frame encoding (cacheable)
@@ -92,6 +92,16 @@ class PALM(nn.Module):
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.cfg.vision.frozen):
             tokens = self.vision(images.flatten(0, 1))  # (b*C, 1 + P, Dv)
         return tokens.view(b, c, *tokens.shape[1:])
+
+    def window_features(self, batch: dict[str, torch.Tensor], feats_key: str, images_key: str, steps: slice = slice(None)) -> torch.Tensor | None:
+        """Frozen ViT tokens (b, T', C, 1 + P, Dv) of the window `steps`: batch[feats_key], or the
+        encoder run on batch[images_key] (b, T, C, H, W, 3) uint8; None when the batch has neither."""
+        if feats_key in batch:
+            return batch[feats_key][:, steps]
+        if images_key not in batch:
+            return None
+        imgs = batch[images_key][:, steps]
+        return self.vision_features(imgs.flatten(0, 1)).unflatten(0, imgs.shape[:2])
 
     def frame_tokens(self, feats: torch.Tensor) -> torch.Tensor:
         """ViT tokens (..., C, 1 + P, Dv) -> context tokens of the views (..., C * (L + 1), D)."""
@@ -171,15 +181,13 @@ class PALM(nn.Module):
         progress (b, T, chunk); stage (b, T); either images (b, T, C, H, W, 3) uint8 or
         vision_feats (b, T, C, 1 + P, Dv). Optional targets at t+n: global_mask, local_heatmap,
         dynamic_mask (b, T, C, S, S); spatial_points (b, T, C, Pt, 2) + spatial_valid;
-        future_frame (b, T, C, S, S, 3) float in [0, 1]. A head contributes only when its target
-        is in the batch (pre-training passes future_frame, fine-tuning the four affordances).
+        future_frame (b, T, C, S, S, 3) float in [0, 1]; future_vision_feats (b, T, C, 1 + P, Dv)
+        or future_images (b, T, C, H, W, 3) uint8, the frames at t+n, whose masked-pooled tokens
+        are the Global head's object-feature target. A head contributes only when its target is
+        in the batch (pre-training passes future_frame, fine-tuning the four affordances).
         """
         w = self.cfg.loss
-        if "vision_feats" in batch:
-            feats = batch["vision_feats"]
-        else:
-            imgs = batch["images"]
-            feats = self.vision_features(imgs.flatten(0, 1)).unflatten(0, imgs.shape[:2])  # (b, T, C, 1+P, Dv)
+        feats = self.window_features(batch, "vision_feats", "images")  # (b, T, C, 1+P, Dv)
         b, t = batch["state"].shape[:2]
         frame_tok = self.frame_tokens(feats)  # (b, T, Nf, D)
         text_tok = self.text_token(batch["text_emb"])[:, None].expand(b, t, -1)
@@ -224,19 +232,23 @@ class PALM(nn.Module):
                 return batch[name][:, steps].flatten(0, 1)
 
             group = {name: out.group(i, q)[:, steps].flatten(0, 1) for i, name in enumerate(GROUPS)}  # (b*T', q, D)
+            patches = feats[:, steps, :, 1:].flatten(0, 1)  # (b*T', C, P, Dv): the frame's frozen patch tokens
+            glob = self.heads.global_(group["global"])
             terms = []
             if "global_mask" in batch:
-                h = self.heads.global_
-                terms.append(("global", w.global_, h.loss(h(group["global"]), target("global_mask").float())))
+                future = self.window_features(batch, "future_vision_feats", "future_images", steps)
+                future_patches = None if future is None else future[:, :, :, 1:].flatten(0, 1)  # (b*T', C, P, Dv)
+                terms.append(("global", w.global_, self.heads.global_.loss(glob, target("global_mask").float(), future_patches)))
             if "local_heatmap" in batch:
                 h = self.heads.local
-                terms.append(("local", w.local, h.loss(h(group["local"]), target("local_heatmap").float())))
+                logits = h(group["local"], patches, glob.region().detach())  # conditioned on the predicted Global region
+                terms.append(("local", w.local, h.loss(logits, target("local_heatmap").float())))
             if "spatial_points" in batch:
                 h = self.heads.spatial
                 terms.append(("spatial", w.spatial, h.loss(h(group["spatial"]), target("spatial_points").float(), target("spatial_valid"))))
             if "dynamic_mask" in batch and "future_frame" in batch:
                 h = self.heads.dynamic
-                terms.append(("dynamic", w.dynamic, h.loss(group["dynamic"], target("future_frame").float(), target("dynamic_mask").float())))
+                terms.append(("dynamic", w.dynamic, h.loss(group["dynamic"], patches, target("future_frame").float(), target("dynamic_mask").float())))
             elif "future_frame" in batch:
                 h = self.heads.frame
                 terms.append(("frame", w.frame, h.loss(h(out.affordance[:, steps].flatten(0, 1)), target("future_frame").float())))

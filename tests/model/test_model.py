@@ -36,6 +36,15 @@ def test_pretrain_batch_uses_the_frame_head(micro_cfg):
     assert "frame" in info and "global" not in info and "dynamic" not in info
 
 
+def test_global_term_adds_the_object_feature_when_the_future_frames_are_given(micro_cfg):
+    torch.manual_seed(0)
+    model = PALM(micro_cfg)
+    batch = random_batch(micro_cfg)
+    _, with_feature = model.loss(batch)
+    _, mask_only = model.loss({k: v for k, v in batch.items() if k != "future_images"})
+    assert with_feature["global"] > mask_only["global"]  # + cosine distance of the pooled object feature
+
+
 def test_frozen_encoder_gets_no_gradient(micro_cfg):
     model = PALM(micro_cfg)
     loss, _ = model.loss(random_batch(micro_cfg))
