@@ -11,6 +11,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
 
+from palm_client.contract import CAMERA_NAMES, CONTROL_HZ
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
@@ -146,13 +148,13 @@ class PALMConfig(_Strict):
     """Everything that fixes the architecture of one PALM model."""
 
     preset: str = Field("paper", description="name of the preset this config came from")
-    cameras: list[str] = Field(default_factory=lambda: ["base", "wrist"], description="camera view names, in token order (eye-on-base, eye-in-hand)")
+    cameras: list[str] = Field(default_factory=lambda: list(CAMERA_NAMES), description="camera view names, in token order (eye-on-base, eye-in-hand)")
     history: PositiveInt = Field(7, description="observation steps in the backbone window")
     chunk: PositiveInt = Field(3, description="n: action steps predicted per call; affordances are predicted at t+n")
     action_dim: PositiveInt = Field(7, description="6-D end-effector delta + gripper")
     pose_dim: PositiveInt = Field(6, description="end-effector pose (xyz + roll pitch yaw) in the state")
     max_stages: PositiveInt = Field(8, description="stage head classes: the most subtasks one instruction may have")
-    control_hz: float = Field(10.0, gt=0, description="control rate the policy was trained at")
+    control_hz: float = Field(CONTROL_HZ, gt=0, description="control rate the policy was trained at")
     predict_progress: bool = Field(True, description="the DiT also predicts one progress value per step (False: the paper's 'no progress' ablation)")
     vision: VisionConfig = Field(default_factory=VisionConfig)
     text: TextConfig = Field(default_factory=TextConfig)

@@ -24,9 +24,8 @@ from palm.checkpoint import load_checkpoint, load_text_encoder, weights_hash
 from palm.config import PALMConfig, preset
 from palm.model.palm import PALM
 from palm.model.text import TextEncoder
+from palm_client.contract import ACTION_NAMES, STATE_NAMES
 
-STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
-ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
 
 @dataclass(frozen=True)

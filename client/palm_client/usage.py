@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any, NoReturn
 
 USAGE_EXIT = 2  # the exit status of a usage error (argparse's)
@@ -43,11 +43,13 @@ def _value(v: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def from_validation_error(exc: Any, flags: Mapping[str, str] | None = None, file: str | None = None) -> UsageError:
+def from_validation_error(exc: Any, name_of: Callable[[str], str] | None = None, file: str | None = None,
+                          hint: str = "") -> UsageError:
     """The first error of a pydantic ValidationError as one line naming the flag of its field.
 
-    `flags` maps a field path ("steps", "model.backbone.width") to its flag when it is not
-    `flag_of(field)`; with `file` the field is named as a key of that config file instead."""
+    `name_of` turns a field path ("max_batch", "model.backbone.width") into what the user typed
+    (default: `flag_of`); with `file` the field is named as a key of that config file instead.
+    `hint` (what to do) ends the line."""
     errs = exc.errors() if hasattr(exc, "errors") else []
     if not errs:
         return UsageError(None, str(exc).splitlines()[0])
@@ -61,9 +63,18 @@ def from_validation_error(exc: Any, flags: Mapping[str, str] | None = None, file
         msg = f"{msg[:1].lower()}{msg[1:]}, got {_value(e['input'])}"
     more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
     if not path:  # a model-level check: its message names the field itself
-        return UsageError(None, msg + more)
-    name = f"{file}: {path}" if file else (flags or {}).get(path) or flag_of(path)
-    return UsageError(name, msg + more)
+        return UsageError(None, (msg if file else flag_first(msg)) + more + hint)
+    name = f"{file}: {path}" if file else (name_of or flag_of)(path)
+    return UsageError(name, msg + more + hint)
+
+
+def flag_first(message: str, fields: Any = None) -> str:
+    """"ckpt: /x is not a checkpoint" -> "--ckpt: /x is not a checkpoint" (messages of config
+    validators and loaders name the field, a CLI user knows the flag); `fields` limits the names
+    (default: any lower-case identifier)."""
+    name, sep, rest = message.partition(": ")
+    ok = name in fields if fields is not None else (name.isidentifier() and name.islower())
+    return f"{flag_of(name)}: {rest}" if sep and ok else message
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -132,7 +143,7 @@ def connect(url: str, wait_s: float, flag: str = "--server", prog: str | None = 
     it may wait long), and answers a bad or silent address with a UsageError naming `flag`."""
     from palm_client import PolicyClient, errors
 
-    if wait_s >= 1:
+    if wait_s >= 1 and "://" in url:
         print(f"{prog + ': ' if prog else ''}waiting for the server at {url} (up to {wait_s:g} s)",
               file=sys.stderr, flush=True)
     try:

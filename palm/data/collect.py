@@ -29,6 +29,7 @@ import numpy as np
 from palm.data.annotators import LabelParams, labels_from_annotations
 from palm.data.format import INDEX_FILE, Episode, write_episode, write_index
 from palm.data.labels import project_points, stage_progress
+from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
 # Fixed semantic progress anchors at the expert's keyframes (paper, appendix "Progress Labels"):
 # progress is 0 on a subtask's first step, this value at its keyframe, 1 on its last step.
@@ -288,16 +289,20 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    return run_cli("palm-collect", _main, argv)
+
+
+def _main(argv: list[str] | None) -> int:
+    p = ArgumentParser(
         prog="palm-collect",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=__doc__.split("\n\n")[0] + "\n\n" + "\n\n".join(__doc__.split("\n\n")[1:]),
         epilog="example:\n  palm-collect --episodes 200 --workers 2 --out data/fruit-200 --variant paper:0.5,random:0.5\n\n"
         "The dataset layout is documented in palm/data/README.md; read it with palm.data.EpisodeDataset.",
     )
-    p.add_argument("--episodes", type=int, required=True, help="successful episodes to collect")
+    p.add_argument("--episodes", type=at_least(1), required=True, help="successful episodes to collect")
     p.add_argument("--out", required=True, help="output directory (must not hold a dataset yet)")
-    p.add_argument("--workers", type=int, default=1, help="parallel simulator processes (default 1)")
+    p.add_argument("--workers", type=at_least(1), default=1, help="parallel simulator processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of slot 0; slot k uses seed + k (default 0)")
     p.add_argument("--variant", default="paper",
                    help="task variant(s): paper, random, chain1..chain3, or a weighted mix such as "
@@ -308,10 +313,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-tracks", action="store_true", help="do not store the raw 2-D point tracks (labels are kept)")
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar (logs)")
     a = p.parse_args(argv)
-    if a.episodes < 1 or a.workers < 1:
-        p.error("--episodes and --workers must be positive")
-    s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression, not a.no_tracks,
-                progress_bar=not a.no_progress_bar)
+    try:
+        s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression,
+                    not a.no_tracks, progress_bar=not a.no_progress_bar)
+    except FileExistsError as exc:  # its message names the file and says what to do
+        raise UsageError("--out", str(exc)[:400]) from None
+    except ValueError as exc:
+        if not str(exc).startswith("--"):  # not about a flag: a real error, with its traceback
+            raise
+        raise UsageError(None, str(exc)[:400]) from None
     print(json.dumps(s))
     print(f"collected {s['episodes']} episodes ({s['steps']} steps, {s['size_mb']} MB) in {s['seconds']} s: "
           f"{s['episodes_per_min']} episodes/min, {s['steps_per_s']} steps/s with {s['workers']} worker(s)")

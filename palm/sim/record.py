@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from palm_client.contract import CONTROL_HZ
+
 BAND = 34  # pixels of text band above the images
 DISPLAY_SIZE = 256  # each camera is shown at this size in videos
 
@@ -34,7 +36,7 @@ class EpisodeRecorder:
     """Collects the camera images and per-step curves of one episode; frames are composed when
     written, so curves known only at the end (the expert's progress labels) still get overlaid."""
 
-    def __init__(self, fps: float = 10.0):
+    def __init__(self, fps: float = CONTROL_HZ):
         self.fps = fps
         self.images: list[dict[str, np.ndarray] | None] = []
         self.progress: list[float] = []  # predicted (or label) progress per step, NaN if unknown

@@ -11,28 +11,37 @@ gloo on CPU, NCCL on GPU). Re-running with the same `out` resumes from `out/ckpt
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from palm.train.config import TrainConfig, load_train_config
+from palm_client.usage import ArgumentParser, UsageError, from_validation_error, run_cli
 
 
 def _fields_help() -> str:
-    rows = [f"  {name:18s} {f.description or ''} (default: {f.default!r})" for name, f in TrainConfig.model_fields.items() if name not in ("mae",)]
+    rows = [f"  {name:18s} {f.description or ''} ({'required' if f.is_required() else f'default: {f.get_default(call_default_factory=True)!r}'})"
+            for name, f in TrainConfig.model_fields.items() if name not in ("mae",)]
     return "config fields:\n" + "\n".join(rows)
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="palm-train", description=__doc__, epilog=_fields_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    return run_cli("palm-train", train, argv)
+
+
+def train(argv: list[str] | None = None) -> None:
+    ap = ArgumentParser(prog="palm-train", description=__doc__, epilog=_fields_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("command", choices=["mae", "policy"], help="mae: pre-train the tiny image encoder; policy: train PALM")
     ap.add_argument("--config", help="YAML or JSON file with the fields below")
     ap.add_argument("overrides", nargs="*", help="key=value overrides applied on top of --config")
     args = ap.parse_intermixed_args(argv)  # overrides may come before or after --config
     try:
         cfg = load_train_config(args.config, args.overrides)
-    except Exception as e:  # a config error is a usage error: say which field
-        print(f"palm-train: {e}", file=sys.stderr)
-        raise SystemExit(2)
+    except ValidationError as exc:  # a config error is a usage error: say which field, and where to set it
+        raise from_validation_error(exc, name_of=lambda path: path, file=None,
+                                    hint="; set it in the --config file or as FIELD=VALUE") from None
+    except (OSError, ValueError) as exc:
+        raise UsageError("--config", str(exc).splitlines()[0][:300]) from None
 
     import torch
 
@@ -55,4 +64,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

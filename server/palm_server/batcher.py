@@ -18,6 +18,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from palm_client.contract import MAX_BATCH
 from palm_client.errors import DeadlineExceeded, Internal, PolicyError, ResourceExhausted, Unavailable
 
 log = logging.getLogger("palm_server")
@@ -41,7 +42,7 @@ class _Call:
 
 
 class MicroBatcher:
-    def __init__(self, run_batch: Callable[[list[Job]], None], max_batch: int = 8, max_wait_ms: float = 2.0,
+    def __init__(self, run_batch: Callable[[list[Job]], None], max_batch: int = MAX_BATCH, max_wait_ms: float = 2.0,
                  max_queue: int = 256, on_drop: Callable[[Job, PolicyError], None] | None = None,
                  capacity: Callable[[], int] | None = None):
         self.run_batch = run_batch

@@ -11,6 +11,7 @@ import threading
 from pydantic import ValidationError
 
 from palm_client.contract import READY_PREFIX
+from palm_client.usage import ArgumentParser, UsageError, flag_first, from_validation_error, run_cli
 from palm_server.config import ServerConfig
 
 DESCRIPTION = """\
@@ -45,7 +46,7 @@ examples:
 
 def build_parser() -> argparse.ArgumentParser:
     f = ServerConfig.model_fields
-    p = argparse.ArgumentParser(prog="palm-serve", description=DESCRIPTION, epilog=EPILOG,
+    p = ArgumentParser(prog="palm-serve", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
 
     def add(group, name: str, **kw):
@@ -57,8 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "ckpt", metavar="DIR", help="serve this checkpoint directory (config.json + model.safetensors); "
         "without --ckpt or --preset, the trained checkpoint shipped with the package")
     add(what, "preset", choices=["tiny", "paper"], help="model size preset, with --random-init")
-    what.add_argument("--random-init", dest="random_init", action="store_true", default=None,
-                      help="serve random weights of --preset instead of a checkpoint")
+    what.add_argument("--random-init", dest="random_init", nargs="?", const=True, default=None, metavar="PRESET",
+                      help="serve random weights of --preset instead of a checkpoint (--random-init PRESET is "
+                           "the same as --preset PRESET --random-init)")
     add(what, "seed", type=int, help="weight seed for --random-init (default: 0)")
     add(what, "device", metavar="DEV", help="torch device: cpu, cuda, cuda:1 ... (default: cpu)")
     add(what, "dtype", choices=["fp32", "bf16"])
@@ -93,7 +95,19 @@ def load_config(argv: list[str] | None = None) -> ServerConfig:
     args = vars(build_parser().parse_args(argv))
     path = args.pop("config")
     overrides = {k: v for k, v in args.items() if v is not None}
-    return ServerConfig.from_file(path, **overrides) if path else ServerConfig(**overrides)
+    if isinstance(overrides.get("random_init"), str):  # --random-init PRESET
+        if overrides.setdefault("preset", overrides["random_init"]) != overrides["random_init"]:
+            raise UsageError("--random-init", f"names preset {overrides['random_init']}, --preset says {overrides['preset']}")
+        overrides["random_init"] = True
+    try:
+        return ServerConfig.from_file(path, **overrides) if path else ServerConfig(**overrides)
+    except ValidationError as exc:  # name the flag, or the key of the --config file that set it
+        field = str((exc.errors()[0].get("loc") or ("",))[0])
+        raise from_validation_error(exc, file=path if path and field and field not in overrides else None) from None
+    except OSError as exc:
+        raise UsageError("--config", f"cannot read {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:  # the file is not a mapping, or not YAML/JSON
+        raise UsageError("--config", str(exc).splitlines()[0][:300]) from None
 
 
 def load_policy(cfg: ServerConfig):
@@ -110,19 +124,18 @@ def load_policy(cfg: ServerConfig):
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = load_config(argv)
-    except (ValidationError, ValueError, OSError) as exc:
-        print(f"palm-serve: {exc}", file=sys.stderr)
-        return 2
+    return run_cli("palm-serve", serve, argv)
+
+
+def serve(argv: list[str] | None = None) -> int:
+    cfg = load_config(argv)
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     from palm_server.server import PolicyServer
 
     try:
         policy = load_policy(cfg)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"palm-serve: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(None, flag_first(str(exc))) from None
     server = PolicyServer(policy, cfg)
     stop = threading.Event()
 
@@ -137,9 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGUSR1, lambda signum, frame: drain.set())
     try:
         server.start()
-    except OSError as exc:
-        print(f"palm-serve: {exc}", file=sys.stderr)
-        return 1
+    except OSError as exc:  # a port in use: the message names the option
+        raise UsageError(None, flag_first(str(exc))) from None
     print(f"{READY_PREFIX} " + " ".join(server.urls.values()), flush=True)
     while not stop.wait(0.2):
         if drain.is_set() and not server.core.draining:

@@ -8,6 +8,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from palm_client.contract import MAX_BATCH, MAX_INSTRUCTION_CHARS
+
 
 class ServerConfig(BaseModel):
     """Everything `palm-serve` can be told; a YAML/JSON `--config` file uses these field names."""
@@ -30,7 +32,7 @@ class ServerConfig(BaseModel):
     grpc_workers: int = Field(32, ge=1, description="gRPC handler threads (at most this many Acts wait at once)")
     max_message_bytes: int = Field(16 * 2**20, ge=1024, description="largest request accepted, in bytes")
     # batching
-    max_batch: int = Field(8, ge=1, description="most requests in one model step")
+    max_batch: int = Field(MAX_BATCH, ge=1, description="most requests in one model step")
     max_wait_ms: float = Field(2.0, ge=0, description="longest wait for more requests once one is queued")
     max_queue: int = Field(256, ge=1, description="most requests waiting for the model (more: RESOURCE_EXHAUSTED)")
     # episodes
@@ -39,7 +41,7 @@ class ServerConfig(BaseModel):
         "evict_lru", description="when max_episodes are open, a Reset evicts the least recently used idle "
         "episode (evict_lru) or fails with RESOURCE_EXHAUSTED (reject)")
     episode_ttl_s: float = Field(300.0, gt=0, description="an episode idle this long expires")
-    max_instruction_chars: int = Field(512, ge=1, description="longest instruction accepted")
+    max_instruction_chars: int = Field(MAX_INSTRUCTION_CHARS, ge=1, description="longest instruction accepted")
     max_subtasks: int = Field(32, ge=1, description="most subtask instructions in one Reset")
     # subtask tracking
     progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask")

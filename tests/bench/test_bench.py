@@ -91,7 +91,7 @@ def test_against_a_running_server_jpeg(run_bench, policy):
         res = run_bench("--server", srv.urls["zmq"], "--server", srv.urls["grpc"], "--modes", "grpc,zmq",
                         "--encoding", "jpeg", "--steps", "5", "--warmup", "1", "--no-echo")
     assert {r["mode"] for r in res["runs"]} == {"grpc", "zmq"}
-    assert "server_startup_s" not in res["meta"] and res["meta"]["encoding"] == "JPEG"
+    assert "server_startup_s" not in res["meta"] and res["meta"]["encoding"] == "jpeg"
     for r in res["runs"]:
         assert r["acts"] == 5 and _positive(r["latency_ms"]["p50"]) and "model_gflops_per_s" not in r
         # JPEG of the synthetic frames is far smaller than the raw pixels

@@ -15,6 +15,7 @@ import pytest
 
 from palm_client.harness import libero_harness
 from palm_client.harness.libero_harness import EpisodeOutcome, format_report, parse_range, success_stats
+from palm_client.usage import UsageError
 
 ROOT = Path(__file__).resolve().parents[2]
 VENV = Path(os.environ.get("LIBERO_VENV", ROOT / ".venv-libero"))
@@ -73,9 +74,9 @@ def test_help_in_the_libero_env():
 def test_cli_parsing_and_report_layout(capsys):
     assert parse_range("0-2,5", "--tasks", 10) == [0, 1, 2, 5]
     assert parse_range("all", "--tasks", 3) == [0, 1, 2]
-    with pytest.raises(SystemExit, match="--init-states: expected indices in 0-49"):
+    with pytest.raises(UsageError, match="--init-states: expected indices in 0-49"):
         parse_range("48-50", "--init-states", 50)
-    with pytest.raises(SystemExit, match="expected ranges"):
+    with pytest.raises(UsageError, match="expected ranges"):
         parse_range("a-b", "--tasks", 10)
     assert success_stats([True, False, False, True]) == (50.0, 25.0)
     results = [EpisodeOutcome(t, i, (t + i) % 3 == 0, 100, 34, 10.0, 50.0, 20.0) for t in range(2) for i in range(3)]

@@ -89,9 +89,9 @@ def test_opencv_camera_matches_the_sim_projection():
     env.close()
 
 
-def test_refuses_to_overwrite(dataset):
-    with pytest.raises(FileExistsError, match="written once"):
-        main(["--episodes", "1", "--out", str(dataset.root), "--no-progress-bar"])
+def test_refuses_to_overwrite(dataset, capsys):
+    assert main(["--episodes", "1", "--out", str(dataset.root), "--no-progress-bar"]) == 2
+    assert "written once" in capsys.readouterr().err
 
 
 def test_help_reads_like_documentation(capsys):

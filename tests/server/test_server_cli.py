@@ -45,7 +45,7 @@ def _run_cli(*args, timeout=120):
 
 def test_bad_flags_name_the_field():
     r = _run_cli("--progress-threshold", "1.5", "--preset", "tiny", "--random-init")
-    assert r.returncode == 2 and "progress_threshold" in r.stderr
+    assert r.returncode == 2 and r.stderr.startswith("palm-serve: --progress-threshold: ")
     r = _run_cli("--preset", "tiny")
     assert r.returncode == 2 and "--random-init" in r.stderr
 

@@ -19,6 +19,7 @@ from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
 from palm_client.bench.procs import start_echo, start_server
 from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
 MODES = ("inproc", "grpc", "zmq", "openpi")
 
@@ -62,7 +63,7 @@ Figures (per mode and concurrency; all times in ms):
                     echo busy for the served step's p50 before answering (the think time is
                     subtracted): after tens of ms idle, waking the threads up costs time a tight
                     loop never shows, so this is the fair floor for the overhead column
-  targets           the issue's targets with the measured figure, met or not
+  targets           the latency targets (README "Performance") with the measured figure, met or not
 
 Threads: --threads sets the torch threads of the server (OMP_NUM_THREADS) and of inproc; on a
 shared machine, more threads than free cores is much slower, not faster.
@@ -104,7 +105,7 @@ def _variants(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="palm-bench", description=DESCRIPTION, epilog=EPILOG,
+    p = ArgumentParser(prog="palm-bench", description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     what = p.add_argument_group("model (served by the bench's own palm-serve, and used by inproc)")
     what.add_argument("--preset", choices=["tiny", "paper"], default="tiny", help="random weights of this preset (default: tiny)")
@@ -125,12 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
     load = p.add_argument_group("load")
     load.add_argument("--modes", type=_modes, default=list(MODES), metavar="LIST",
                       help=f"modes to run (default: {','.join(MODES)})")
-    load.add_argument("--encoding", type=str.upper, choices=["RAW", "JPEG"], default="RAW",
-                      help="camera image encoding on the wire (default: RAW; openpi always sends raw arrays)")
+    load.add_argument("--encoding", type=lower_choice(("raw", "jpeg")), default="raw",
+                      help="camera image encoding on the wire: raw or jpeg, any case (default: raw; openpi always "
+                           "sends raw arrays)")
     load.add_argument("--concurrency", type=_int_list, default=[1], metavar="N[,N...]",
                       help="concurrent episodes; a list sweeps, e.g. 1,2,4,8 (default: 1)")
-    load.add_argument("--steps", type=int, default=50, help="timed Acts per episode (default: 50)")
-    load.add_argument("--warmup", type=int, default=5, help="untimed Acts per episode first (default: 5)")
+    load.add_argument("--steps", type=at_least(1), default=50, help="timed Acts per episode (default: 50)")
+    load.add_argument("--warmup", type=at_least(0), default=5, help="untimed Acts per episode first (default: 5)")
     load.add_argument("--no-echo", dest="echo", action="store_false", help="skip the loopback echo floors")
     load.add_argument("--openpi-python", metavar="PATH",
                       help="python of the openpi venv (default: $OPENPI_VENV/bin/python or .venv-openpi/bin/python)")
@@ -183,14 +185,14 @@ def _variant_policy(lib, variant: str):
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_cli("palm-bench", bench, argv)
+
+
+def bench(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.steps < 1 or args.warmup < 0:
-        print("palm-bench: --steps: expected >= 1 and --warmup >= 0", file=sys.stderr)
-        return 2
     if args.openpi_python and not Path(args.openpi_python).exists():
-        print(f"palm-bench: --openpi-python: expected the openpi venv's python, {args.openpi_python} does not exist "
-              "(make it with scripts/setup_openpi_env.sh)", file=sys.stderr)
-        return 2
+        raise UsageError("--openpi-python", f"expected the openpi venv's python, {args.openpi_python} does not exist "
+                                            "(make it with scripts/setup_openpi_env.sh)")
     threads = args.threads or len(os.sched_getaffinity(0))
     notes: list[str] = []
     result: dict = {"meta": {
@@ -204,8 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     urls = {u.split("://")[0]: u for u in args.server}
     bad = [u for u in urls if u not in ("grpc", "zmq", "ws")]
     if bad:
-        print(f"palm-bench: --server: expected grpc://, zmq:// or ws:// URLs, got {args.server}", file=sys.stderr)
-        return 2
+        raise UsageError("--server", f"expected grpc://, zmq:// or ws:// URLs, got {args.server}")
     children = []
     try:
         if args.server and "inproc" not in args.modes:
@@ -313,7 +314,7 @@ def runs_echo(args, ports: dict[str, int], cams: list[str], size: int, openpi_py
     with `think_ms` (the served step's p50) also the floors of an echo that is busy that long."""
     obs = observation(cams, size, 0, runs.PROMPT)
     request = {"episode_id": "e" * 32, "seq": 1, "observation": {
-        "images": [codec.encode_image(c, im, args.encoding) for c, im in obs["images"].items()],
+        "images": [codec.encode_image(c, im, args.encoding.upper()) for c, im in obs["images"].items()],
         "state": codec.encode_tensor(obs["state"])}}
     zmq_bytes = msgpack.packb({"method": "Act", "request_id": 1, "params": request}, use_bin_type=True)
     grpc_bytes = wire.from_dict(request, pb.ActRequest).SerializeToString()

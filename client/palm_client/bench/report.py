@@ -1,4 +1,4 @@
-"""palm-bench's outputs: the issue's targets, the rich tables and the plot."""
+"""palm-bench's outputs: the latency targets, the rich tables and the plot."""
 
 from __future__ import annotations
 
@@ -35,12 +35,12 @@ def _target(name: str, target: str, measured: float | None, ok: bool | None, uni
 
 
 def targets(result: dict) -> list[dict]:
-    """The issue's targets that this run measured, each with its figure and whether it is met."""
+    """The latency targets (README "Performance") this run measured, each with its figure and whether it is met."""
     meta, out = result["meta"], []
     cams = meta.get("cameras", {})
     payload = f"{len(cams)} x {next(iter(cams.values()), 0)}px {meta['encoding']}"
-    if cams and set(cams.values()) != {224} or meta["encoding"] != "RAW":
-        payload += " (the target is for 2 x 224px RAW: run --preset paper)"
+    if cams and set(cams.values()) != {224} or meta["encoding"].lower() != "raw":
+        payload += " (the target is for 2 x 224px raw: run --preset paper)"
     over = {m: (_find(result, m, 1) or {}).get("overhead_ms", {}).get("p50") for m in ("zmq", "grpc", "openpi")}
     for mode, limit in (("zmq", 0.4), ("grpc", 1.5)):
         if over[mode] is not None:

@@ -36,6 +36,7 @@ import numpy as np
 from palm_client import ChunkExecutor
 from palm_client.chain import chain_table, format_chain_table
 from palm_client.codec import resize_image
+from palm_client.contract import GRIPPER_INDEX, gripper_closed
 
 CALVIN_CAMERAS = {"base": "rgb_static", "wrist": "rgb_gripper"}
 MAX_REL_POS = 0.02  # calvin_env Robot defaults: a relative action of 1 moves 2 cm ...
@@ -90,7 +91,7 @@ def to_calvin_action(action: np.ndarray, robot_obs: np.ndarray, mode: str = "rel
     action = np.asarray(action, np.float64)
     if action.shape != (7,):
         raise ValueError(f"action: expected shape (7,), got {action.shape}")
-    gripper = -1 if action[6] >= 0.5 else 1
+    gripper = -1 if gripper_closed(action[GRIPPER_INDEX]) else 1
     if mode == "relative":
         rel = np.concatenate([np.clip(action[:3] / max_rel_pos, -1, 1), np.clip(action[3:6] / max_rel_orn, -1, 1)])
         return np.concatenate([rel, [gripper]])

@@ -28,6 +28,7 @@ import numpy as np
 
 from palm_client import ChunkExecutor
 from palm_client.harness.libero_mapping import LIBERO_CAMERAS, NOOP_ACTION, LiberoMapping, upright
+from palm_client.usage import ArgumentParser, UsageError, at_least, connect, run_cli
 
 SUITE = "libero_10"
 MAX_STEPS = 520  # LIBERO-LONG's episode budget (the longest demonstration plus margin)
@@ -45,10 +46,8 @@ def load_suite(name: str = SUITE):
     try:
         from libero.libero import benchmark
     except ImportError as e:  # the harness runs in its own venv
-        raise SystemExit(
-            "palm-libero: LIBERO is not installed in this Python "
-            f"({sys.executable}); run `bash scripts/setup_libero_env.sh` and use .venv-libero/bin/palm-libero"
-        ) from e
+        raise UsageError(None, f"LIBERO is not installed in this Python ({sys.executable}); run "
+                               "`bash scripts/setup_libero_env.sh` and use .venv-libero/bin/palm-libero") from e
     return benchmark.get_benchmark_dict()[name]()
 
 
@@ -364,10 +363,10 @@ def parse_range(spec: str, name: str, upper: int) -> list[int]:
             else:
                 out.add(int(part))
         except ValueError:
-            raise SystemExit(f"{name}: expected ranges like 0-9 or 0,3,5, got {spec!r}") from None
+            raise UsageError(name, f"expected ranges like 0-9 or 0,3,5, got {spec!r}") from None
     bad = [i for i in out if not 0 <= i < upper]
     if bad:
-        raise SystemExit(f"{name}: expected indices in 0-{upper - 1}, got {sorted(bad)}")
+        raise UsageError(name, f"expected indices in 0-{upper - 1}, got {sorted(bad)}")
     return sorted(out)
 
 
@@ -375,14 +374,14 @@ def parse_camera_map(items: list[str]) -> dict[str, str]:
     out = dict(LIBERO_CAMERAS)
     for item in items:
         if "=" not in item:
-            raise SystemExit(f"--camera-map: expected NAME=LIBERO_KEY, got {item!r}")
+            raise UsageError("--camera-map", f"expected NAME=LIBERO_KEY, got {item!r}")
         name, key = item.split("=", 1)
         out[name] = key
     return out
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="palm-libero",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=__doc__,
@@ -399,7 +398,7 @@ delta turned into LIBERO's world-frame axis-angle / 0.5 rad, gripper >= 0.5 -> +
     p.add_argument("--server", required=True, help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
     p.add_argument("--tasks", default="0-9", help="task indices of libero_10 (default 0-9, all ten)")
     p.add_argument("--init-states", default="0-49", help="official init-state indices per task (default 0-49)")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=at_least(1), default=1,
                    help="parallel env processes, each with its own client connection (default 1)")
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help=f"policy steps per episode (default {MAX_STEPS})")
     p.add_argument("--wait-steps", type=int, default=WAIT_STEPS, help=f"no-op steps before the policy starts (default {WAIT_STEPS})")
@@ -420,9 +419,11 @@ delta turned into LIBERO's world-frame axis-angle / 0.5 rad, gripper >= 0.5 -> +
 
 
 def main(argv: list[str] | None = None) -> int:
+    return run_cli("palm-libero", _main, argv)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
-    if args.workers < 1:
-        raise SystemExit(f"--workers: expected >= 1, got {args.workers}")
     t_setup = time.perf_counter()
     suite = load_suite(args.suite)
     tasks = parse_range(args.tasks, "--tasks", suite.n_tasks)
@@ -433,12 +434,7 @@ def main(argv: list[str] | None = None) -> int:
                      video_dir=args.video_dir, videos=args.videos, record=args.record)
     jobs = [(t, i) for t in tasks for i in inits]
     # Check the server once here: a wrong URL fails now, not in every worker.
-    from palm_client import PolicyClient, errors
-
-    try:
-        probe = PolicyClient.connect(args.server, wait_s=args.connect_wait)
-    except errors.PolicyError as e:
-        raise SystemExit(f"palm-libero: cannot use the server at {args.server}: {e}") from None
+    probe = connect(args.server, args.connect_wait, prog="palm-libero")
     meta = probe.metadata
     probe.close()
     cfg.connect_wait_s = args.connect_wait

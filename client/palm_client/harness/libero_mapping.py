@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from palm_client.contract import GRIPPER_INDEX, GRIPPER_THRESHOLD
+
 LIBERO_CAMERAS = {"base": "agentview_image", "wrist": "robot0_eye_in_hand_image"}
 # robosuite 1.4 OSC_POSE defaults, as LIBERO configures them; the harness reads the live values.
 OSC_OUTPUT_MAX = (0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
@@ -142,7 +144,7 @@ class LiberoMapping:
         cur = quat_xyzw_to_matrix(obs["robot0_eef_quat"])
         target = euler_xyz_to_matrix(matrix_to_euler_xyz(cur) + action[3:6])
         drot = matrix_to_axis_angle(target @ cur.T) / scale[3:]
-        closed = 1.0 if action[6] >= 0.5 else 0.0
+        closed = 1.0 if action[GRIPPER_INDEX] >= GRIPPER_THRESHOLD else 0.0
         self.gripper_closed = closed
         grip = 1.0 if closed else -1.0
         return np.concatenate([np.clip(dpos, -1, 1), np.clip(drot, -1, 1), [grip]])

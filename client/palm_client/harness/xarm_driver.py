@@ -32,6 +32,7 @@ from typing import Any, Callable
 import numpy as np
 
 from palm_client import ChunkExecutor
+from palm_client.contract import CONTROL_HZ, gripper_closed
 from palm_client.harness.xarm_cameras import CameraConfig, CameraRig, open_camera
 from palm_client.harness.xarm_safety import SafeCommand, SafetyFilter, SafetyLimits, Watchdog
 
@@ -228,7 +229,7 @@ class XArmRobot:
         call = "get_gripper_g2_position" if self.cfg.gripper == "g2" else "get_gripper_position"
         pos = float(_check(call, getattr(self.api, call)()))
         frac = (pos - self.cfg.gripper_open) / (self.cfg.gripper_closed - self.cfg.gripper_open)
-        return 1.0 if frac >= 0.5 else 0.0
+        return float(gripper_closed(frac))
 
     def state(self) -> np.ndarray:
         return np.concatenate([self.pose(), [self.gripper()]]).astype(np.float32)
@@ -250,7 +251,7 @@ class XArmRobot:
             self._motion("set_gripper_g2_position", float(pos), speed=self.cfg.gripper_speed, wait=False)
         else:
             self._motion("set_gripper_position", float(pos), wait=False)
-        self._gripper_state = 1.0 if closed >= 0.5 else 0.0
+        self._gripper_state = float(gripper_closed(closed))
 
 
 def connect_xarm(ip: str) -> Any:
@@ -357,7 +358,7 @@ class XArmDriver:
         self.filter = SafetyFilter(cfg.safety)
         self.echo = echo
         meta = client.metadata
-        self.control_hz = float(cfg.control_hz or meta.get("control_hz") or 10.0)
+        self.control_hz = float(cfg.control_hz or meta.get("control_hz") or CONTROL_HZ)
 
     def _stop_from_watchdog(self, reason: str) -> None:
         self.echo(f"palm-xarm: {reason}: stopping the arm")
@@ -526,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
 
             api = VirtualXArm(image_size=max(sizes.values()), seed=args.seed)
             cams = {name: VirtualCamera(api, name) for name in sizes}
-            cfg.arm.servo_hz = cfg.control_hz or float(client.metadata.get("control_hz") or 10.0)
+            cfg.arm.servo_hz = cfg.control_hz or float(client.metadata.get("control_hz") or CONTROL_HZ)
         else:
             for name in sizes:
                 if name not in cfg.cameras:
