@@ -93,7 +93,7 @@ class PolicyClient:
     """A connection to a PALM policy server, checked against its metadata."""
 
     def __init__(self, url: str, timeout_s: float = 10.0, retries: int = 2, encoding: str = "raw",
-                 jpeg_quality: int = 90, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+                 jpeg_quality: int = 90, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, resize: str = "crop"):
         if encoding.upper() not in codec.IMAGE_ENCODINGS:
             raise ValueError(f"encoding: expected raw, jpeg or png, got {encoding!r}")
         self.url = url
@@ -101,6 +101,9 @@ class PolicyClient:
         self.retries = retries
         self.encoding = encoding.upper()
         self.jpeg_quality = jpeg_quality
+        if resize not in codec.RESIZE_MODES:
+            raise ValueError(f"resize: expected one of {', '.join(codec.RESIZE_MODES)}, got {resize!r}")
+        self.resize = resize  # how a camera image of another shape meets the advertised size (codec.fit_image)
         self.transport = connect_transport(url, max_message_bytes)
         self.metadata: dict = {}
         self.retried = 0  # steps re-sent after a timeout, over this client's life
@@ -153,12 +156,13 @@ class PolicyClient:
         raise AssertionError("unreachable")
 
     def encode_observation(self, images: dict[str, np.ndarray], state) -> dict:
-        """Resize each advertised camera's image to its size and encode it; state as float32."""
+        """Fit each advertised camera's image to its size (`self.resize`: centre-crop by default) and
+        encode it; state as float32."""
         recs = []
         for cam, img in images.items():
             img = np.asarray(img)
             if cam in self.cameras and img.ndim == 3:
-                img = codec.resize_image(img, *self.cameras[cam])
+                img = codec.fit_image(img, *self.cameras[cam], self.resize)
             recs.append(codec.encode_image(cam, img, self.encoding, self.jpeg_quality))
         return {"images": recs, "state": codec.encode_tensor(np.asarray(state, dtype=np.float32))}
 

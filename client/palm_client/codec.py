@@ -57,6 +57,32 @@ def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
+RESIZE_MODES = ("crop", "pad", "stretch")
+
+
+def fit_image(image: np.ndarray, height: int, width: int, mode: str = "crop") -> np.ndarray:
+    """An HWC image at (height, width), keeping its aspect ratio unless `mode` is "stretch".
+
+    crop: centre-crop to the target's aspect ratio, then resize (the default: a 640x480 camera
+    keeps its centre 480x480 for a square policy input); pad: resize to fit inside, then pad the
+    borders with black; stretch: resize to the target, distorting the aspect ratio."""
+    if mode not in RESIZE_MODES:
+        raise ValueError(f"resize: expected one of {', '.join(RESIZE_MODES)}, got {mode!r}")
+    h, w = image.shape[:2]
+    if (h, w) == (height, width) or mode == "stretch":
+        return resize_image(image, height, width)
+    if mode == "crop":
+        ch, cw = min(h, round(w * height / width)), min(w, round(h * width / height))
+        y0, x0 = (h - ch) // 2, (w - cw) // 2
+        return resize_image(image[y0:y0 + ch, x0:x0 + cw], height, width)
+    scale = min(height / h, width / w)
+    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    out = np.zeros((height, width, *image.shape[2:]), dtype=image.dtype)
+    y0, x0 = (height - nh) // 2, (width - nw) // 2
+    out[y0:y0 + nh, x0:x0 + nw] = resize_image(image, nh, nw)
+    return out
+
+
 def encode_image(camera: str, image: np.ndarray, encoding: str = "RAW", jpeg_quality: int = 90) -> dict:
     """An RGB uint8 HWC image as a wire image record."""
     img = np.asarray(image)

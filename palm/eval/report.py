@@ -11,6 +11,7 @@ import numpy as np
 
 from palm.data.format import json_default
 from palm.eval.metrics import EpisodeLog, failure_modes, failure_rates, progress_error, true_progress
+from palm.sim.record import subtask_axis
 from palm_client.chain import chain_table
 
 
@@ -71,10 +72,10 @@ def plot_progress(log: EpisodeLog, path: str | Path) -> Path:
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("progress")
     ax.legend(loc="upper left", fontsize=8)
-    bx.step(t, log.subtask, where="post", color="k", label="simulator subtask")
+    bx.step(t, log.subtask + 1, where="post", color="k", label="simulator subtask")
     if (log.server_subtask >= 0).any():
-        bx.step(t, log.server_subtask, where="post", color="tab:orange", ls="--", label="server subtask")
-    bx.set_ylabel("subtask")
+        bx.step(t, log.server_subtask + 1, where="post", color="tab:orange", ls="--", label="server subtask")
+    subtask_axis(bx, len(log.subtask_kinds))
     bx.set_xlabel("control step (10 Hz)")
     bx.legend(loc="upper left", fontsize=8)
     for e in log.events:

@@ -1,5 +1,5 @@
 """Recording an episode: both cameras side by side with the subtask and progress overlaid, written
-as mp4 (or GIF) with OpenCV, and a PNG plot of progress and subtask index over time (matplotlib,
+as an H.264 mp4 (PyAV; OpenCV's MPEG-4 Part 2 when PyAV is missing) or a GIF, and a PNG plot of progress and subtask index over time (matplotlib,
 Agg backend)."""
 
 from __future__ import annotations
@@ -30,6 +30,47 @@ def compose_frame(images: dict[str, np.ndarray], text_lines: list[str] | None = 
         width = int(np.clip(progress, 0.0, 1.0) * body.shape[1])
         band[-4:, :width] = (80, 200, 90)
     return np.concatenate([band, body], axis=0)
+
+
+def subtask_axis(ax, count: int) -> None:
+    """Subtasks numbered from 1 as in the video's overlay (plot index + 1), whole ticks, "done" past the last."""
+    n = max(int(count), 1)
+    ax.set_ylim(0.5, n + 1.5)
+    ax.set_yticks(range(1, n + 2), [str(k) for k in range(1, n + 1)] + ["done"])
+    ax.set_ylabel("subtask")
+
+
+def write_h264(path: Path, frames: list[np.ndarray], fps: float) -> bool:
+    """H.264 (yuv420p, plays in browsers) with PyAV's bundled libx264; False if that is not available."""
+    try:
+        import av
+    except ImportError:
+        return False
+    h, w = frames[0].shape[:2]
+    try:
+        with av.open(str(path), "w") as box:
+            stream = box.add_stream("libx264", rate=int(round(fps)))
+            stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"  # 4:2:0 needs even sizes
+            stream.options = {"crf": "20", "preset": "veryfast"}
+            for f in frames:
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: stream.height, : stream.width]), format="rgb24")
+                box.mux(stream.encode(frame))
+            box.mux(stream.encode())
+    except (av.FFmpegError, ValueError):  # no libx264 in this build of FFmpeg
+        path.unlink(missing_ok=True)
+        return False
+    return True
+
+
+def write_mp4v(path: Path, frames: list[np.ndarray], fps: float) -> None:
+    """MPEG-4 Part 2 with OpenCV (no browser plays it; desktop players do)."""
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV could not open an mp4v writer for {path}")
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()
 
 
 class EpisodeRecorder:
@@ -65,18 +106,20 @@ class EpisodeRecorder:
             if images is None:
                 continue
             sub, progress, pred = self.subtask_true[t], self.progress[t], self.subtask_pred[t]
-            head = f"t={t:3d}  subtask {min(sub + 1, self.subtask_count)}/{self.subtask_count}: {self.captions[t]}"
+            n = self.subtask_count
+            head = (f"t={t:3d}  subtask {sub + 1} of {n}: {self.captions[t]}" if sub < n
+                    else f"t={t:3d}  all {n} subtasks done")
             extra = []
             if not np.isnan(progress):
                 extra.append(f"progress {progress:.2f}")
             if not np.isnan(pred):
-                extra.append(f"policy subtask {int(pred) + 1}")
+                extra.append(f"policy: subtask {int(pred) + 1}" if pred < self.subtask_count else "policy: done")
             extra += [kind for step, kind in self.events if step == t]
             out.append(compose_frame(images, [head, "  ".join(extra)], None if np.isnan(progress) else progress))
         return out
 
     def write_video(self, path: str | Path) -> Path:
-        """mp4 (mp4v) or GIF by the suffix; returns the path written."""
+        """mp4 (H.264, or mp4v without PyAV) or GIF by the suffix; returns the path written."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         frames = self.frames
@@ -90,13 +133,8 @@ class EpisodeRecorder:
             if not ok:
                 raise RuntimeError(f"OpenCV could not write the GIF {path}")
             return path
-        h, w = frames[0].shape[:2]
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV could not open an mp4v writer for {path}")
-        for f in frames:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        writer.release()
+        if not write_h264(path, frames, self.fps):  # browsers play H.264; MPEG-4 Part 2 only as a fallback
+            write_mp4v(path, frames, self.fps)
         return path
 
     def write_frame(self, path: str | Path, index: int | None = None) -> Path:
@@ -123,11 +161,11 @@ class EpisodeRecorder:
         ax.set_xlabel("control step (10 Hz)")
         ax.set_ylabel("progress")
         ax2 = ax.twinx()
-        ax2.step(steps, self.subtask_true, where="post", color="tab:blue", label="subtask (simulator)")
+        ax2.step(steps, np.asarray(self.subtask_true) + 1, where="post", color="tab:blue", label="subtask (simulator)")
         if not np.all(np.isnan(self.subtask_pred)):
-            ax2.step(steps, self.subtask_pred, where="post", color="tab:orange", linestyle="--",
+            ax2.step(steps, np.asarray(self.subtask_pred) + 1, where="post", color="tab:orange", linestyle="--",
                      label="subtask (policy)")
-        ax2.set_ylabel("subtask index")
+        subtask_axis(ax2, self.subtask_count)
         for step, kind in self.events:
             ax.axvline(step, color="gray", linestyle=":", linewidth=1)
             ax.text(step, 1.0, kind, fontsize=7, rotation=90, va="top", color="gray")

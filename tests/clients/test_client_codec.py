@@ -91,3 +91,18 @@ def test_committed_stubs_match_the_proto(tmp_path):
     fresh = (tmp_path / "palm" / "v1" / "policy_pb2.py").read_text()
     committed = (root / "client" / "palm_client" / "proto" / "palm" / "v1" / "policy_pb2.py").read_text()
     assert fresh == committed
+
+
+def test_fit_image_keeps_the_aspect_ratio_unless_told_to_stretch():
+    from palm_client.codec import fit_image
+
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[:, 80:560] = 200  # the centre 480x480 square is bright, the side bands dark
+    crop = fit_image(img, 128, 128)  # the default: centre-crop, then resize
+    assert crop.shape == (128, 128, 3) and crop.min() == 200
+    pad = fit_image(img, 128, 128, "pad")  # the whole frame inside, black bars above and below
+    assert pad.shape == (128, 128, 3) and pad[:10].max() == 0 and pad[-10:].max() == 0 and pad[64, 64, 0] == 200
+    stretch = fit_image(img, 128, 128, "stretch")
+    assert stretch.shape == (128, 128, 3) and stretch[:, :10].max() < 100  # the dark bands squeezed in
+    with pytest.raises(ValueError, match="resize: expected one of crop, pad, stretch"):
+        fit_image(img, 128, 128, "zoom")

@@ -20,7 +20,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from palm_client.codec import resize_image
+from palm_client.codec import fit_image
 
 
 class Camera(Protocol):
@@ -36,11 +36,7 @@ def square_resize(img: np.ndarray, size: int) -> np.ndarray:
     """Centre-crop to a square (the policy's cameras are square), then resize to (size, size)."""
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"camera frame: expected (H, W, 3), got {img.shape}")
-    h, w = img.shape[:2]
-    s = min(h, w)
-    y0, x0 = (h - s) // 2, (w - s) // 2
-    img = resize_image(img[y0:y0 + s, x0:x0 + s], size, size)
-    return np.ascontiguousarray(img, dtype=np.uint8)
+    return np.ascontiguousarray(fit_image(img, size, size, "crop"), dtype=np.uint8)
 
 
 @dataclass
