@@ -1,0 +1,195 @@
+"""The layout probe: how linearly the fruits' table positions can be read from a model's tokens.
+
+    OMP_NUM_THREADS=1 python -m palm.model.probe --data /work/data/fruit1000 \\
+        --ckpt palm/assets/checkpoints/fruit-tiny --fit 160 800 --held-out 200
+
+For the first frame of each episode it takes (1) the frozen encoder's tokens (CLS + patches,
+flattened) and (2) the checkpoint's frame tokens (`PALM.frame_tokens`: resampler latents and CLS
+projected to the backbone width, what the backbone sees), of both views and of each view alone,
+and fits a ridge regression from each to the xy of the three fruits (6 targets, metres). Fitting uses the first N episodes (N
+layouts: each episode is one seed); the score is R2 (mean over the 6 targets) on the last
+`--held-out` episodes, which no fit saw. The ridge strength is chosen per fit by leave-one-out
+error on the fitting layouts only.
+
+The first-frame positions are not stored in the dataset: they are re-created from each episode's
+seed and variant by the simulator's `reset` (no rendering), and the reset's robot state is checked
+against the episode's first recorded state, so a simulator that changed since the data were
+collected fails loudly instead of probing the wrong layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from palm.checkpoint import load_checkpoint
+from palm.data.format import EpisodeDataset
+from palm.sim import FruitTableEnv
+from palm.sim.scene import FRUITS
+from palm_client.usage import ArgumentParser, UsageError, at_least, flag_first, run_cli
+
+PROG = "python -m palm.model.probe"
+
+RIDGE_GRID = np.logspace(-4, 4, 33)  # ridge strength, relative to the mean kernel diagonal
+STATE_TOLERANCE = 1e-4  # |reset state - recorded first state|: the same layout
+
+
+# ------------------------------------------------------------------------------------------
+# Targets: the fruits' first-frame xy, from the simulator
+# ------------------------------------------------------------------------------------------
+
+def first_frame_layouts(ds: EpisodeDataset, episodes: Sequence[int]) -> np.ndarray:
+    """Episode indices -> fruit xy at the first frame, (n, F, 2) metres, fruits in `palm.sim.scene.FRUITS` order."""
+    env = FruitTableEnv(image_size=16, render_images=False)
+    out = np.zeros((len(episodes), len(FRUITS), 2))
+    try:
+        for row, e in enumerate(episodes):
+            f = ds.episode(e)
+            if f.seed < 0 or "name" not in f.variant:
+                raise ValueError(f"episode {e} ({f.path}): no simulator seed/variant recorded; the probe needs simulator data")
+            env.reset(seed=f.seed, options={"variant": f.variant["name"]})
+            gap = float(np.abs(env.state() - f.state[0]).max())
+            if gap > STATE_TOLERANCE:
+                raise ValueError(f"episode {e} ({f.path}): the simulator's reset with seed {f.seed} gives a first state "
+                                 f"{gap:.3g} away from the recorded one; the data come from another simulator version")
+            out[row] = [env.body_pose(fr.name)[0][:2] for fr in FRUITS]
+    finally:
+        env.close()
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Features
+# ------------------------------------------------------------------------------------------
+
+@torch.inference_mode()
+def first_frame_features(model, ds: EpisodeDataset, episodes: Sequence[int], batch: int = 32) -> dict[str, np.ndarray]:
+    """Episode indices -> feature rows: "encoder tokens" (n, C*(1+P)*Dv) and "frame tokens"
+    (n, C*(L+1)*D) of all views, and the same of each view alone ("encoder tokens, base", ...)."""
+    cams = model.cfg.cameras
+    parts: dict[str, list[np.ndarray]] = {}
+
+    def add(name: str, per_view: torch.Tensor) -> None:  # per_view (b, C, tokens, width)
+        parts.setdefault(name, []).append(per_view.flatten(1).float().numpy())
+        if len(cams) > 1:
+            for j, c in enumerate(cams):
+                parts.setdefault(f"{name}, {c}", []).append(per_view[:, j].flatten(1).float().numpy())
+
+    for lo in range(0, len(episodes), batch):
+        imgs = np.stack([np.stack([ds.episode(e).images(c, [0])[0] for c in cams]) for e in episodes[lo : lo + batch]])  # (b, C, H, W, 3)
+        feats = model.vision_features(torch.from_numpy(imgs))  # (b, C, 1 + P, Dv)
+        add("encoder tokens", feats)
+        add("frame tokens", model.frame_tokens(feats).unflatten(1, (len(cams), -1)))  # (b, C, L+1, D)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+# ------------------------------------------------------------------------------------------
+# Ridge regression (dual form: features far outnumber layouts) and R2
+# ------------------------------------------------------------------------------------------
+
+def loo_mse(s: np.ndarray, u: np.ndarray, yc: np.ndarray, lam: float) -> float:
+    """Leave-one-out mean squared error of kernel ridge with an intercept, in closed form.
+
+    s, u: eigenvalues and eigenvectors of the centred kernel (n,), (n, n); yc (n, k) centred targets.
+    """
+    shrink = s / (s + lam)  # (n,)
+    fitted = u @ (shrink[:, None] * (u.T @ yc))
+    h_diag = (u**2) @ shrink + 1 / len(yc)  # + the fitted intercept's leverage
+    return float((((yc - fitted) / (1 - h_diag)[:, None]) ** 2).mean())
+
+
+def fit_ridge(x: np.ndarray, y: np.ndarray, grid: np.ndarray = RIDGE_GRID) -> dict:
+    """Standardize x, centre y, pick the ridge strength by leave-one-out error, return the fit.
+
+    x (n, p), y (n, k). Kernel K = Z Z^T / p; with K = U diag(s) U^T, the hat matrix for strength
+    lam is U diag(s / (s + lam)) U^T + 1 1^T / n (the intercept) and the leave-one-out residual is
+    (y - y_hat) / (1 - H_ii).
+    """
+    mean, std = x.mean(0), x.std(0) + 1e-8
+    z = (x - mean) / std  # (n, p)
+    y_mean = y.mean(0)
+    yc = y - y_mean
+    k = z @ z.T / z.shape[1]  # (n, n)
+    s, u = np.linalg.eigh(k)
+    s = np.clip(s, 0, None)
+    scale = s.mean()
+    lam = min(grid * scale, key=lambda lam: loo_mse(s, u, yc, lam))
+    alpha = u @ ((u.T @ yc) / (s + lam)[:, None])  # (n, k): dual coefficients
+    weights = z.T @ alpha / z.shape[1]  # (p, k)
+    return {"mean": mean, "std": std, "y_mean": y_mean, "weights": weights, "ridge": lam / scale}
+
+
+def predict_ridge(fit: dict, x: np.ndarray) -> np.ndarray:
+    return ((x - fit["mean"]) / fit["std"]) @ fit["weights"] + fit["y_mean"]
+
+
+def r2_score(y: np.ndarray, pred: np.ndarray) -> float:
+    """Mean over target columns of 1 - SS_res / SS_tot (0: the held-out mean; below 0: worse)."""
+    ss_res = ((y - pred) ** 2).sum(0)
+    ss_tot = ((y - y.mean(0)) ** 2).sum(0)
+    return float((1 - ss_res / ss_tot).mean())
+
+
+def probe(features: dict[str, np.ndarray], targets: np.ndarray, fit_sizes: Sequence[int], held_out: int) -> dict[str, dict[int, dict]]:
+    """R2 on the last `held_out` rows of each feature set, fitted on the first N rows for each N."""
+    y = targets.reshape(len(targets), -1)  # (n, F*2)
+    test = slice(len(y) - held_out, len(y))
+    out: dict[str, dict[int, dict]] = {}
+    for name, x in features.items():
+        out[name] = {}
+        for n in fit_sizes:
+            fit = fit_ridge(x[:n], y[:n])
+            out[name][n] = {"r2": r2_score(y[test], predict_ridge(fit, x[test])),
+                            "train_r2": r2_score(y[:n], predict_ridge(fit, x[:n])), "ridge": fit["ridge"], "dim": x.shape[1]}
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+
+def probe_cli(argv: list[str] | None = None) -> None:
+    p = ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, help="episode dataset directory made by palm-collect (read only)")
+    p.add_argument("--ckpt", default="palm/assets/checkpoints/fruit-tiny", help="checkpoint directory (its frozen encoder and frame tokens)")
+    p.add_argument("--fit", type=at_least(2), nargs="+", default=[160, 800], help="numbers of fitting layouts (the first N episodes)")
+    p.add_argument("--held-out", type=at_least(2), default=200, help="held-out layouts: the dataset's last episodes")
+    args = p.parse_args(argv)
+
+    t0 = time.perf_counter()
+    try:
+        ds = EpisodeDataset(args.data)
+    except (FileNotFoundError, ValueError) as e:
+        raise UsageError("--data", str(e)) from None
+    need = max(args.fit) + args.held_out
+    if need > len(ds):
+        raise UsageError("--fit", f"{max(args.fit)} fitting + {args.held_out} held-out layouts need {need} episodes, {args.data} has {len(ds)}")
+    try:
+        model, _ = load_checkpoint(args.ckpt)
+    except (FileNotFoundError, ValueError) as e:
+        raise UsageError("--ckpt", flag_first(str(e)).removeprefix("--ckpt: ")) from None
+    episodes = list(range(max(args.fit))) + list(range(len(ds) - args.held_out, len(ds)))
+    try:
+        targets = first_frame_layouts(ds, episodes)
+    except ValueError as e:
+        raise UsageError("--data", str(e)) from None
+    t1 = time.perf_counter()
+    features = first_frame_features(model, ds, episodes)
+    t2 = time.perf_counter()
+    res = probe(features, targets, args.fit, args.held_out)
+    print(f"layout probe: {args.ckpt} on {args.data}; ridge (LOO-chosen) from first-frame tokens to the 3 fruits' xy;")
+    print(f"R2 on {args.held_out} held-out layouts (train R2 in brackets); layouts {t1 - t0:.0f} s, features {t2 - t1:.0f} s, fits {time.perf_counter() - t2:.0f} s")
+    print(f"{'features':<22} {'dim':>6} " + " ".join(f"{f'fit {n}':>16}" for n in args.fit))
+    for name, rows in res.items():
+        cells = " ".join(f"{r['r2']:>7.3f} [{r['train_r2']:.2f}]".rjust(16) for r in rows.values())
+        print(f"{name:<22} {next(iter(rows.values()))['dim']:>6} {cells}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(PROG, probe_cli, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
