@@ -143,10 +143,14 @@ def connect(url: str, wait_s: float, flag: str = "--server", prog: str | None = 
     it may wait long), and answers a bad or silent address with a UsageError naming `flag`."""
     from palm_client import PolicyClient, errors
 
-    if wait_s >= 1 and "://" in url:
+    try:
+        try:
+            return PolicyClient.connect(url, wait_s=0, **kwargs)  # a server that is up: no message
+        except (errors.Unavailable, errors.DeadlineExceeded):
+            if wait_s <= 0:
+                raise
         print(f"{prog + ': ' if prog else ''}waiting for the server at {url} (up to {wait_s:g} s)",
               file=sys.stderr, flush=True)
-    try:
         return PolicyClient.connect(url, wait_s=wait_s, **kwargs)
     except ValueError as exc:
         raise UsageError(flag, str(exc)) from None

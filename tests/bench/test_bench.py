@@ -60,7 +60,8 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
         e = res["echo"][name]
         assert _positive(e["p50"]) and e["bytes"] > 2 * 128 * 128 * 3
     # the thinking echo is busy for the served step's p50 (grpc, the first served mode), excluded from its figures
-    assert res["echo"]["zmq+think"]["think_ms"] == res["runs"][1]["server_ms"]["total"]["p50"]
+    grpc1 = next(r for r in res["runs"] if r["mode"] == "grpc" and r["concurrency"] == 1)
+    assert res["echo"]["zmq+think"]["think_ms"] == grpc1["server_ms"]["total"]["p50"]
     assert res["echo"]["zmq+think"]["p50"] < res["echo"]["zmq+think"]["think_ms"]
     names = {t["name"] for t in res["targets"]}
     assert {"zmq transport overhead p50, 1 episode", "grpc transport overhead p50, 1 episode",

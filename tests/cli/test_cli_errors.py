@@ -44,6 +44,10 @@ CASES = [
     ("palm.data.collect", ["--episodes", "1", "--out", "{tmp}"], "palm-collect: --out: {tmp}/dataset.json: a dataset is already there"),
     ("palm.data.collect", ["--out", "{tmp}/new"], "palm-collect: --episodes: required, not given"),
     ("palm.data.collect", ["--episodes", "1", "--out", "{tmp}/new", "--variant", "chain9"], "palm-collect: --variant: expected names from"),
+    ("palm_client.harness.xarm_driver", ["--max-steps", "0"], "palm-xarm: --max-steps: expected >= 1, got 0"),
+    ("palm_client.harness.xarm_driver", ["--server", NOBODY, "--instruction", "x"], "palm-xarm: --config: required, not given"),
+    ("palm_client.harness.xarm_driver", ["--server", NOBODY, "--instruction", "x", "--config", "/nonexistent.yaml"],
+     "palm-xarm: --config: no such file '/nonexistent.yaml'"),
     ("palm_client.harness.libero_harness", ["--workers", "0", "--server", NOBODY], "palm-libero: --workers: expected >= 1, got 0"),
 ]
 

@@ -86,3 +86,16 @@ def test_generated_stubs_import_as_palm_client_proto():
     assert policy_pb2.DESCRIPTOR.package == "palm.v1"
     assert set(policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].methods_by_name) == {
         "GetMetadata", "Reset", "Act", "EndEpisode"}
+
+
+def test_no_client_module_imports_palm_torch_or_the_server_not_even_lazily():
+    """The layers point one way (DESIGN.md): every module of palm_client, harnesses and bench
+    included, imports neither palm, torch nor palm_server, at the top or inside a function."""
+    found = []
+    for path in CLIENT.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            found += [f"{path.relative_to(ROOT)}:{node.lineno} {n}" for n in names
+                      if n.split(".")[0] in ("palm", "torch", "palm_server")]
+    assert not found, found

@@ -17,7 +17,9 @@ from palm_client.harness import xarm_driver
 from palm_client.harness.xarm_cameras import CameraConfig, CameraRig, OpenCVCamera, square_resize
 from palm_client.harness.xarm_driver import DriverConfig, XArmDriver, XArmRobot
 from palm_client.harness.xarm_safety import SafetyLimits
-from palm_client.harness.xarm_virtual import VirtualCamera, VirtualXArm
+from palm_client.harness.xarm_log import StepLog, read_step_log
+from palm.sim import xarm_virtual
+from palm.sim.xarm_virtual import VirtualCamera, VirtualXArm
 
 INSTRUCTION = "Put the pineapple on the white plate, the grape on the white bowl, and the orange on the blue bowl."
 MOTION = set(XArmRobot.MOTION_CALLS)
@@ -53,18 +55,15 @@ def test_full_episode_closed_loop_and_log(palm_serve, tmp_path):
     # the arm really moved (physics), within the per-step limit
     end = np.array(api.get_position()[1])
     assert np.linalg.norm(end[:3] - start[:3]) > 0.1  # mm
-    # the log is a palm.data episode
-    from palm.data.format import EpisodeDataset
-
-    ds = EpisodeDataset(tmp_path / "log")
-    assert len(ds) == 1
-    ep = ds.load(0)
-    assert ep.num_steps == 12 and ep.images["base"].shape == (12, 128, 128, 3)
-    assert np.all(np.linalg.norm(ep.action[:, :3], axis=1) <= SafetyLimits().max_translation_m + 1e-6)
-    assert ep.info["outcome"] == "max_steps" and len(ep.info["steps"]) == 12
-    assert sum(s["act_rtt_ms"] is not None for s in ep.info["steps"]) == 4
-    assert set(ep.info["steps"][0]["obs_time"]) == {"base", "wrist"}
-    ds.close()
+    # the log: the client's own numpy + JSON episode
+    assert sorted(p.name for p in (tmp_path / "log").iterdir()) == ["episode_000000.json", "episode_000000.npz"]
+    arrays, meta = read_step_log(tmp_path / "log" / "episode_000000.npz")
+    assert arrays["state"].shape == (12, 7) and arrays["images_base"].shape == (12, 128, 128, 3)
+    assert np.all(np.linalg.norm(arrays["action"][:, :3], axis=1) <= SafetyLimits().max_translation_m + 1e-6)
+    info = meta["info"]
+    assert info["outcome"] == "max_steps" and len(info["steps"]) == 12
+    assert sum(s["act_rtt_ms"] is not None for s in info["steps"]) == 4
+    assert set(info["steps"][0]["obs_time"]) == {"base", "wrist"}
 
 
 def test_every_clamp_engages_in_the_closed_loop(palm_serve, tmp_path):
@@ -205,8 +204,12 @@ def test_cli_help_and_example_config(tmp_path, capsys):
 def test_cli_dry_run_on_the_virtual_arm(palm_serve, tmp_path, capsys):
     cfg = tmp_path / "xarm.yaml"
     cfg.write_text(yaml.safe_dump({"arm": {"ip": "virtual"}, "log_dir": str(tmp_path / "log")}))
-    code = xarm_driver.main(["--server", palm_serve["zmq"], "--config", str(cfg), "--instruction", INSTRUCTION,
-                             "--max-steps", "6", "--dry-run"])
+    argv = ["--server", palm_serve["zmq"], "--config", str(cfg), "--instruction", INSTRUCTION, "--max-steps", "6",
+            "--dry-run"]
+    assert xarm_driver.main(argv) == 2  # the client alone has no simulator: it says where the virtual arm is
+    assert "palm-xarm: arm.ip: virtual is the fruit-table simulator's arm: run python -m palm.sim.xarm_virtual" in (
+        capsys.readouterr().err)
+    code = xarm_virtual.main(argv)
     out = capsys.readouterr().out
     assert code == 0, out
     assert "palm-xarm: max_steps after 6 steps (2 Acts)" in out
@@ -217,14 +220,12 @@ def test_cli_dry_run_on_the_virtual_arm(palm_serve, tmp_path, capsys):
 def test_cli_ctrl_c_and_sigterm_stop_cleanly(palm_serve, tmp_path, sig, code):
     """palm-xarm as its own process on the virtual arm: Ctrl-C (or SIGTERM) mid-episode stops
     motion, ends the episode, writes the log and exits 130."""
-    import shutil
     import subprocess
     import sys
 
     cfg = tmp_path / "xarm.yaml"
     cfg.write_text(yaml.safe_dump({"arm": {"ip": "virtual"}, "log_dir": str(tmp_path / "log")}))
-    exe = shutil.which("palm-xarm")
-    cmd = [exe] if exe else [sys.executable, "-m", "palm_client.harness.xarm_driver"]
+    cmd = [sys.executable, "-m", "palm.sim.xarm_virtual"]
     proc = subprocess.Popen(cmd + ["--server", palm_serve["grpc"], "--config", str(cfg), "--instruction",
                                    INSTRUCTION, "--max-steps", "10000"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -241,12 +242,8 @@ def test_cli_ctrl_c_and_sigterm_stop_cleanly(palm_serve, tmp_path, sig, code):
             proc.wait()
     assert proc.returncode == code, out
     assert "motion stopped (set_state(4))" in out and "interrupted" in out, out
-    from palm.data.format import EpisodeDataset
-
-    ds = EpisodeDataset(tmp_path / "log")
-    ep = ds.load(0)
-    assert ep.info["outcome"] == "interrupted" and ep.num_steps > 0
-    ds.close()
+    arrays, meta = read_step_log(tmp_path / "log" / "episode_000000.npz")
+    assert meta["info"]["outcome"] == "interrupted" and len(arrays["state"]) > 0
 
 
 def test_opencv_camera_fallback_reads_a_real_capture(tmp_path):
@@ -268,12 +265,9 @@ def test_opencv_camera_fallback_reads_a_real_capture(tmp_path):
         OpenCVCamera(CameraConfig(name="wrist", kind="opencv", device=str(tmp_path / "none.avi")))
 
 
-def test_step_log_without_palm_falls_back_to_npz(tmp_path, monkeypatch):
-    """On a torch-free robot PC `palm` is absent: the log is episode_NNNNNN.npz + .json."""
+def test_step_log_is_numpy_and_json(tmp_path):
+    """The robot client's own log format: episode_NNNNNN.npz + .json, nothing of palm needed."""
     import json
-    import sys
-
-    from palm_client.harness.xarm_driver import StepLog
 
     log = StepLog("pick up the grape", ["base", "wrist"])
     for t in range(3):
@@ -281,7 +275,6 @@ def test_step_log_without_palm_falls_back_to_npz(tmp_path, monkeypatch):
         log.add({"base": img, "wrist": img}, np.zeros(7, np.float32), np.full(7, 0.01), np.full(7, 0.5), 0, 0.1 * t,
                 "pick up the grape", {"t": float(t), "obs_time": {"base": 1.0, "wrist": 1.0}, "act_rtt_ms": None,
                                       "clamps": [], "seq": 0})
-    monkeypatch.setitem(sys.modules, "palm.data", None)  # `from palm.data import format` -> ImportError
     path = log.write(tmp_path, {"outcome": "max_steps"})
     assert path.name == "episode_000000.npz"
     z = np.load(path)

@@ -27,7 +27,8 @@ DESCRIPTION = """\
 Measure PALM policy latency and throughput in every serving mode in ONE run, so the modes compare
 as ratios on a noisy machine:
 
-  inproc   the policy called directly (policy.step_batch), no transport, no server
+  inproc   the policy called directly (policy.step_batch), no transport, no server; run first, in its
+           own process (python -m palm.bench_inproc: the torch side), all concurrencies in a row
   grpc     full round trips through palm-serve with palm_client.PolicyClient over gRPC
   zmq      the same over ZeroMQ (DEALER -> ROUTER, msgpack)
   openpi   the real openpi-client package (its own venv: scripts/setup_openpi_env.sh) against
@@ -153,35 +154,26 @@ def find_openpi_python(explicit: str | None) -> str | None:
     return next((str(c) for c in candidates if c.exists()), None)
 
 
-def _load_policy(args, threads: int):
-    """The local policy (inproc, FLOP count) and the model bench's helpers; None without torch."""
-    try:
-        import torch
+def _run_inproc(args, threads: int, with_runs: bool) -> tuple[dict | None, str]:
+    """The in-process benchmark on the torch side (`python -m palm.bench_inproc`, its own process:
+    this client never imports torch or palm): matmul throughput, FLOPs of one step and, with
+    `with_runs`, the inproc runs. (None, why) when palm or torch is not installed here."""
+    import subprocess
 
-        from palm.model.bench import matmul_gflops, step_flops
-        from palm.policy import PALMPolicy
-    except ImportError as exc:
-        return None, f"torch/palm not importable here ({exc}): no inproc, no FLOP figures"
-    torch.set_num_threads(threads)
-    # fp32 weights: every variant (bf16 keeps its own copy) is built on this one model
-    if args.ckpt:
-        base = PALMPolicy.from_checkpoint(args.ckpt, device=args.device, dtype="fp32")
-    else:
-        base = PALMPolicy.random_init(args.preset, device=args.device, dtype="fp32")
-    lib = {"torch": torch, "PALMPolicy": PALMPolicy, "base": base, "matmul_gflops": matmul_gflops,
-           "step_flops": step_flops, "variants": {}}
-    lib["served"] = _variant_policy(lib, args.dtype)
-    return lib, ""
-
-
-def _variant_policy(lib, variant: str):
-    """The policy of an --inproc-variants entry ("bf16", "fp32-uncached", ...), built once."""
-    if variant not in lib["variants"]:
-        dtype, _, cache = variant.partition("-")
-        base = lib["base"]
-        lib["variants"][variant] = base if variant == "fp32" else lib["PALMPolicy"](
-            base.model, base.text_encoder, device=str(base.device), dtype=dtype, use_cache=cache != "uncached")
-    return lib["variants"][variant]
+    cmd = [sys.executable, "-m", "palm.bench_inproc", "--preset", args.preset, "--dtype", args.dtype,
+           "--device", args.device, "--threads", str(threads), "--steps", str(args.steps), "--warmup", str(args.warmup),
+           "--concurrency", ",".join(str(n) for n in args.concurrency)]
+    cmd += ["--ckpt", args.ckpt] if args.ckpt else []
+    cmd += ["--variants", ",".join(args.inproc_variants)] if args.inproc_variants else []
+    cmd += [] if with_runs else ["--no-runs"]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        missing = [m for m in ("palm", "torch") if f"No module named '{m}" in proc.stderr]
+        if missing:
+            return None, f"{missing[0]} is not installed here: no inproc, no FLOP figures"
+        raise RuntimeError(f"the in-process benchmark failed (exit {proc.returncode}): {proc.stderr[-1500:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1]), ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -209,59 +201,48 @@ def bench(argv: list[str] | None = None) -> int:
         raise UsageError("--server", f"expected grpc://, zmq:// or ws:// URLs, got {args.server}")
     children = []
     try:
+        inproc, flops_by = None, {}
         if args.server and "inproc" not in args.modes:
-            lib, why = None, "--server without inproc: no local model, so no FLOP figures"
+            notes.append("--server without inproc: no local model, so no FLOP figures")
         else:
-            lib, why = _load_policy(args, threads)
-        if lib is None and why:
-            notes.append(why)
-        flops_by: dict = {}
-        if lib is not None:
-            torch = lib["torch"]
-            report.progress("matmul throughput (1024^3 GEMM, fp32 and bf16)")
-            result["matmul_gflops"] = {"fp32": lib["matmul_gflops"](torch.float32, seconds=0.5),
-                                       "bf16": lib["matmul_gflops"](torch.bfloat16, seconds=0.5)}
-            report.progress("FLOPs of one step (torch FLOP counter)")
-            result["model"] = {"flops_per_act": lib["step_flops"](lib["served"]), "spec": repr(lib["served"].spec)}
+            report.progress("in-process: matmul throughput (1024^3 GEMM), FLOPs of one step"
+                            + (", the inproc runs" if "inproc" in args.modes else ""))
+            inproc, why = _run_inproc(args, threads, with_runs="inproc" in args.modes)
+            if inproc is None:
+                notes.append(why)
+        if inproc is not None:
+            result["matmul_gflops"] = inproc["matmul_gflops"]
+            result["model"] = {"flops_per_act": inproc["model"]["flops_per_act"], "spec": inproc["model"]["spec"]}
             served = {"flops_per_act": result["model"]["flops_per_act"],
                       "matmul_gflops": result["matmul_gflops"][args.dtype]}
             if args.device != "cpu":  # the matmul probe runs on the CPU: no share of it for a GPU
                 served["matmul_gflops"] = None
                 notes.append("matmul throughput is the CPU's: %mm is left out for --device " + args.device)
-                if torch.cuda.is_available():
-                    result["meta"]["gpu"] = torch.cuda.get_device_name(torch.device(args.device))
+                if inproc["gpu"]:
+                    result["meta"]["gpu"] = inproc["gpu"]
             flops_by = {"served": served}
+            result["runs"] += inproc["runs"]  # every inproc run first, in its own process
         if not args.server and set(args.modes) & {"grpc", "zmq", "openpi"}:
             report.progress(f"starting palm-serve ({args.preset if not args.ckpt else args.ckpt}, {args.dtype}, "
                             f"{threads} threads)")
             child, urls = start_server_logged(args, threads, result)
             children.append(child)
-        sizes = _advertised(urls, lib)
+        sizes = _advertised(urls, inproc)
         result["meta"]["cameras"] = sizes
         cams, size = list(sizes), next(iter(sizes.values()))
         openpi_py = find_openpi_python(args.openpi_python) if "openpi" in args.modes else None
         if "openpi" in args.modes and not openpi_py:
             notes.append("openpi: skipped, no openpi venv (run scripts/setup_openpi_env.sh or pass --openpi-python)")
         result["meta"]["openpi_python"] = openpi_py
-        variants = args.inproc_variants or [args.dtype]
-        variant_flops: dict[str, float] = {}
         for n in args.concurrency:
             for mode in args.modes:
-                report.progress(f"{mode} x{n}")
                 flops = flops_by.get("served", {})
-                if mode == "inproc" and lib is not None:
-                    for v in variants:
-                        pol = _variant_policy(lib, v)
-                        if v not in variant_flops:  # uncached steps re-encode every frame: more FLOPs
-                            variant_flops[v] = lib["step_flops"](pol) if v.endswith("uncached") else flops["flops_per_act"]
-                        fl = {"flops_per_act": variant_flops[v], "matmul_gflops": flops["matmul_gflops"] and
-                              result["matmul_gflops"][v.split("-")[0]]}
-                        name = "inproc" if v == args.dtype else f"inproc-{v}"
-                        result["runs"].append(runs.run_inproc(pol, n, args.steps, args.warmup, mode=name, **fl))
-                elif mode in ("grpc", "zmq") and mode in urls:
+                if mode in ("grpc", "zmq") and mode in urls:
+                    report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_client(urls[mode], mode, n, args.steps, args.warmup, args.encoding,
                                                           size, cams, **flops))
                 elif mode == "openpi" and openpi_py and "ws" in urls:
+                    report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_openpi(openpi_py, urls["ws"], n, args.steps, args.warmup, size, cams,
                                                           **flops))
         if args.echo:
@@ -297,14 +278,14 @@ def start_server_logged(args, threads: int, result: dict):
     return child, urls
 
 
-def _advertised(urls: dict, lib) -> dict[str, int]:
-    """Camera name -> image size, from the server's metadata (or the local policy's spec)."""
+def _advertised(urls: dict, inproc: dict | None) -> dict[str, int]:
+    """Camera name -> image size, from the server's metadata (or the in-process policy's spec)."""
     for scheme in ("zmq", "grpc"):
         if scheme in urls:
             with PolicyClient.connect(urls[scheme], wait_s=30.0) as client:
                 return {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
-    if lib is not None:
-        return {name: h for name, h, _ in lib["served"].spec.cameras}
+    if inproc is not None:
+        return dict(inproc["model"]["cameras"])
     raise ValueError("--server: a grpc:// or zmq:// URL is needed to learn the camera sizes")
 
 

@@ -156,26 +156,3 @@ def run_openpi(python: str, url: str, concurrency: int, steps: int, warmup: int,
     rtt = sum(data["rtt_ms"], [])
     return summarize(mode, concurrency, rtt, server, data["wall_s"], data["bytes"].get("request", 0),
                      data["bytes"].get("response", 0), **flops)
-
-
-def run_inproc(policy, concurrency: int, steps: int, warmup: int, mode: str = "inproc", **flops) -> dict:
-    """Call `policy.step_batch` directly: `concurrency` episodes stepped together, no transport."""
-    cameras = [name for name, _, _ in policy.spec.cameras]
-    size = policy.spec.cameras[0][1]
-    obs = [observation(cameras, size, k, PROMPT) for k in range(concurrency)]
-    eps = [policy.new_episode(f"{PROMPT} (episode {k})", k) for k in range(concurrency)]
-    images, states = [o["images"] for o in obs], [o["state"] for o in obs]
-    lat, server = [], []
-    start = 0.0
-    for i in range(warmup + steps):
-        if i == warmup:
-            start = time.perf_counter()
-        t0 = time.perf_counter()
-        results = policy.step_batch(eps, images, states)
-        ms = (time.perf_counter() - t0) * 1e3
-        if i >= warmup:
-            stages = {k: float(v) for k, v in results[0].timings_ms.items()}
-            lat += [ms] * concurrency
-            server += [{"queue": 0.0, "decode": 0.0, **stages, "total": ms, "batch_size": concurrency}] * concurrency
-    wall = time.perf_counter() - start
-    return summarize(mode, concurrency, lat, server, wall, 0, 0, **flops)

@@ -5,7 +5,7 @@ end-effector pose and gripper, asks the server for an action chunk when the last
 passes the next action through the safety filter and streams it to the arm as Cartesian servo
 targets (`set_mode(1)`, `set_servo_cartesian`, interpolated at `arm.servo_hz`), plus a gripper
 target. Every step is logged (observation timestamps, policy and executed actions, progress,
-subtask) to the project's episode format, so real runs can become training data.
+subtask) as numpy + JSON (palm_client/harness/xarm_log.py), a format the client owns.
 
 Safety, all on by default, all in the config's `safety:` block: a workspace box, a maximum
 translation and rotation per step, gripper limits, a watchdog that stops the arm when no Act
@@ -21,7 +21,6 @@ connects to a real arm. Units on the SDK side are the SDK's defaults, millimetre
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import time
@@ -32,303 +31,13 @@ from typing import Any, Callable
 import numpy as np
 
 from palm_client import ChunkExecutor
-from palm_client.contract import CONTROL_HZ, gripper_closed
-from palm_client.harness.xarm_cameras import CameraConfig, CameraRig, open_camera
-from palm_client.harness.xarm_safety import SafeCommand, SafetyFilter, SafetyLimits, Watchdog
-
-MM = 1000.0
-
-# ------------------------------------------------------------------------------------------------
-# Config
-# ------------------------------------------------------------------------------------------------
-
-
-@dataclass
-class ArmConfig:
-    """The arm and its gripper.
-
-    ip: the controller's address. gripper: "g2" (xArm Gripper G2: set_gripper_g2_position, mm)
-    or "pulse" (the classic xArm gripper: set_gripper_position, 0..850 pulses). gripper_open /
-    gripper_closed: the SDK positions for the policy's 0 (open) and 1 (closed). gripper_speed:
-    G2 mm/s or pulse r/min. servo_hz: rate of the interpolated set_servo_cartesian stream.
-    """
-
-    ip: str = "192.168.1.185"
-    gripper: str = "g2"
-    gripper_open: float = 84.0
-    gripper_closed: float = 0.0
-    gripper_speed: float = 100.0
-    servo_hz: float = 100.0
-
-    def __post_init__(self) -> None:
-        if self.gripper not in ("g2", "pulse"):
-            raise ValueError(f"arm.gripper: expected 'g2' or 'pulse', got {self.gripper!r}")
-        if not self.servo_hz > 0:
-            raise ValueError(f"arm.servo_hz: expected > 0, got {self.servo_hz}")
-        if self.gripper_open == self.gripper_closed:
-            raise ValueError("arm.gripper_open / gripper_closed: expected two different positions")
-
-
-@dataclass
-class DriverConfig:
-    """The whole driver config (YAML, see `palm-xarm --print-config`)."""
-
-    arm: ArmConfig = field(default_factory=ArmConfig)
-    cameras: dict[str, CameraConfig] = field(default_factory=dict)
-    safety: SafetyLimits = field(default_factory=SafetyLimits)
-    log_dir: str | None = "runs/xarm"
-    control_hz: float | None = None  # None: the server's advertised rate
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "DriverConfig":
-        d = dict(d or {})
-        unknown = set(d) - {"arm", "cameras", "safety", "log_dir", "control_hz"}
-        if unknown:
-            raise ValueError(f"config: unknown keys {sorted(unknown)}; expected arm, cameras, safety, log_dir, control_hz")
-        arm = d.get("arm") or {}
-        bad = set(arm) - set(ArmConfig.__dataclass_fields__)
-        if bad:
-            raise ValueError(f"arm: unknown keys {sorted(bad)}; expected some of {sorted(ArmConfig.__dataclass_fields__)}")
-        cams = {name: CameraConfig.from_dict(name, c or {}) for name, c in (d.get("cameras") or {}).items()}
-        return cls(arm=ArmConfig(**arm), cameras=cams, safety=SafetyLimits.from_dict(d.get("safety")),
-                   log_dir=d.get("log_dir", "runs/xarm"), control_hz=d.get("control_hz"))
-
-    @classmethod
-    def load(cls, path: str | Path) -> "DriverConfig":
-        """YAML (needs pyyaml, which the main package has; a client-only install may not) or JSON."""
-        text = Path(path).read_text()
-        if str(path).endswith(".json"):
-            return cls.from_dict(json.loads(text) or {})
-        try:
-            import yaml
-        except ImportError:
-            raise SystemExit(f"palm-xarm: reading {path} needs pyyaml (pip install pyyaml), or give a .json config") from None
-        return cls.from_dict(yaml.safe_load(text) or {})
-
-
-EXAMPLE_CONFIG = """\
-# palm-xarm config. Units: metres, radians, seconds, except the SDK's gripper positions.
-arm:
-  ip: 192.168.1.185          # the xArm controller
-  gripper: g2                # g2 (Gripper G2, mm) or pulse (classic gripper, 0..850)
-  gripper_open: 84           # SDK position for policy gripper 0 (open)
-  gripper_closed: 0          # SDK position for policy gripper 1 (closed)
-  gripper_speed: 100
-  servo_hz: 100              # set_servo_cartesian stream rate (interpolated between steps)
-cameras:                     # one entry per camera the server advertises
-  base:  {kind: auto, serial: "000000000000", width: 640, height: 480, fps: 30}   # eye-on-base D455
-  wrist: {kind: auto, serial: "111111111111", width: 640, height: 480, fps: 30}   # eye-in-hand D455
-  # or OpenCV: {kind: opencv, device: 0}
-safety:
-  workspace_min: [0.15, -0.40, 0.02]   # end-effector box, base frame
-  workspace_max: [0.70, 0.40, 0.55]
-  max_translation_m: 0.02              # per control step
-  max_rotation_rad: 0.10               # per control step, each of roll/pitch/yaw
-  gripper_min: 0.0                     # policy units, 0 open .. 1 closed
-  gripper_max: 1.0
-  act_timeout_s: 1.0                   # watchdog: stop the arm when no Act result for this long
-log_dir: runs/xarm                     # episode logs (palm.data format); null to disable
-control_hz: null                       # null: the server's advertised control rate
-"""
-
-
-# ------------------------------------------------------------------------------------------------
-# The arm, in the project's units
-# ------------------------------------------------------------------------------------------------
-
-
-class XArmError(RuntimeError):
-    pass
-
-
-def _check(call: str, ret: Any) -> Any:
-    """SDK calls return a code, or (code, value); code 0 is success."""
-    code, value = (ret[0], ret[1]) if isinstance(ret, tuple) else (ret, None)
-    if code != 0:
-        raise XArmError(f"xArm {call}: SDK returned code {code} (expected 0); see the SDK's API code table")
-    return value
-
-
-class XArmRobot:
-    """The subset of `xarm.wrapper.XArmAPI` the driver uses, in metres / radians / {0, 1}.
-
-    `api` is an XArmAPI (or the virtual one in tests). With dry_run, motion commands are printed
-    (and recorded in `dry_commands`) instead of sent; the pose then follows the commanded targets.
-    """
-
-    MOTION_CALLS = ("motion_enable", "set_mode", "set_state", "set_servo_cartesian",
-                    "set_gripper_position", "set_gripper_g2_position", "set_gripper_enable", "set_gripper_mode",
-                    "set_gripper_speed", "emergency_stop")
-
-    def __init__(self, api: Any, cfg: ArmConfig, dry_run: bool = False, echo: Callable[[str], None] = print):
-        self.api = api
-        self.cfg = cfg
-        self.dry_run = dry_run
-        self.echo = echo
-        self.dry_commands: list[tuple[str, tuple, dict]] = []
-        self._dry_pose: np.ndarray | None = None
-        self._gripper_state = 0.0
-        self._last_gripper_cmd: float | None = None
-        self.stopped = False
-
-    # -- plumbing
-    def _motion(self, name: str, *args, **kwargs) -> Any:
-        if self.dry_run:
-            self.dry_commands.append((name, args, kwargs))
-            shown = ", ".join([*(f"{a!r}" if not isinstance(a, list) else "[" + ", ".join(f"{v:.2f}" for v in a) + "]"
-                                 for a in args), *(f"{k}={v!r}" for k, v in kwargs.items())])
-            self.echo(f"[dry-run] arm.{name}({shown})")
-            return 0
-        return _check(name, getattr(self.api, name)(*args, **kwargs))
-
-    # -- setup and teardown
-    def start(self) -> None:
-        """Clear errors, enable motion, enter Cartesian servo mode, enable the gripper."""
-        if not self.dry_run:
-            _check("clean_error", self.api.clean_error())
-        self._motion("motion_enable", enable=True)
-        self._motion("set_mode", 1)  # servo motion mode: set_servo_cartesian needs it
-        self._motion("set_state", 0)
-        self._motion("set_gripper_enable", True)
-        if self.cfg.gripper == "pulse":
-            self._motion("set_gripper_mode", 0)
-            self._motion("set_gripper_speed", self.cfg.gripper_speed)
-        self.stopped = False
-
-    def stop(self) -> None:
-        """Stop motion now (state 4). Safe to call from the watchdog thread, and more than once."""
-        self.stopped = True
-        try:
-            self._motion("set_state", 4)
-        except Exception as e:  # noqa: BLE001 - stopping must not raise over the original error
-            self.echo(f"palm-xarm: set_state(4) failed: {e}")
-
-    def disconnect(self) -> None:
-        try:
-            self.api.disconnect()
-        except Exception as e:  # noqa: BLE001 - teardown: report, do not mask the run's outcome
-            self.echo(f"palm-xarm: disconnect failed: {e}")
-
-    # -- reading
-    def pose(self) -> np.ndarray:
-        """(6,) x, y, z (m), roll, pitch, yaw (rad)."""
-        if self.dry_run and self._dry_pose is not None:
-            return self._dry_pose.copy()
-        p = np.asarray(_check("get_position", self.api.get_position(is_radian=False))[:6], np.float64)
-        pose = np.concatenate([p[:3] / MM, np.deg2rad(p[3:6])])
-        if self.dry_run:
-            self._dry_pose = pose.copy()
-        return pose
-
-    def gripper(self) -> float:
-        """Gripper state in policy units, 0 open / 1 closed: the last command once one was sent
-        (as in the simulator and LIBERO: a gripper closed on a fruit stops half way and must still
-        read as closed), before that the measured position thresholded half way."""
-        if self._last_gripper_cmd is not None:
-            return self._gripper_state
-        call = "get_gripper_g2_position" if self.cfg.gripper == "g2" else "get_gripper_position"
-        pos = float(_check(call, getattr(self.api, call)()))
-        frac = (pos - self.cfg.gripper_open) / (self.cfg.gripper_closed - self.cfg.gripper_open)
-        return float(gripper_closed(frac))
-
-    def state(self) -> np.ndarray:
-        return np.concatenate([self.pose(), [self.gripper()]]).astype(np.float32)
-
-    # -- commanding
-    def servo(self, pose: np.ndarray) -> None:
-        mv = [float(v) for v in np.concatenate([pose[:3] * MM, np.rad2deg(pose[3:6])])]
-        self._motion("set_servo_cartesian", mv, is_radian=False)
-        if self.dry_run:
-            self._dry_pose = np.asarray(pose, np.float64).copy()
-
-    def set_gripper(self, closed: float) -> None:
-        """closed in [0, 1]; sent only when it changes (the gripper has its own controller)."""
-        if self._last_gripper_cmd is not None and abs(closed - self._last_gripper_cmd) < 1e-6:
-            return
-        self._last_gripper_cmd = closed
-        pos = self.cfg.gripper_open + closed * (self.cfg.gripper_closed - self.cfg.gripper_open)
-        if self.cfg.gripper == "g2":
-            self._motion("set_gripper_g2_position", float(pos), speed=self.cfg.gripper_speed, wait=False)
-        else:
-            self._motion("set_gripper_position", float(pos), wait=False)
-        self._gripper_state = float(gripper_closed(closed))
-
-
-def connect_xarm(ip: str) -> Any:
-    try:
-        from xarm.wrapper import XArmAPI
-    except ImportError as e:
-        raise SystemExit("palm-xarm: the xArm SDK is not installed: pip install xarm-python-sdk "
-                         "(or pip install 'palm-client[xarm]')") from e
-    return XArmAPI(ip, is_radian=False)
-
-
-# ------------------------------------------------------------------------------------------------
-# Episode log
-# ------------------------------------------------------------------------------------------------
-
-
-class StepLog:
-    """Every step of one run, written as one episode of the project's dataset format.
-
-    Uses palm.data.format (HDF5) when `palm` is importable; on a torch-free robot PC without it,
-    writes `episode_NNNNNN.npz` (the same arrays) plus `episode_NNNNNN.json` (everything else).
-    """
-
-    def __init__(self, instruction: str, cameras: list[str]):
-        self.instruction = instruction
-        self.images: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
-        self.rows: dict[str, list] = {k: [] for k in ("state", "action", "policy_action", "stage", "progress")}
-        self.steps: list[dict] = []
-        self.subtasks: list[str] = []
-
-    def add(self, images, state, action, policy_action, stage, progress, subtask, meta: dict) -> None:
-        for c, img in images.items():
-            self.images[c].append(img)
-        for k, v in (("state", state), ("action", action), ("policy_action", policy_action),
-                     ("stage", stage), ("progress", progress)):
-            self.rows[k].append(v)
-        while len(self.subtasks) <= stage:
-            self.subtasks.append(subtask if len(self.subtasks) == stage else "")
-        self.steps.append(meta)
-
-    def __len__(self) -> int:
-        return len(self.steps)
-
-    def write(self, root: str | Path, info: dict) -> Path | None:
-        if not self.steps:
-            return None
-        root = Path(root)
-        root.mkdir(parents=True, exist_ok=True)
-        arrays = {
-            "state": np.asarray(self.rows["state"], np.float32),
-            "action": np.asarray(self.rows["action"], np.float32),
-            "stage": np.asarray(self.rows["stage"], np.int64),
-            "progress": np.clip(np.asarray(self.rows["progress"], np.float32), 0, 1),
-        }
-        images = {c: np.stack(v).astype(np.uint8) for c, v in self.images.items()}
-        info = {**info, "source": "palm-xarm", "policy_action": np.asarray(self.rows["policy_action"]).tolist(),
-                "steps": self.steps}
-        subtasks = [s or self.instruction for s in self.subtasks]
-        try:
-            from palm.data import format as fmt
-        except ImportError:
-            fmt = None
-        if fmt is not None:
-            index_path = root / fmt.INDEX_FILE
-            entries = json.loads(index_path.read_text())["episodes"] if index_path.exists() else []
-            idx = 1 + max((e["index"] for e in entries), default=-1)
-            ep = fmt.Episode(instruction=self.instruction, images=images, subtasks=subtasks, info=info, **arrays)
-            entries.append(fmt.write_episode(root, ep, idx))
-            fmt.write_index(root, entries, {"cameras": list(images), "source": "palm-xarm"})
-            return root / fmt.episode_filename(idx)
-        idx = len(list(root.glob("episode_*.npz")))
-        path = root / f"episode_{idx:06d}.npz"
-        np.savez_compressed(path, **arrays, **{f"images_{c}": v for c, v in images.items()})
-        (root / f"episode_{idx:06d}.json").write_text(json.dumps(
-            {"instruction": self.instruction, "subtasks": subtasks, "info": info}, default=float))
-        return path
-
+from palm_client.contract import CONTROL_HZ
+from palm_client.harness.xarm_cameras import CameraRig, open_camera
+from palm_client.harness.xarm_config import EXAMPLE_CONFIG, DriverConfig
+from palm_client.harness.xarm_log import StepLog
+from palm_client.harness.xarm_robot import XArmRobot, connect_xarm
+from palm_client.harness.xarm_safety import SafeCommand, SafetyFilter, Watchdog
+from palm_client.usage import ArgumentParser, UsageError, at_least, connect, run_cli
 
 # ------------------------------------------------------------------------------------------------
 # The control loop
@@ -461,7 +170,7 @@ class XArmDriver:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="palm-xarm", formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__,
         epilog="""examples:
   palm-xarm --print-config > xarm.yaml                      # then edit ip, camera serials, box
@@ -469,15 +178,15 @@ def build_parser() -> argparse.ArgumentParser:
       --instruction "Put the pineapple on the white plate, the grape on the white bowl, and the orange on the blue bowl."
   palm-xarm --config xarm.yaml --server zmq://gpu-box:5555 --max-steps 900 --instruction "..."
 
-Exit status: 0 when the episode ended (server done or --max-steps), 2 when the watchdog stopped
-the arm, 3 on another error, 130 on Ctrl-C. The arm is stopped (set_state(4)) and disconnected in
+Exit status: 0 when the episode ended (server done or --max-steps), 4 when the watchdog stopped
+the arm, 3 on another error, 2 on a usage error (a bad flag or config), 130 on Ctrl-C. The arm is stopped (set_state(4)) and disconnected in
 every case.""")
     p.add_argument("--server", help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
     p.add_argument("--config", help="YAML config (arm, cameras, safety, log_dir); see --print-config")
     p.add_argument("--instruction", help="the task instruction sent with Reset")
     p.add_argument("--subtask", action="append", default=None,
                    help="subtask instruction, in order (repeatable; default: the server's own split)")
-    p.add_argument("--max-steps", type=int, default=600, help="control steps before the episode ends (default 600)")
+    p.add_argument("--max-steps", type=at_least(1), default=600, help="control steps before the episode ends (default 600)")
     p.add_argument("--seed", type=int, default=0, help="episode seed for the policy's sampling noise (default 0)")
     p.add_argument("--ip", help="override arm.ip from the config")
     p.add_argument("--dry-run", action="store_true", help="run the loop, print arm commands, send none")
@@ -486,52 +195,58 @@ every case.""")
     return p
 
 
+EXIT_CODES = {"done": 0, "max_steps": 0, "watchdog": 4, "error": 3, "interrupted": 130}  # 2: a usage error
+
+
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def main(argv: list[str] | None = None) -> int:
+VirtualArm = Callable[[dict[str, int], int], tuple[Any, dict[str, Any]]]  # (camera sizes, seed) -> (api, cameras)
+
+
+def main(argv: list[str] | None = None, virtual: VirtualArm | None = None) -> int:
+    """palm-xarm. `virtual` builds the simulated arm and cameras for `arm.ip: virtual`; the fruit
+    table lives on the palm side, so `python -m palm.sim.xarm_virtual` passes it in."""
+    return run_cli("palm-xarm", lambda a: drive(a, virtual), argv)
+
+
+def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.print_config:
         print(EXAMPLE_CONFIG, end="")
         return 0
     for name in ("server", "config", "instruction"):
         if getattr(args, name) is None:
-            raise SystemExit(f"palm-xarm: --{name} is required (see --help)")
+            raise UsageError(f"--{name}", "required, not given (see palm-xarm --help)")
     if not Path(args.config).is_file():
-        raise SystemExit(f"palm-xarm: --config: no such file {args.config!r} (palm-xarm --print-config writes an example)")
+        raise UsageError("--config", f"no such file {args.config!r} (palm-xarm --print-config writes an example)")
     try:
         cfg = DriverConfig.load(args.config)
     except ValueError as e:
-        raise SystemExit(f"palm-xarm: {args.config}: {e}") from None
+        raise UsageError("--config", f"{args.config}: {e}") from None
     if args.ip:
         cfg.arm.ip = args.ip
     if args.no_log:
         cfg.log_dir = None
-
-    from palm_client import PolicyClient, errors
-
+    if cfg.arm.ip == "virtual" and virtual is None:
+        raise UsageError("arm.ip", "virtual is the fruit-table simulator's arm: run python -m palm.sim.xarm_virtual "
+                                   "with the same flags (it needs the palm package)")
     # A late chunk is a stale chunk: no retries, and a timeout just above the watchdog's.
-    try:
-        client = PolicyClient.connect(args.server, timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
-    except errors.PolicyError as e:
-        raise SystemExit(f"palm-xarm: cannot use the server at {args.server}: {e}") from None
+    client = connect(args.server, 0.0, prog="palm-xarm", timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
     sizes = {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     cams = {}
     robot = None
     try:
         if cfg.arm.ip == "virtual":
-            # The fruit-table simulator's arm and cameras (needs `palm` installed): a full dry
-            # rehearsal of the real path. One servo target per control step = one sim step.
-            from palm_client.harness.xarm_virtual import VirtualCamera, VirtualXArm
-
-            api = VirtualXArm(image_size=max(sizes.values()), seed=args.seed)
-            cams = {name: VirtualCamera(api, name) for name in sizes}
+            # A full dry rehearsal of the real path. One servo target per control step = one sim step.
+            api, cams = virtual(sizes, args.seed)
             cfg.arm.servo_hz = cfg.control_hz or float(client.metadata.get("control_hz") or CONTROL_HZ)
         else:
             for name in sizes:
                 if name not in cfg.cameras:
-                    raise SystemExit(f"cameras.{name}: the server expects a camera named {name!r}; add it to {args.config}")
+                    raise UsageError(f"cameras.{name}", f"the server expects a camera named {name!r}; add it to "
+                                                        f"{args.config}")
                 cams[name] = open_camera(cfg.cameras[name])
             api = connect_xarm(cfg.arm.ip)
         rig = CameraRig(cams, sizes)
@@ -552,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"palm-xarm: {report.outcome} after {report.steps} steps ({report.acts} Acts); clamps: {clamps}; "
           f"overruns: {report.overruns}{'; ' + report.reason if report.reason else ''}"
           f"{'; log ' + report.log_path if report.log_path else ''}")
-    return {"done": 0, "max_steps": 0, "watchdog": 2, "interrupted": 130}.get(report.outcome, 3)
+    return EXIT_CODES.get(report.outcome, EXIT_CODES["error"])
 
 
 if __name__ == "__main__":

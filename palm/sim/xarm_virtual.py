@@ -6,7 +6,13 @@ MODE_IS_NOT_CORRECT when servo commands arrive outside mode 1), `(code, value)` 
 getters, the G2 gripper in mm (0..84) and the classic gripper in pulses (0..850). Each accepted
 `set_servo_cartesian` advances the physics by one simulator control step (0.1 s), so the driver's
 closed loop runs against real contacts, IK and joint limits: run the driver with
-`arm.servo_hz` equal to the control rate (`palm-xarm --ip virtual` does that).
+`arm.servo_hz` equal to the control rate, as `python -m palm.sim.xarm_virtual` does: palm-xarm
+itself (the client's real driver, its flags and its config) on this arm and its cameras.
+
+    python -m palm.sim.xarm_virtual --server grpc://127.0.0.1:50051 --config xarm.yaml --instruction "..."
+
+(with `arm: {ip: virtual}` in xarm.yaml). The driver lives in the torch-free client, which never
+imports palm; this module, on the palm side, hands it the simulated arm.
 
 Every call is recorded in `calls` (name, args, kwargs), which is how tests see what was sent.
 """
@@ -181,3 +187,19 @@ class VirtualCamera:
 
     def close(self) -> None:
         pass
+
+
+def make_virtual_arm(sizes: dict[str, int], seed: int) -> tuple[VirtualXArm, dict[str, VirtualCamera]]:
+    """palm-xarm's `virtual` hook: the arm and one camera per server camera."""
+    api = VirtualXArm(image_size=max(sizes.values()), seed=seed)
+    return api, {name: VirtualCamera(api, name) for name in sizes}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from palm_client.harness import xarm_driver
+
+    return xarm_driver.main(argv, virtual=make_virtual_arm)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
