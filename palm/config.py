@@ -58,7 +58,15 @@ class TextConfig(_Strict):
     kind: Literal["clip", "minilm", "hash"] = Field("clip", description="clip: CLIP ViT-B/32 text tower (projected text_embeds); minilm: all-MiniLM-L6-v2 sentence encoder; hash: deterministic bag-of-words, for tests only")
     dim: PositiveInt = Field(512, description="embedding size the encoder outputs")
     path: str | None = Field(None, description="local directory of the text model (clip); minilm finds its package")
-    max_chars: PositiveInt = Field(512, description="longest instruction accepted, in characters")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_max_chars(cls, data):
+        """Checkpoints written before max_chars went away carry it: ignored (the server's
+        --max-instruction-chars is the limit)."""
+        if isinstance(data, dict) and "max_chars" in data:
+            data = {k: v for k, v in data.items() if k != "max_chars"}
+        return data
 
 
 class ResamplerConfig(_Strict):

@@ -11,6 +11,7 @@ Noise: the DiT's initial noise for an episode's k-th step comes from a generator
 from __future__ import annotations
 
 import copy
+import logging
 import time
 from collections import deque
 from contextlib import nullcontext
@@ -119,10 +120,17 @@ class PALMPolicy:
         """Random trainable weights (and a random frozen encoder): for trying the service and benchmarks."""
         torch.manual_seed(seed)
         cfg = config or preset(preset_name)
+        name = f"palm-{cfg.preset}-random"
         if cfg.text.kind == "clip" and cfg.text.path is None:
+            # No CLIP directory to load: the test-only hash encoder stands in. Said in the log and in
+            # the served model name (the metadata), so nobody mistakes it for CLIP.
+            logging.getLogger("palm.policy").warning(
+                "event=text_encoder_swap preset=%s from=clip to=hash reason='no model.text.path': instructions are "
+                "embedded by the test-only bag-of-words hash encoder, not CLIP", cfg.preset)
             cfg = cfg.model_copy(update={"text": cfg.text.model_copy(update={"kind": "hash"})})
+            name += "-hash-text"
         model = PALM(cfg, with_heads=False)
-        return cls(model, load_text_encoder(cfg), device, dtype, use_cache, f"palm-{cfg.preset}-random", f"random-init-seed-{seed}")
+        return cls(model, load_text_encoder(cfg), device, dtype, use_cache, name, f"random-init-seed-{seed}")
 
     # episodes -------------------------------------------------------------------------------
     def new_episode(self, instruction: str, seed: int = 0) -> EpisodeState:

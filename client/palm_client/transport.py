@@ -20,8 +20,6 @@ from palm_client import errors, wire
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.proto.palm.v1 import policy_pb2_grpc as pb_grpc
 
-_RESPONSES = {"GetMetadata": pb.Metadata, "Reset": pb.ResetResponse, "Act": pb.ActResponse,
-              "EndEpisode": pb.EndEpisodeResponse}
 _REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
              "EndEpisode": pb.EndEpisodeRequest}
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20

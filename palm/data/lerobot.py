@@ -76,9 +76,6 @@ class LeRobotV3:
             raise ValueError(f"{p}: expected columns task_index and task, got {sorted(t)}")
         return {int(i): str(s) for i, s in zip(t["task_index"], t[key])}
 
-    def video_keys(self) -> list[str]:
-        return [k for k, v in self.features.items() if v.get("dtype") == "video"]
-
     def image_keys(self) -> list[str]:
         return [k for k, v in self.features.items() if v.get("dtype") in ("video", "image")]
 

@@ -40,17 +40,7 @@ OBJECT_AREA_LOW = np.array([0.30, -0.30])
 OBJECT_AREA_HIGH = np.array([0.58, 0.30])
 OBJECT_GAP = 0.025
 GRIPPER_CLEARANCE = 0.03  # extra room around a fruit for the open fingers
-RELOCATE_CLEARANCE = 0.015  # a relocated fruit gets less room: the table is already set
 HOME_TCP = np.array([0.36, 0.0, 0.25])
-
-LIGHT_PRESETS = {
-    "default": None,
-    "dim": (0.25, (1.0, 1.0, 1.0)),
-    "bright": (1.8, (1.0, 1.0, 1.0)),
-    "warm": (1.0, (1.0, 0.72, 0.45)),
-    "cool": (1.0, (0.55, 0.7, 1.0)),
-}
-
 
 @dataclass
 class ScheduledEvent:
@@ -122,7 +112,9 @@ class FruitTableEnv(gym.Env):
         self.variant = variant if isinstance(variant, TaskVariant) else variant_from_name(variant, self.seed_value)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        self.set_lighting("default")
+        from palm.sim.perturb import set_lighting  # perturb.py builds on this module
+
+        set_lighting(self, "default")
         self._place_objects()
         for i, spec in enumerate(DISTRACTORS):
             self._set_free_pose(spec.name, DISTRACTOR_PARK + [0, 0.3 * i, spec.rest_height], 0.0)
@@ -322,106 +314,3 @@ class FruitTableEnv(gym.Env):
     def ground_truth(self) -> dict:
         """This step's labels as plain numpy; see palm/sim/README.md and `labels.ground_truth`."""
         return labels.ground_truth(self)
-
-    # ------------------------------------------------------------------ perturbations
-
-    def _free_spot(self, radius: float, exclude: set[str], near: np.ndarray | None = None,
-                   spread: float = 0.12, avoid=()) -> np.ndarray:
-        """A table spot for a disc of `radius` clear of every object on the table (except
-        `exclude`) and farther than d from each (xy, d) in `avoid`; near a point if given."""
-        keep_out = [(self.data.xpos[self.index.body[n]][:2], radius + r + OBJECT_GAP) for n, r in
-                    [(c.name, c.footprint) for c in CONTAINERS] + [(f.name, f.footprint) for f in FRUITS]
-                    if n not in exclude]
-        keep_out += [(self.data.xpos[self.model.body(dd.name).id][:2], radius + dd.footprint + OBJECT_GAP)
-                     for dd in DISTRACTORS
-                     if dd.name not in exclude and self.data.xpos[self.model.body(dd.name).id][2] > -0.1]
-        keep_out += list(avoid)
-        low, high = OBJECT_AREA_LOW - [0.03, 0.03], OBJECT_AREA_HIGH + [0.0, 0.03]
-        for _ in range(4000):
-            centre = self.rng.uniform(low, high) if near is None else near + self.rng.uniform(-spread, spread, 2)
-            xy = np.clip(centre, low, high)
-            if all(np.linalg.norm(xy - p) > d for p, d in keep_out):
-                return xy
-        raise RuntimeError(f"no free spot of radius {radius:.3f} m on the table for the perturbation")
-
-    def relocate(self, obj: str | None = None, xy=None, yaw: float | None = None,
-                 min_shift: float = 0.08) -> ScheduledEvent:
-        """Move a fruit (default: the current subtask's) to a free spot on the table at least
-        `min_shift` metres from where it was."""
-        obj = obj or (self.subtask.obj if self.subtask else self.variant.subtasks[-1].obj)
-        if obj not in FRUIT_BY_NAME:
-            raise ValueError(f"relocate obj: expected one of {sorted(FRUIT_BY_NAME)}, got {obj!r}")
-        spec = FRUIT_BY_NAME[obj]
-        old = self.data.xpos[self.index.body[obj]].copy()
-        if xy is None:
-            xy = self._free_spot(spec.footprint + RELOCATE_CLEARANCE, exclude={obj}, avoid=[(old[:2], min_shift)])
-        yaw = float(self.rng.uniform(-np.pi, np.pi)) if yaw is None else float(yaw)
-        self._set_free_pose(obj, [xy[0], xy[1], spec.rest_height + 0.001], yaw)
-        mujoco.mj_forward(self.model, self.data)
-        event = ScheduledEvent("relocate", self.step_count,
-                               {"object": obj, "from": old.tolist(), "to": [float(xy[0]), float(xy[1])]})
-        self.events.append(event)
-        return event
-
-    def set_lighting(self, preset: str = "random", intensity: float | None = None,
-                     color=None) -> ScheduledEvent:
-        """Switch the lights: a preset name ("default", "dim", "bright", "warm", "cool", "random")
-        or an explicit intensity scale and RGB colour. Physics is untouched."""
-        base_diffuse, head_diffuse, head_ambient = self._light_defaults
-        if intensity is None and color is None:
-            if preset == "random":
-                preset = str(self.rng.choice([p for p in LIGHT_PRESETS if p != "default"]))
-            if preset not in LIGHT_PRESETS:
-                raise ValueError(f"lighting preset: expected one of {sorted(LIGHT_PRESETS) + ['random']}, "
-                                 f"got {preset!r}")
-            intensity, color = LIGHT_PRESETS[preset] or (1.0, (1.0, 1.0, 1.0))
-        scale = float(intensity if intensity is not None else 1.0) * np.asarray(
-            color if color is not None else (1.0, 1.0, 1.0), dtype=np.float64)
-        self.model.light_diffuse[:] = base_diffuse * scale
-        self.model.vis.headlight.diffuse[:] = head_diffuse * scale
-        self.model.vis.headlight.ambient[:] = head_ambient * scale
-        event = ScheduledEvent("lighting", getattr(self, "step_count", 0),
-                               {"preset": preset, "scale": scale.tolist()})
-        if preset != "default" or intensity is not None:
-            self.events.append(event)
-        return event
-
-    def add_distractors(self, n: int | None = None) -> ScheduledEvent:
-        """Drop n (default: 1 to 3 at random) distractor objects onto the table near the current
-        target (anywhere on the table when there is no room near it; fewer if the table is full)."""
-        parked = [dd for dd in DISTRACTORS if self.data.xpos[self.model.body(dd.name).id][2] < -0.1]
-        if not parked:
-            raise RuntimeError("add_distractors: all distractors are already on the table")
-        n = int(self.rng.integers(1, len(parked) + 1)) if n is None else min(int(n), len(parked))
-        target = self.subtask.obj if self.subtask else FRUITS[0].name
-        near = self.data.xpos[self.index.body[target]][:2].copy()
-        names = []
-        for spec in parked:
-            if len(names) == n:
-                break
-            try:  # near the target if there is room, else anywhere on the table, else skip it
-                xy = self._free_spot(spec.footprint, exclude={spec.name}, near=near, spread=0.15)
-            except RuntimeError:
-                try:
-                    xy = self._free_spot(spec.footprint, exclude={spec.name})
-                except RuntimeError:
-                    continue
-            self._set_free_pose(spec.name, [xy[0], xy[1], spec.rest_height + 0.001],
-                                float(self.rng.uniform(-np.pi, np.pi)))
-            mujoco.mj_forward(self.model, self.data)
-            names.append(spec.name)
-        if not names:
-            raise RuntimeError("add_distractors: no room on the table for any distractor")
-        event = ScheduledEvent("distractors", self.step_count, {"objects": names})
-        self.events.append(event)
-        return event
-
-    def perturb(self, kind: str) -> ScheduledEvent:
-        """One perturbation by name: "relocate", "lighting" or "distractors"."""
-        if kind == "relocate":
-            return self.relocate()
-        if kind == "lighting":
-            return self.set_lighting("random")
-        if kind == "distractors":
-            return self.add_distractors()
-        raise ValueError(f"perturbation kind: expected 'relocate', 'lighting' or 'distractors', got {kind!r}")

@@ -129,11 +129,6 @@ class FrameRenderer:
         mujoco.mjr_readPixels(self._rgb, None, self._strip, self._con)
         return self._split(self._rgb)
 
-    def rgb_depth(self, data: mujoco.MjData) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        self._draw(data, segment=False)
-        mujoco.mjr_readPixels(self._rgb, self._depth, self._strip, self._con)
-        return self._split(self._rgb), self._split(self._linear_depth(self._depth))
-
     def segmentation(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         return self.segmentation_depth(data)[0]
 

@@ -164,3 +164,18 @@ def test_preset_output_shapes(name):
     size = cfg.vision.image_size
     feats = model.vision_features(torch.zeros(1, 2, size, size, 3, dtype=torch.uint8))
     assert feats.shape == (1, 2, cfg.vision.num_patches + 1, cfg.vision.width)
+
+
+def test_random_init_paper_without_clip_says_it_uses_the_hash_text_encoder(caplog):
+    """palm-serve --preset paper --random-init has no CLIP directory: the swap is logged and named."""
+    import logging
+
+    from palm.config import preset
+    from palm.policy import PALMPolicy
+
+    small = preset("tiny").model_copy(update={"preset": "paper", "text": preset("paper").text})
+    assert small.text.kind == "clip" and small.text.path is None
+    with caplog.at_level(logging.WARNING, logger="palm.policy"):
+        pol = PALMPolicy.random_init("paper", config=small)
+    assert pol.spec.model_name == "palm-paper-random-hash-text"
+    assert any("event=text_encoder_swap" in r.getMessage() and "test-only" in r.getMessage() for r in caplog.records)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from palm.sim.perturb import add_distractors, relocate, set_lighting
 from palm.sim.scene import DISTRACTORS, FRUITS
 from palm.eval import sim_cli
 
@@ -29,7 +30,7 @@ def scene(render_env):
 
 def test_relocation_moves_only_the_target_fruit(scene):
     before = _snapshot(scene)
-    ev = scene.relocate()
+    ev = relocate(scene)
     after = _snapshot(scene)
     assert ev.kind == "relocate" and ev.detail["object"] == "pineapple"
     moved = _free_qpos(scene, "pineapple")
@@ -43,7 +44,7 @@ def test_relocation_moves_only_the_target_fruit(scene):
 
 def test_relocation_lands_on_a_free_spot(scene):
     for _ in range(5):
-        scene.relocate("orange")
+        relocate(scene, "orange")
         p = scene.body_pose("orange")[0]
         for other in ["pineapple", "grape", "white_plate", "white_bowl", "blue_bowl"]:
             assert np.linalg.norm(scene.body_pose(other)[0][:2] - p[:2]) > 0.06
@@ -52,7 +53,7 @@ def test_relocation_lands_on_a_free_spot(scene):
 def test_lighting_changes_the_pixels_and_nothing_physical(scene):
     img0 = scene.images()
     before = _snapshot(scene)
-    ev = scene.set_lighting("dim")
+    ev = set_lighting(scene, "dim")
     img1 = scene.images()
     after = _snapshot(scene)
     assert ev.kind == "lighting"
@@ -60,7 +61,7 @@ def test_lighting_changes_the_pixels_and_nothing_physical(scene):
     assert np.array_equal(after["body_pos"], before["body_pos"])
     assert not np.allclose(after["light"], before["light"])
     assert img1["base"].mean() < img0["base"].mean() - 10
-    scene.set_lighting("warm")
+    set_lighting(scene, "warm")
     warm = scene.images()["base"].astype(float)
     assert warm[..., 0].mean() - warm[..., 2].mean() > img0["base"][..., 0].mean() - img0["base"][..., 2].mean()
     # reset restores the default lights
@@ -70,7 +71,7 @@ def test_lighting_changes_the_pixels_and_nothing_physical(scene):
 
 def test_distractors_appear_near_the_target_and_nothing_else_moves(scene):
     before = _snapshot(scene)
-    ev = scene.add_distractors(2)
+    ev = add_distractors(scene, 2)
     after = _snapshot(scene)
     assert len(ev.detail["objects"]) == 2
     target = scene.body_pose("pineapple")[0]
