@@ -114,8 +114,10 @@ class PolicyClient:
         client = cls(url, **kwargs)
         end = time.monotonic() + wait_s
         while True:
+            # While waiting, no call outlives the wait: wait_s is honoured to the call.
+            left = end - time.monotonic()
             try:
-                client.metadata = client._call("GetMetadata", {})
+                client.metadata = client._call("GetMetadata", {}, None if wait_s <= 0 else max(0.1, min(client.timeout_s, left)))
                 break
             except _RETRYABLE:
                 if time.monotonic() >= end:

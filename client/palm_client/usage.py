@@ -18,8 +18,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Callable
 from typing import Any, NoReturn
+
+from palm_client import errors
 
 USAGE_EXIT = 2  # the exit status of a usage error (argparse's)
 
@@ -122,8 +125,6 @@ def lower_choice(choices: tuple[str, ...]) -> Callable[[str], str]:
 def run_cli(prog: str, main: Callable[[list[str] | None], Any], argv: list[str] | None = None) -> int:
     """Run `main(argv)` (its int is the exit status; anything else means 0); a UsageError, or an
     unreachable server, is printed as one line (exit 2)."""
-    from palm_client import errors
-
     try:
         rc = main(argv)
         return rc if isinstance(rc, int) else 0
@@ -138,24 +139,38 @@ def run_cli(prog: str, main: Callable[[list[str] | None], Any], argv: list[str] 
         return 130
 
 
+def _silent_server(url: str, wait_s: float, exc: Exception) -> str:
+    """Why nothing answered at `url`, with the likely fix (a wrong scheme looks like a dead server)."""
+    text = str(exc)
+    host_port = url.split("://", 1)[-1]
+    if "HTTP/2" in text and url.startswith("grpc://"):
+        return (f"{url} answered, but not in gRPC: this looks like a ZeroMQ endpoint; use zmq://{host_port} "
+                "(palm-serve's ZeroMQ port, 5555 by default)")
+    hint = ""
+    if url.startswith("zmq://") and isinstance(exc, errors.DeadlineExceeded):
+        hint = f" (if {host_port} is palm-serve's gRPC port, 50051 by default, use grpc://{host_port})"
+    return (f"no policy server answered at {url} within {max(wait_s, 0):g} s ({type(exc).__name__}: {text[:200]}); "
+            f"start one with palm-serve, or check the address{hint}")
+
+
 def connect(url: str, wait_s: float, flag: str = "--server", prog: str | None = None, **kwargs: Any):
     """`PolicyClient.connect(url, wait_s, **kwargs)` for a CLI: says that it waits (on stderr, when
     it may wait long), and answers a bad or silent address with a UsageError naming `flag`."""
-    from palm_client import PolicyClient, errors
+    from palm_client import PolicyClient
 
+    end = time.monotonic() + wait_s
     try:
-        try:
-            return PolicyClient.connect(url, wait_s=0, **kwargs)  # a server that is up: no message
+        try:  # a server that is up answers at once: no message
+            return PolicyClient.connect(url, wait_s=min(wait_s, 1.0), **kwargs)
         except (errors.Unavailable, errors.DeadlineExceeded):
-            if wait_s <= 0:
+            if time.monotonic() >= end:
                 raise
         print(f"{prog + ': ' if prog else ''}waiting for the server at {url} (up to {wait_s:g} s)",
               file=sys.stderr, flush=True)
-        return PolicyClient.connect(url, wait_s=wait_s, **kwargs)
+        return PolicyClient.connect(url, wait_s=max(end - time.monotonic(), 0.1), **kwargs)
     except ValueError as exc:
         raise UsageError(flag, str(exc)) from None
     except (errors.Unavailable, errors.DeadlineExceeded) as exc:
-        raise UsageError(flag, f"no policy server answered at {url} within {wait_s:g} s ({type(exc).__name__}: "
-                               f"{str(exc)[:200]}); start one with palm-serve, or check the address") from None
+        raise UsageError(flag, _silent_server(url, wait_s, exc)) from None
     except errors.PolicyError as exc:
         raise UsageError(flag, f"the server at {url} refused: {type(exc).__name__}: {str(exc)[:300]}") from None

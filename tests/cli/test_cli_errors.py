@@ -67,3 +67,27 @@ def test_a_mistake_is_one_line_and_exit_2(module, argv, expected, tmp_path, caps
     assert rc == 2, err
     assert len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith(expected), lines[0]
+
+
+def test_the_wrong_scheme_is_named_and_the_wait_is_honoured(capsys):
+    """grpc:// on a ZeroMQ port says so; a ZeroMQ wait of 1 s ends after about 1 s (not after the
+    10 s call timeout)."""
+    import time
+
+    import zmq
+
+    from palm.eval import sim_cli
+
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        assert sim_cli.main(["--server", f"grpc://127.0.0.1:{port}", "--timeout", "0"]) == 2
+        assert f"this looks like a ZeroMQ endpoint; use zmq://127.0.0.1:{port}" in capsys.readouterr().err
+        t0 = time.monotonic()
+        assert sim_cli.main(["--server", f"zmq://127.0.0.1:{free_port()}", "--timeout", "1"]) == 2
+        assert time.monotonic() - t0 < 4.0
+        assert "no policy server answered" in capsys.readouterr().err
+    finally:
+        router.close(0)
+        ctx.term()

@@ -56,5 +56,6 @@ def test_quickstart_python_example_runs_an_episode(server):
 
 def test_zmq_wire_format_example_runs_with_only_pyzmq_and_msgpack(server):
     code = _python_blocks(_section("ZeroMQ wire format"))[0]
+    assert "RCVTIMEO" in code  # without a server the example ends instead of hanging
     _run(code + "\nassert actions.shape == (3, 7)\nimport sys\n"
          "assert not {'palm_client', 'grpc', 'torch'} & set(sys.modules)\n", server)

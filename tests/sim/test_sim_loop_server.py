@@ -33,12 +33,12 @@ def test_palm_sim_runs_an_episode_against_palm_serve(server, transport, tmp_path
 def test_palm_sim_reports_an_unreachable_server_in_one_line(capsys):
     url = f"grpc://127.0.0.1:{free_port()}"
     t0 = time.monotonic()
-    rc = sim_cli.main(["--server", url, "--timeout", "0.5"])
-    assert time.monotonic() - t0 < 3.0  # the timeout is honoured
+    rc = sim_cli.main(["--server", url, "--timeout", "2"])
+    assert time.monotonic() - t0 < 4.0  # the timeout is honoured
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 2
-    assert err[0] == f"palm-sim: waiting for the server at {url} (up to 0.5 s)"  # it says that it waits
-    assert err[1].startswith(f"palm-sim: --server: no policy server answered at {url} within 0.5 s")
+    assert err[0] == f"palm-sim: waiting for the server at {url} (up to 2 s)"  # it says that it waits
+    assert err[1].startswith(f"palm-sim: --server: no policy server answered at {url} within 2 s")
 
 
 def test_palm_sim_needs_a_server_for_the_server_policy(capsys):
