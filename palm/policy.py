@@ -27,6 +27,8 @@ from palm.model.palm import PALM
 from palm.model.text import TextEncoder
 from palm_client.contract import ACTION_NAMES, STATE_NAMES
 
+STATE_STD_LIMIT = 500.0       # a pose value further than this many training std devs from the mean is refused
+GRIPPER_STATE_RANGE = (-1.0, 2.0)  # the gripper state is thresholded at 0.5; this bounds it loosely
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,20 @@ class PolicySpec:
     predicts_progress: bool
     state_names: list[str] = field(default_factory=lambda: list(STATE_NAMES))
     action_names: list[str] = field(default_factory=lambda: list(ACTION_NAMES))
+    # the accepted range of each state dimension (empty: any finite value)
+    state_min: tuple[float, ...] = ()
+    state_max: tuple[float, ...] = ()
+
+
+def state_range(model: PALM) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Per state dimension (lo, hi): pose within STATE_STD_LIMIT std devs of the checkpoint's
+    normalizer mean, the gripper in GRIPPER_STATE_RANGE. A state outside is refused before the model
+    sees it (a huge finite value would otherwise turn the model's outputs into NaN)."""
+    norm = model.normalizer
+    mean, std = norm.pose_mean.float().cpu(), norm.pose_std.float().cpu()
+    lo = (mean - STATE_STD_LIMIT * std).tolist() + [GRIPPER_STATE_RANGE[0]]
+    hi = (mean + STATE_STD_LIMIT * std).tolist() + [GRIPPER_STATE_RANGE[1]]
+    return tuple(lo), tuple(hi)
 
 
 @dataclass
@@ -100,11 +116,12 @@ class PALMPolicy:
         self.grad_mode = torch.inference_mode  # swappable for tools that need autograd on (a FLOP counter)
         c = self.cfg
         size = c.vision.image_size
+        state_min, state_max = state_range(model)
         self.spec = PolicySpec(
             model_name=model_name or f"palm-{c.preset}", preset=c.preset, checkpoint_hash=checkpoint_hash,
             cameras=[(name, size, size) for name in c.cameras], state_dim=c.pose_dim + 1, action_dim=c.action_dim,
             chunk=c.chunk, history=c.history, control_hz=c.control_hz, max_stages=c.max_stages,
-            predicts_progress=c.predict_progress,
+            predicts_progress=c.predict_progress, state_min=state_min, state_max=state_max,
         )
 
     # construction ---------------------------------------------------------------------------

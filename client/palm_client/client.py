@@ -1,6 +1,7 @@
 """`PolicyClient`, `Episode`, `ActResult`: the robot side of the PALM policy protocol (no torch).
 
     client = PolicyClient.connect("grpc://127.0.0.1:50051")   # or "zmq://127.0.0.1:5555"
+    # a protected server (README "Security"): token=..., tls_ca=... (gRPC), curve_server_key=... (ZeroMQ)
     ep = client.reset("put the pineapple on the white plate ...")
     r = ep.act({"base": base_rgb, "wrist": wrist_rgb}, state)   # r.actions (3, 7)
     ep.end(); client.close()
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from palm_client import codec, errors
+from palm_client.security import ClientSecurity
 from palm_client.transport import DEFAULT_MAX_MESSAGE_BYTES, connect_transport
 
 PROTOCOL_VERSION = "palm.v1"
@@ -90,12 +92,25 @@ class Episode:
 
 
 class PolicyClient:
-    """A connection to a PALM policy server, checked against its metadata."""
+    """A connection to a PALM policy server, checked against its metadata.
+
+    Security (palm_client.security): `token` is sent with every call; `tls_ca` (with `tls_cert` and
+    `tls_key` for mutual TLS) makes a gRPC URL speak TLS; `curve_server_key` (with
+    `curve_client_key`) makes a ZeroMQ URL speak CURVE. Or pass them together as `security`."""
 
     def __init__(self, url: str, timeout_s: float = 10.0, retries: int = 2, encoding: str = "raw",
-                 jpeg_quality: int = 90, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, resize: str = "crop"):
+                 jpeg_quality: int = 90, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, resize: str = "crop",
+                 token: str | None = None, tls_ca: str | None = None, tls_cert: str | None = None,
+                 tls_key: str | None = None, tls_server_name: str | None = None, curve_server_key: str | None = None,
+                 curve_client_key: str | None = None, security: ClientSecurity | None = None):
         if encoding.upper() not in codec.IMAGE_ENCODINGS:
             raise ValueError(f"encoding: expected raw, jpeg or png, got {encoding!r}")
+        given = {k: v for k, v in dict(token=token, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
+                                       tls_server_name=tls_server_name, curve_server_key=curve_server_key,
+                                       curve_client_key=curve_client_key).items() if v is not None}
+        if security is not None and given:
+            raise ValueError(f"security: pass it or {sorted(given)}, not both")
+        self.security = security or ClientSecurity(**given)
         self.url = url
         self.timeout_s = timeout_s
         self.retries = retries
@@ -104,7 +119,7 @@ class PolicyClient:
         if resize not in codec.RESIZE_MODES:
             raise ValueError(f"resize: expected one of {', '.join(codec.RESIZE_MODES)}, got {resize!r}")
         self.resize = resize  # how a camera image of another shape meets the advertised size (codec.fit_image)
-        self.transport = connect_transport(url, max_message_bytes)
+        self.transport = connect_transport(url, max_message_bytes, self.security)
         self.metadata: dict = {}
         self.retried = 0  # steps re-sent after a timeout, over this client's life
 

@@ -11,15 +11,18 @@ Decoders check everything and raise `InvalidArgument` naming the field, e.g.
 
 from __future__ import annotations
 
+import struct
+
 import cv2
 import numpy as np
 
-from palm_client.errors import InvalidArgument
+from palm_client.errors import InvalidArgument, shown
 
 # dtypes a tensor may carry; all little-endian on the wire
 TENSOR_DTYPES = ("float32", "float64", "float16", "uint8", "int8", "int16", "int32", "int64", "bool")
 IMAGE_ENCODINGS = ("RAW", "JPEG", "PNG")
 MAX_DIMS = 8
+MAX_DIM_SIZE = 2**31 - 1  # one dimension of a tensor; sizes are Python ints, so a product never wraps
 
 
 # ---------------------------------------------------------------- tensors
@@ -37,11 +40,15 @@ def decode_tensor(t: dict, field: str) -> np.ndarray:
     """A wire tensor as a read-only numpy array; checks dtype, shape and byte length."""
     dtype, shape, data = t.get("dtype", ""), list(t.get("shape", [])), t.get("data", b"")
     if dtype not in TENSOR_DTYPES:
-        raise InvalidArgument(f"{field}.dtype: expected one of {TENSOR_DTYPES}, got {dtype!r}")
-    if len(shape) > MAX_DIMS or any((not isinstance(s, int)) or s < 0 for s in shape):
-        raise InvalidArgument(f"{field}.shape: expected at most {MAX_DIMS} non-negative sizes, got {shape}")
+        raise InvalidArgument(f"{field}.dtype: expected one of {TENSOR_DTYPES}, got {shown(dtype)}")
+    if len(shape) > MAX_DIMS or any(not isinstance(s, int) or isinstance(s, bool) or not 0 <= s <= MAX_DIM_SIZE
+                                    for s in shape):
+        raise InvalidArgument(f"{field}.shape: expected at most {MAX_DIMS} sizes in 0..{MAX_DIM_SIZE}, "
+                              f"got {shown(shape)}")
     dt = np.dtype(dtype).newbyteorder("<")
-    expected = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    expected = dt.itemsize
+    for s in shape:  # Python ints: no overflow
+        expected *= s
     if len(data) != expected:
         raise InvalidArgument(f"{field}.data: shape {shape} {dtype} needs {expected} bytes, got {len(data)}")
     return np.frombuffer(data, dtype=dt).reshape(shape).astype(dtype, copy=False)
@@ -103,13 +110,49 @@ def encode_image(camera: str, image: np.ndarray, encoding: str = "RAW", jpeg_qua
     return rec
 
 
+def encoded_size(data: bytes, encoding: str) -> tuple[int, int] | None:
+    """(height, width) from a PNG or JPEG header, read before any decoding; None if no header is found.
+
+    PNG: the IHDR chunk comes first. JPEG: walk the marker segments up to the first SOFn frame header.
+    Decoding only what the header declares bounds the memory a decode can take (a small file can
+    declare 20000x20000 pixels: a decompression bomb)."""
+    if encoding == "PNG":
+        if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            return None
+        width, height = struct.unpack(">II", data[16:24])
+        return height, width
+    i = 2
+    if data[:2] != b"\xff\xd8":
+        return None
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # standalone markers, no length
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2:i + 4])
+        if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+            if i + 9 > len(data):
+                return None
+            height, width = struct.unpack(">HH", data[i + 5:i + 9])
+            return height, width
+        if length < 2:
+            return None
+        i += 2 + length
+    return None
+
+
 def decode_image(rec: dict, height: int, width: int, field: str) -> np.ndarray:
     """A wire image record as an RGB uint8 (height, width, 3) array, or a precise InvalidArgument."""
     want = f"expected ({height}, {width}, 3) uint8"
     declared = (rec.get("height", 0), rec.get("width", 0), rec.get("channels", 0))
     dtype = rec.get("dtype", "") or "uint8"
     if declared != (height, width, 3) or dtype != "uint8":
-        raise InvalidArgument(f"{field}: {want}, got {declared} {dtype}")
+        raise InvalidArgument(f"{field}: {want}, got {shown(declared)} {str(dtype)[:32]}")
     data = rec.get("data", b"")
     encoding = rec.get("encoding", "RAW")
     if encoding == "RAW":
@@ -118,7 +161,13 @@ def decode_image(rec: dict, height: int, width: int, field: str) -> np.ndarray:
             raise InvalidArgument(f"{field}.data: RAW ({height}, {width}, 3) uint8 needs {need} bytes, got {len(data)}")
         return np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
     if encoding not in ("JPEG", "PNG"):
-        raise InvalidArgument(f"{field}.encoding: expected one of {IMAGE_ENCODINGS}, got {encoding!r}")
+        raise InvalidArgument(f"{field}.encoding: expected one of {IMAGE_ENCODINGS}, got {shown(encoding)}")
+    header = encoded_size(data, encoding)
+    if header is None:
+        raise InvalidArgument(f"{field}.data: {len(data)} bytes are not a valid {encoding} file (no {encoding} header)")
+    if header != (height, width):
+        raise InvalidArgument(f"{field}.data: the {encoding} header declares {header[0]}x{header[1]} pixels, "
+                              f"{want} (refused before decoding)")
     img = None
     if data:
         img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)

@@ -7,6 +7,31 @@ status code, ZeroMQ as `{"error": {"code": ..., "message": ...}}`.
 
 from __future__ import annotations
 
+import reprlib
+
+MAX_MESSAGE_CHARS = 1024  # an error message longer than this is cut (it may echo client data)
+MAX_SHOWN_CHARS = 64      # a client value quoted inside a message or a log line is cut to this
+
+
+def clipped(text, limit: int = MAX_SHOWN_CHARS) -> str:
+    """`str(text)` cut to `limit` characters (for names a client chose: keys, cameras, ids)."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit]}...({len(text)} chars)"
+
+
+def shown(value, limit: int = MAX_SHOWN_CHARS) -> str:
+    """A short repr of a client value, for errors and logs: strings cut, containers elided, bytes as a length."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"<{len(value)} bytes>"
+    r = reprlib.Repr()  # python 3.10: no keyword arguments
+    r.maxstring = r.maxother = limit
+    r.maxlist = r.maxtuple = r.maxdict = r.maxset = 6
+    r.maxlevel = 3
+    text = r.repr(value)
+    if isinstance(value, str) and len(value) > limit:
+        text += f"({len(value)} chars)"
+    return text if len(text) <= 2 * limit else text[: 2 * limit] + "..."
+
 
 class PolicyError(Exception):
     """Base class: `code` is the gRPC status code name, `message` the explanation."""
@@ -16,6 +41,8 @@ class PolicyError(Exception):
     def __init__(self, message: str, code: str | None = None):
         if code is not None:
             self.code = code
+        if len(message) > MAX_MESSAGE_CHARS:
+            message = message[:MAX_MESSAGE_CHARS] + f"...(cut from {len(message)} chars)"
         super().__init__(f"{self.code}: {message}")
         self.message = message
 
@@ -44,6 +71,12 @@ class ResourceExhausted(PolicyError):
     code = "RESOURCE_EXHAUSTED"
 
 
+class Unauthenticated(PolicyError):
+    """No credential, or one the server does not accept (a wrong, revoked or missing token)."""
+
+    code = "UNAUTHENTICATED"
+
+
 class DeadlineExceeded(PolicyError):
     """The request's deadline passed before the model could serve it (or the client timed out)."""
 
@@ -69,7 +102,7 @@ class ProtocolError(PolicyError):
 
 
 _BY_CODE = {cls.code: cls for cls in (InvalidArgument, NotFound, FailedPrecondition, ResourceExhausted,
-                                       DeadlineExceeded, Unavailable, Internal)}
+                                       Unauthenticated, DeadlineExceeded, Unavailable, Internal)}
 
 
 def from_code(code: str, message: str) -> PolicyError:

@@ -3,6 +3,12 @@
 Both speak the transport-neutral dicts of `palm_client.wire`; server errors come back as the typed
 errors of `palm_client.errors`. A transport serializes its calls (a lock): use one client per
 thread for concurrency.
+
+Security comes as a `ClientSecurity` (palm_client.security): a token is sent with every call (gRPC
+metadata `authorization: Bearer T`; ZeroMQ: the message's `token` key); gRPC speaks TLS when
+`tls_ca` is set (mutual TLS with `tls_cert`/`tls_key`); ZeroMQ speaks CURVE when
+`curve_server_key` is set, and a key the server refuses is UNAUTHENTICATED at once (the socket
+monitor reports the failed handshake) instead of a timeout.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import zmq
 from palm_client import errors, wire
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.proto.palm.v1 import policy_pb2_grpc as pb_grpc
+from palm_client.security import ClientSecurity
 
 _REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
              "EndEpisode": pb.EndEpisodeRequest}
@@ -35,19 +42,26 @@ def parse_url(url: str) -> tuple[str, str, int]:
 
 
 class GrpcClientTransport:
-    def __init__(self, host: str, port: int, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+    def __init__(self, host: str, port: int, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 security: ClientSecurity | None = None):
+        security = security or ClientSecurity()
         self.target = f"{host}:{port}"
-        self.channel = grpc.insecure_channel(self.target, options=[
-            ("grpc.max_receive_message_length", max_message_bytes),
-            ("grpc.max_send_message_length", max_message_bytes)])
+        options = [("grpc.max_receive_message_length", max_message_bytes),
+                   ("grpc.max_send_message_length", max_message_bytes)]
+        if security.tls_server_name:
+            options.append(("grpc.ssl_target_name_override", security.tls_server_name))
+        creds = security.grpc_credentials()
+        self.channel = (grpc.secure_channel(self.target, creds, options=options) if creds
+                        else grpc.insecure_channel(self.target, options=options))
         self.stub = pb_grpc.PolicyServiceStub(self.channel)
+        self.metadata = (("authorization", f"Bearer {security.token}"),) if security.token else None
         self._lock = threading.Lock()
 
     def call(self, method: str, params: dict, timeout_s: float | None) -> dict:
         request = wire.from_dict(params, _REQUESTS[method])
         with self._lock:
             try:
-                reply = getattr(self.stub, method)(request, timeout=timeout_s)
+                reply = getattr(self.stub, method)(request, timeout=timeout_s, metadata=self.metadata)
             except grpc.RpcError as exc:
                 code = exc.code()
                 raise errors.from_code(code.name if code else "UNKNOWN", exc.details() or str(code)) from None
@@ -74,17 +88,37 @@ class GrpcClientTransport:
 class ZmqClientTransport:
     """A DEALER socket; replies are matched by request_id, so a late answer to a timed-out call is skipped."""
 
-    def __init__(self, host: str, port: int):
+    def __init__(self, host: str, port: int, security: ClientSecurity | None = None):
         self.endpoint = f"tcp://{host}:{port}"
+        self.security = security or ClientSecurity()
         self.ctx = zmq.Context.instance()
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
+        self._monitor = None
         self._connect()
 
     def _connect(self) -> None:
         self.sock = self.ctx.socket(zmq.DEALER)
         self.sock.setsockopt(zmq.LINGER, 0)
+        keys = self.security.curve_keys()
+        if keys is not None:
+            server_public, public, secret = keys
+            self.sock.curve_serverkey, self.sock.curve_publickey, self.sock.curve_secretkey = server_public, public, secret
+            self._monitor = self.sock.get_monitor_socket(
+                zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+                | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
         self.sock.connect(self.endpoint)
+
+    def _check_handshake(self) -> None:
+        """Raise Unauthenticated if the CURVE handshake was refused (the server does not allow this key)."""
+        from zmq.utils.monitor import recv_monitor_message
+
+        while self._monitor is not None and self._monitor.poll(0):
+            event = recv_monitor_message(self._monitor)
+            if event["event"] == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+                raise errors.Unauthenticated(f"curve: {self.endpoint} refused this client's CURVE key "
+                                             "(not on its allow-list, or revoked)")
+            raise errors.Unavailable(f"curve: the CURVE handshake with {self.endpoint} failed (wrong server key?)")
 
     def send_raw(self, payload: bytes, timeout_s: float | None) -> dict:
         """Send one frame as it is and return the decoded reply map (tests, other tools)."""
@@ -94,9 +128,17 @@ class ZmqClientTransport:
 
     def _recv(self, request_id, timeout_s: float | None) -> dict:
         end = None if timeout_s is None else time.monotonic() + timeout_s
+        poller = zmq.Poller()
+        poller.register(self.sock, zmq.POLLIN)
+        if self._monitor is not None:
+            poller.register(self._monitor, zmq.POLLIN)
         while True:
             left = None if end is None else max(0.0, end - time.monotonic())
-            if not self.sock.poll(None if left is None else int(left * 1000)):
+            ready = dict(poller.poll(None if left is None else int(left * 1000)))
+            if self._monitor is not None and self._monitor in ready:
+                self._check_handshake()
+                continue
+            if self.sock not in ready:
                 raise errors.DeadlineExceeded(f"no reply from {self.endpoint} within {timeout_s} s")
             reply = msgpack.unpackb(self.sock.recv(), raw=False)
             # request_id None: the server could not read the request far enough to see its id
@@ -105,7 +147,10 @@ class ZmqClientTransport:
 
     def call(self, method: str, params: dict, timeout_s: float | None) -> dict:
         request_id = next(self._ids)
-        payload = msgpack.packb({"method": method, "request_id": request_id, "params": params}, use_bin_type=True)
+        message = {"method": method, "request_id": request_id, "params": params}
+        if self.security.token and method != "Health":
+            message["token"] = self.security.token
+        payload = msgpack.packb(message, use_bin_type=True)
         with self._lock:
             try:
                 self.sock.send(payload, zmq.NOBLOCK)
@@ -123,11 +168,17 @@ class ZmqClientTransport:
         return self.call("Health", {}, timeout_s)["status"]
 
     def close(self) -> None:
+        if self._monitor is not None:
+            self.sock.disable_monitor()
+            self._monitor.close(0)
         self.sock.close(0)
 
 
-def connect_transport(url: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
+def connect_transport(url: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                      security: ClientSecurity | None = None):
     scheme, host, port = parse_url(url)
+    security = security or ClientSecurity()
+    security.check_for(scheme)
     if scheme == "grpc":
-        return GrpcClientTransport(host, port, max_message_bytes)
-    return ZmqClientTransport(host, port)
+        return GrpcClientTransport(host, port, max_message_bytes, security)
+    return ZmqClientTransport(host, port, security)

@@ -18,7 +18,7 @@ from typing import Any
 
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 
-from palm_client.errors import InvalidArgument
+from palm_client.errors import InvalidArgument, clipped, shown
 
 _F = FieldDescriptor
 _INTS = {_F.TYPE_INT32, _F.TYPE_INT64, _F.TYPE_SINT32, _F.TYPE_SINT64, _F.TYPE_SFIXED32, _F.TYPE_SFIXED64}
@@ -95,7 +95,8 @@ def normalize(d: Any, descriptor: Descriptor, path: str) -> dict[str, Any]:
     for key in d:
         if key not in fields:
             expected = ", ".join(fields)
-            raise InvalidArgument(f"{path}.{key}: unknown field of {descriptor.name}; expected one of: {expected}")
+            raise InvalidArgument(f"{path}.{clipped(key)}: unknown field of {descriptor.name}; expected one of: "
+                                  f"{expected}")
     out: dict[str, Any] = {}
     for field in descriptor.fields:
         fpath = f"{path}.{field.name}"
@@ -144,8 +145,7 @@ def _check_scalar(field: FieldDescriptor, value, path: str):
             return value
         if isinstance(value, int) and not isinstance(value, bool) and value in field.enum_type.values_by_number:
             return field.enum_type.values_by_number[value].name
-        raise InvalidArgument(f"{path}: expected one of {list(names)}, got {value!r}")
+        raise InvalidArgument(f"{path}: expected one of {list(names)}, got {shown(value)}")
     if not ok:
-        shown = repr(value) if not isinstance(value, (bytes, bytearray)) else f"{len(value)} bytes"
-        raise InvalidArgument(f"{path}: expected {_TYPE_NAMES[t]}, got {type(value).__name__} {shown[:60]}")
+        raise InvalidArgument(f"{path}: expected {_TYPE_NAMES[t]}, got {type(value).__name__} {shown(value)}")
     return value

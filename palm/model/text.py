@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -21,25 +22,31 @@ from torch import nn
 
 from palm.config import TextConfig
 
+EMBED_CACHE_SIZE = 1024  # instruction embeddings kept (LRU): unique instructions from clients are unbounded
+
 
 class TextEncoder(nn.Module):
-    """Base: `embed(instruction) -> (dim,)` float32, cached per string; never trained."""
+    """Base: `embed(instruction) -> (dim,)` float32, cached per string (LRU, EMBED_CACHE_SIZE); never trained."""
 
     dim: int
 
     def __init__(self, dim: int):
         super().__init__()
         self.dim = dim
-        self._cache: dict[str, torch.Tensor] = {}
+        self._cache: OrderedDict[str, torch.Tensor] = OrderedDict()
 
     def encode(self, texts: list[str]) -> torch.Tensor:  # (n, dim)
         raise NotImplementedError
 
     @torch.no_grad()
     def embed(self, text: str) -> torch.Tensor:
-        if text not in self._cache:
-            self._cache[text] = self.encode([text])[0].float().cpu()
-        return self._cache[text]
+        emb = self._cache.get(text)
+        if emb is None:
+            emb = self._cache[text] = self.encode([text])[0].float().cpu()
+            while len(self._cache) > EMBED_CACHE_SIZE:
+                self._cache.popitem(last=False)
+        self._cache.move_to_end(text)
+        return emb
 
     def source(self) -> dict:
         """Which files the embeddings came from (recorded in checkpoints)."""

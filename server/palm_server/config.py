@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 from pathlib import Path
 from typing import Literal
@@ -31,6 +32,25 @@ class ServerConfig(BaseModel):
     metrics_port: int = Field(0, ge=-1, le=65535, description="Prometheus /metrics port (0 = off, -1 = any free port)")
     grpc_workers: int = Field(32, ge=1, description="gRPC handler threads (at most this many Acts wait at once)")
     max_message_bytes: int = Field(16 * 2**20, ge=1024, description="largest request accepted, in bytes")
+    max_ws_connections: int = Field(32, ge=1, description="most open websocket connections (more are refused)")
+    # security (README "Security")
+    auth_token_file: str | None = Field(None, description="file of accepted tokens, one a line (one credential "
+                                        "each); checked on every call, re-read on SIGHUP")
+    tls_cert: str | None = Field(None, description="PEM certificate chain: gRPC and the websocket speak TLS")
+    tls_key: str | None = Field(None, description="PEM private key of tls_cert")
+    tls_client_ca: str | None = Field(None, description="PEM CA bundle: gRPC and the websocket require client "
+                                      "certificates it signed (mutual TLS)")
+    curve_secret_key: str | None = Field(None, description="ZeroMQ CURVE server key file (zmq.auth format, "
+                                         "the .key_secret): ZeroMQ is encrypted and authenticated")
+    curve_clients_dir: str | None = Field(None, description="directory of allowed ZeroMQ client public keys "
+                                          "(.key files); re-read on SIGHUP")
+    reflection: bool | None = Field(None, description="gRPC server reflection (default: on, off when "
+                                    "auth_token_file is set)")
+    insecure: bool = Field(False, description="allow a non-loopback host without encryption and tokens")
+    max_episodes_per_credential: int | None = Field(
+        None, ge=1, description="most open episodes of one credential (default: max_episodes)")
+    max_inflight_per_credential: int | None = Field(
+        None, ge=1, description="most Acts of one credential queued or running at once (default: max_queue)")
     # batching
     max_batch: int = Field(MAX_BATCH, ge=1, description="most requests in one model step")
     max_wait_ms: float = Field(2.0, ge=0, description="longest wait for more requests once one is queued")
@@ -61,7 +81,44 @@ class ServerConfig(BaseModel):
         if self.preset and not self.random_init:
             raise ValueError(f"random_init: --preset {self.preset} needs --random-init "
                              "(or serve a checkpoint with --ckpt DIR)")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("tls_key: --tls-cert and --tls-key go together")
+        if self.tls_client_ca and not self.tls_cert:
+            raise ValueError("tls_client_ca: mutual TLS needs --tls-cert and --tls-key too")
+        if self.curve_clients_dir and not self.curve_secret_key:
+            raise ValueError("curve_clients_dir: needs --curve-secret-key (the server's CURVE key)")
+        if not self.insecure:
+            gaps = self.exposure_gaps()
+            if gaps:
+                raise ValueError(f"host: {self.host} is not loopback, but {'; '.join(gaps)}. Turn them on "
+                                 "(README \"Security\") or pass --insecure to serve unprotected anyway")
         return self
+
+    @property
+    def loopback(self) -> bool:
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+    def exposure_gaps(self) -> list[str]:
+        """What is unprotected on a non-loopback host (empty on loopback, or when all is protected)."""
+        if self.loopback:
+            return []
+        gaps = []
+        if not self.auth_token_file:
+            gaps.append("no --auth-token-file")
+        if (self.grpc_port or self.ws_port) and not self.tls_cert:
+            gaps.append("gRPC/websocket without TLS (--tls-cert/--tls-key)")
+        if self.zmq_port and not self.curve_secret_key:
+            gaps.append("ZeroMQ without CURVE (--curve-secret-key)")
+        return gaps
+
+    @property
+    def reflection_on(self) -> bool:
+        return self.reflection if self.reflection is not None else not self.auth_token_file
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides) -> "ServerConfig":

@@ -7,7 +7,13 @@ names). Every public method returns a `Future` that resolves to the response dic
 Per-episode order of Acts: `seq` must grow; repeating the last answered `seq` returns the stored
 response without stepping the model (a safe retry); repeating the `seq` in flight waits for that
 same answer; a smaller `seq` or a different one while another is in flight is FAILED_PRECONDITION.
-An Act that fails validation does not consume its `seq`.
+An Act that fails validation does not consume its `seq`, nor does one whose model output is not
+finite (INTERNAL; the tracker does not move).
+
+Credentials: every call carries the caller's `credential` (from `palm_server.auth`, `anonymous`
+without tokens); an episode belongs to the credential that opened it and is NOT_FOUND to any other.
+Fair share: at most `max_inflight_per_credential` Acts of one credential are queued or running.
+Shutdown: `begin_shutdown()` makes every new Reset and Act UNAVAILABLE while the accepted ones finish.
 """
 
 from __future__ import annotations
@@ -22,11 +28,12 @@ from typing import Any
 import numpy as np
 
 from palm_client import codec
-from palm_client.errors import FailedPrecondition, Internal, InvalidArgument, PolicyError, Unavailable
+from palm_client.errors import (FailedPrecondition, Internal, InvalidArgument, PolicyError, ResourceExhausted,
+                                Unavailable, clipped, shown)
 from palm_server import __version__
 from palm_server.batcher import Job, MicroBatcher
 from palm_server.config import ServerConfig
-from palm_server.episodes import Episode, EpisodeStore, SubtaskTracker
+from palm_server.episodes import ANONYMOUS, Episode, EpisodeStore, SubtaskTracker
 from palm_server.metrics import ServerMetrics
 
 PROTOCOL_VERSION = "palm.v1"
@@ -64,13 +71,19 @@ class PolicyCore:
         self.metrics = metrics or ServerMetrics()
         self.spec = policy.spec
         c = self.config
-        self.store = EpisodeStore(c.max_episodes, c.episode_ttl_s, c.on_full, on_close=self._on_close)
+        self.store = EpisodeStore(c.max_episodes, c.episode_ttl_s, c.on_full, on_close=self._on_close,
+                                  max_per_owner=c.max_episodes_per_credential)
+        self.max_inflight_per_credential = c.max_inflight_per_credential or c.max_queue
+        self._inflight: dict[str, int] = {}  # credential -> Acts queued or running; under store.lock
         self.batcher = MicroBatcher(self._run_batch, c.max_batch, c.max_wait_ms, c.max_queue, on_drop=self._on_drop,
                                     capacity=self.store.open_count)
         self.cameras = [(name, int(h), int(w)) for name, h, w in self.spec.cameras]
         self.ready = False
         self.replica_id = ""
-        self.draining = False
+        self.draining = False       # one replica of many: no new episodes (drain, SIGUSR1)
+        self.shutting_down = False  # stopping: no new Resets or Acts at all (begin_shutdown, SIGTERM)
+        self.state_min = np.asarray(self.spec.state_min or [-np.inf] * self.spec.state_dim, np.float64)
+        self.state_max = np.asarray(self.spec.state_max or [np.inf] * self.spec.state_dim, np.float64)
         self.metadata = self._build_metadata()
 
     # ------------------------------------------------------------ lifecycle
@@ -81,9 +94,24 @@ class PolicyCore:
         self.ready = True
         log.info("event=warmup ms=%.1f", (time.perf_counter() - t0) * 1000)
 
+    def begin_shutdown(self) -> None:
+        """From now on every new Reset and Act is UNAVAILABLE; the accepted ones still finish."""
+        self.ready = False
+        self.shutting_down = True
+
+    def busy(self) -> int:
+        """Acts accepted and not yet answered."""
+        with self.store.lock:
+            return sum(self._inflight.values())
+
+    def _check_serving(self) -> None:
+        if self.shutting_down:
+            raise Unavailable("server: shutting down, not accepting new requests; retry on another server "
+                              "or after the restart")
+
     def close(self, timeout: float | None = None) -> None:
         """Finish the queued requests, then stop the model worker."""
-        self.ready = False
+        self.begin_shutdown()
         self.batcher.close(timeout)
 
     # ------------------------------------------------------------ one replica of many
@@ -131,6 +159,7 @@ class PolicyCore:
             "progress_threshold": float(c.progress_threshold), "max_stages": int(s.max_stages),
             "max_batch": int(c.max_batch), "max_message_bytes": int(c.max_message_bytes),
             "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(c.min_subtask_steps),
+            "state_min": [float(v) for v in self.state_min], "state_max": [float(v) for v in self.state_max],
         }
 
     def get_metadata(self, request: dict | None = None) -> Future:
@@ -140,16 +169,18 @@ class PolicyCore:
     def _check_text(self, text: Any, field: str) -> str:
         limit = self.config.max_instruction_chars
         if not isinstance(text, str) or not text.strip():
-            raise InvalidArgument(f"{field}: expected a non-empty instruction of at most {limit} characters, got {text!r}")
+            raise InvalidArgument(f"{field}: expected a non-empty instruction of at most {limit} characters, "
+                                  f"got {shown(text)}")
         if len(text) > limit:
             raise InvalidArgument(f"{field}: expected at most {limit} characters (--max-instruction-chars), got {len(text)}")
         return text.strip()
 
-    def reset(self, request: dict) -> Future:
-        return self._observed(self._reset(request), "Reset", request.get("episode_id") or "-")
+    def reset(self, request: dict, credential: str = ANONYMOUS) -> Future:
+        return self._observed(self._reset(request, credential), "Reset", request.get("episode_id") or "-")
 
-    def _reset(self, request: dict) -> Future:
+    def _reset(self, request: dict, credential: str) -> Future:
         try:
+            self._check_serving()
             self._refuse_if_draining()
             instruction = self._check_text(request.get("instruction", ""), "instruction")
             subtasks = [self._check_text(t, f"subtasks[{i}]") for i, t in enumerate(request.get("subtasks") or [])]
@@ -164,7 +195,7 @@ class PolicyCore:
                 raise InvalidArgument(f"num_subtasks: expected 1..{self.config.max_subtasks}, got {count}")
             seed = request.get("seed")
             seed = random.getrandbits(63) if seed is None else int(seed)
-            episode_id = self.store.reserve(request.get("episode_id"))
+            episode_id = self.store.reserve(request.get("episode_id"), credential)
         except PolicyError as err:
             return _failed(err)
         tracker = SubtaskTracker(count, self.config.progress_threshold, self.config.min_subtask_steps, subtasks)
@@ -174,29 +205,31 @@ class PolicyCore:
         def opened(f: Future) -> None:  # on the model worker, right after new_episode
             exc = f.exception()
             if exc is not None:
-                self.store.release(episode_id)
+                self.store.release(episode_id, credential)
                 out.set_exception(exc if isinstance(exc, PolicyError) else Internal(f"new_episode failed: {exc!r}"))
                 return
-            self.store.add(Episode(episode_id, f.result(), tracker, instruction, seed, last_used=self.store.clock()))
+            self.store.add(Episode(episode_id, f.result(), tracker, instruction, seed, last_used=self.store.clock(),
+                                   owner=credential))
             self.metrics.active_episodes.set(len(self.store))
-            log.info("event=reset episode=%s seed=%d subtasks=%d instruction=%r", episode_id, seed, count, first)
+            log.info("event=reset episode=%s credential=%s seed=%d subtasks=%d instruction=%s", episode_id,
+                     credential, seed, count, shown(first))
             out.set_result({"episode_id": episode_id, "seed": seed, "subtask_count": count,
                             "subtask_instruction": first, "metadata": self.metadata})
 
         try:
             self.batcher.call(lambda: self.policy.new_episode(first, seed)).add_done_callback(opened)
         except PolicyError as err:
-            self.store.release(episode_id)
+            self.store.release(episode_id, credential)
             return _failed(err)
         return out
 
     # ------------------------------------------------------------ EndEpisode
-    def end_episode(self, request: dict) -> Future:
-        return self._observed(self._end_episode(request), "EndEpisode", request.get("episode_id", ""))
+    def end_episode(self, request: dict, credential: str = ANONYMOUS) -> Future:
+        return self._observed(self._end_episode(request, credential), "EndEpisode", request.get("episode_id", ""))
 
-    def _end_episode(self, request: dict) -> Future:
+    def _end_episode(self, request: dict, credential: str) -> Future:
         try:
-            ep = self.store.remove(request.get("episode_id", ""))
+            ep = self.store.remove(request.get("episode_id", ""), owner=credential)
         except PolicyError as err:
             return _failed(err)
         return _done({"episode_id": ep.episode_id, "steps": ep.steps})
@@ -207,16 +240,19 @@ class PolicyCore:
         log.info("event=close episode=%s reason=%r", episode_id, reason)
 
     # ------------------------------------------------------------ Act
-    def act(self, request: dict, received: float | None = None, deadline: float | None = None) -> Future:
+    def act(self, request: dict, received: float | None = None, deadline: float | None = None,
+            credential: str = ANONYMOUS) -> Future:
         """Queue one Act. `received` is the transport's perf_counter at receipt; `deadline` an optional
         absolute time.monotonic() after which the Act is dropped; the request's `deadline_ms` may shorten it."""
         received = time.perf_counter() if received is None else received
         episode_id, seq = request.get("episode_id", ""), int(request.get("seq", 0))
-        return self._observed(self._act(request, episode_id, seq, received, deadline), "Act", episode_id, seq)
+        return self._observed(self._act(request, episode_id, seq, received, deadline, credential), "Act", episode_id,
+                              seq)
 
-    def _act(self, request: dict, episode_id: str, seq: int, received: float, deadline: float | None) -> Future:
+    def _act(self, request: dict, episode_id: str, seq: int, received: float, deadline: float | None,
+             credential: str) -> Future:
         try:
-            ep = self.store.get(episode_id)
+            ep = self.store.get(episode_id, credential)
             with self.store.lock:
                 if ep.last_response is not None and seq == ep.last_seq:
                     log.info("event=act_replay episode=%s seq=%d", episode_id, seq)
@@ -229,8 +265,14 @@ class PolicyCore:
                 if seq < ep.last_seq:
                     raise FailedPrecondition(f"seq: expected > {ep.last_seq} (the last answered seq of episode "
                                              f"{episode_id!r}) or == {ep.last_seq} to replay it, got {seq}")
+                self._check_serving()
+                if self._inflight.get(credential, 0) >= self.max_inflight_per_credential:
+                    raise ResourceExhausted(f"max_inflight_per_credential: this credential already has "
+                                            f"{self.max_inflight_per_credential} Acts queued or running; wait for "
+                                            "their answers (the operator sets --max-inflight-per-credential)")
                 job = Job(payload=None)
                 ep.inflight, ep.inflight_seq = job.future, seq
+                self._inflight[credential] = self._inflight.get(credential, 0) + 1
         except PolicyError as err:
             return _failed(err)
         try:
@@ -274,13 +316,15 @@ class PolicyCore:
         want = f"expected ({self.spec.state_dim},) float32"
         if state.shape != (self.spec.state_dim,) or state.dtype.kind != "f":
             raise InvalidArgument(f"observation.state: {want}, got {tuple(state.shape)} {state.dtype.name}")
-        state = state.astype(np.float32)
-        bad = np.flatnonzero(~np.isfinite(state))
+        bad = np.flatnonzero(~np.isfinite(state) | (state < self.state_min) | (state > self.state_max))
         if bad.size:
             i = int(bad[0])
-            raise InvalidArgument(f"observation.state[{i}] ({self.spec.state_names[i]}): expected a finite value, "
-                                  f"got {state[i]}")
-        return images, state
+            field = f"observation.state[{i}] ({self.spec.state_names[i]})"
+            if not np.isfinite(state[i]):
+                raise InvalidArgument(f"{field}: expected a finite value, got {state[i]}")
+            raise InvalidArgument(f"{field}: expected a value in [{self.state_min[i]:.6g}, {self.state_max[i]:.6g}] "
+                                  f"(Metadata.state_min/state_max), got {float(state[i]):.6g}")
+        return images, state.astype(np.float32)
 
     def _run_batch(self, jobs: list[Job]) -> None:
         """On the model worker: one step_batch, then tracker updates and the responses."""
@@ -292,6 +336,13 @@ class PolicyCore:
             raise Internal(f"policy.step_batch returned {len(results)} results for {len(works)} requests")
         for job, work, res in zip(jobs, works, results):
             ep = work.episode
+            if not (np.isfinite(res.actions).all() and np.isfinite(res.progress).all()):
+                log.error("event=nonfinite_output episode=%s seq=%d (the tracker does not move)", ep.episode_id,
+                          work.seq)
+                self._finish(ep, job.future, None, Internal(
+                    "model: the policy produced non-finite actions or progress for this observation; the step "
+                    "was not counted (retry, or Reset the episode)"))
+                continue
             upd = ep.tracker.update(res.progress)
             if upd.new_instruction is not None:
                 self.policy.set_instruction(ep.policy_state, upd.new_instruction)
@@ -315,10 +366,19 @@ class PolicyCore:
                      timings["total_ms"], " subtask_done" if upd.subtask_done else "")
         self.metrics.queue_depth.set(self.batcher.depth())
 
+    def _clear_inflight(self, ep: Episode, fut: Future) -> None:
+        """Under store.lock: the Act `fut` of `ep` is answered (or dropped); free its slots."""
+        if ep.inflight is fut:
+            ep.inflight, ep.inflight_seq = None, None
+            left = self._inflight.get(ep.owner, 0) - 1
+            if left > 0:
+                self._inflight[ep.owner] = left
+            else:
+                self._inflight.pop(ep.owner, None)
+
     def _finish(self, ep: Episode, fut: Future, response: dict | None, err: PolicyError | None) -> None:
         with self.store.lock:
-            if ep.inflight is fut:
-                ep.inflight, ep.inflight_seq = None, None
+            self._clear_inflight(ep, fut)
             if response is not None:
                 ep.last_seq, ep.last_response = response["seq"], response
                 ep.steps += 1
@@ -332,14 +392,14 @@ class PolicyCore:
         """The batcher failed a queued job (deadline, model error): free its episode's slot."""
         work: _ActWork = job.payload
         with self.store.lock:
-            if work.episode.inflight is job.future:
-                work.episode.inflight, work.episode.inflight_seq = None, None
+            self._clear_inflight(work.episode, job.future)
 
     def record_error(self, method: str, err: PolicyError, episode_id: str = "-", seq: int | None = None) -> None:
         """Count and log one error answer (the core's own, or one a transport gave itself)."""
         self.metrics.errors.labels(err.code, method).inc()
-        log.warning("event=error method=%s episode=%s seq=%s code=%s message=%r", method, episode_id or "-",
-                    "-" if seq is None else seq, err.code, err.message)
+        log.warning("event=error method=%s episode=%s seq=%s code=%s message=%s", method,
+                    clipped(episode_id or "-"), "-" if seq is None else seq,
+                    err.code, shown(err.message, 300))
 
     def _observed(self, fut: Future, method: str, episode_id: str = "-", seq: int | None = None) -> Future:
         def check(f: Future) -> None:

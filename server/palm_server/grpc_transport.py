@@ -1,38 +1,96 @@
-"""gRPC transport: `palm.v1.PolicyService` plus `grpc.health.v1` and server reflection."""
+"""gRPC transport: `palm.v1.PolicyService` plus `grpc.health.v1` and (optionally) server reflection.
+
+Requests arrive as bytes and are parsed inside the handler, so a malformed message is an ordinary
+INVALID_ARGUMENT (counted, one log line) rather than grpcio's INTERNAL "Exception deserializing
+request!". With tokens on, every PolicyService call needs the metadata `authorization: Bearer T`;
+the health service stays open. `--tls-cert/--tls-key` serve TLS, `--tls-client-ca` mutual TLS.
+"""
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent import futures
+from pathlib import Path
 
 import grpc
+from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from palm_client import wire
-from palm_client.errors import DeadlineExceeded, Internal, PolicyError
+from palm_client.errors import DeadlineExceeded, Internal, InvalidArgument, PolicyError
 from palm_client.proto.palm.v1 import policy_pb2 as pb
-from palm_client.proto.palm.v1 import policy_pb2_grpc as pb_grpc
+from palm_server.auth import Authenticator
+from palm_server.config import ServerConfig
 from palm_server.core import PolicyCore
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 # Health name a router checks before placing a new episode here: NOT_SERVING while draining
 PLACEMENT_HEALTH_NAME = "palm.v1.Placement"
+_METHODS = {"GetMetadata": (pb.GetMetadataRequest, pb.Metadata), "Reset": (pb.ResetRequest, pb.ResetResponse),
+            "Act": (pb.ActRequest, pb.ActResponse), "EndEpisode": (pb.EndEpisodeRequest, pb.EndEpisodeResponse)}
 
 
-class _Servicer(pb_grpc.PolicyServiceServicer):
-    def __init__(self, core: PolicyCore):
+def _metadata_value(context, key: str) -> str | None:
+    for k, v in context.invocation_metadata() or ():
+        if k == key:
+            return v
+    return None
+
+
+class _Servicer:
+    def __init__(self, core: PolicyCore, auth: Authenticator):
         self.core = core
+        self.auth = auth
+        self.active = 0  # handlers running now (shutdown waits for them)
+        self._lock = threading.Lock()
 
-    def _serve(self, method: str, request, context, call, response_cls):
-        """Run `call(request_dict, received, deadline)` and answer its result or its error code."""
+    def handler(self, method: str):
+        request_cls, response_cls = _METHODS[method]
+
+        def handle(raw: bytes, context):
+            with self._lock:
+                self.active += 1
+            try:
+                return self._serve(method, raw, context, request_cls, response_cls)
+            finally:
+                with self._lock:
+                    self.active -= 1
+
+        return grpc.unary_unary_rpc_method_handler(handle, request_deserializer=None,
+                                                   response_serializer=lambda m: m.SerializeToString())
+
+    def _dispatch(self, method: str, request: dict, received: float, credential: str):
+        if method == "Act":
+            return self.core.act(request, received, None, credential=credential)
+        if method == "Reset":
+            return self.core.reset(request, credential)
+        if method == "EndEpisode":
+            return self.core.end_episode(request, credential)
+        return self.core.get_metadata(request)
+
+    def _serve(self, method: str, raw: bytes, context, request_cls, response_cls):
+        """Parse, authenticate, run on the core; answer its result or its error code."""
         received = time.perf_counter()
         self.core.metrics.requests.labels(method, "grpc").inc()
         remaining = context.time_remaining()
         try:
+            try:
+                request = request_cls.FromString(raw)
+            except (DecodeError, ValueError) as exc:
+                err = InvalidArgument(f"message: {len(raw)} bytes are not a valid {request_cls.__name__} "
+                                      f"({type(exc).__name__})")
+                self.core.record_error(method, err)
+                raise err from None
+            try:
+                credential = self.auth.credential_from_header(_metadata_value(context, "authorization"))
+            except PolicyError as err:
+                self.core.record_error(method, err)
+                raise
             # The call's own gRPC timeout only bounds the wait here; it does not drop the request, so
             # a client retry with the same seq collects the answer. ActRequest.deadline_ms drops.
-            fut = call(wire.to_dict(request), received, None)
+            fut = self._dispatch(method, wire.to_dict(request), received, credential)
             try:
                 result = fut.result(timeout=None if remaining is None else max(remaining, 0.0))
             except futures.TimeoutError:
@@ -46,35 +104,40 @@ class _Servicer(pb_grpc.PolicyServiceServicer):
             self.core.record_error(method, err)
             context.abort(grpc.StatusCode.INTERNAL, err.message)
 
-    def GetMetadata(self, request, context):
-        return self._serve("GetMetadata", request, context, lambda r, *_: self.core.get_metadata(r), pb.Metadata)
 
-    def Reset(self, request, context):
-        return self._serve("Reset", request, context, lambda r, *_: self.core.reset(r), pb.ResetResponse)
-
-    def Act(self, request, context):
-        return self._serve("Act", request, context, self.core.act, pb.ActResponse)
-
-    def EndEpisode(self, request, context):
-        return self._serve("EndEpisode", request, context, lambda r, *_: self.core.end_episode(r),
-                           pb.EndEpisodeResponse)
+def server_credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
+    """TLS (or mutual TLS with tls_client_ca) from the config's PEM files; None without tls_cert."""
+    if not config.tls_cert:
+        return None
+    read = lambda p: Path(p).read_bytes()  # noqa: E731
+    ca = read(config.tls_client_ca) if config.tls_client_ca else None
+    return grpc.ssl_server_credentials([(read(config.tls_key), read(config.tls_cert))], root_certificates=ca,
+                                       require_client_auth=ca is not None)
 
 
 class GrpcTransport:
     """A grpc.server bound to host:port (port 0 picks a free one; `port` is the bound one)."""
 
-    def __init__(self, core: PolicyCore, host: str, port: int, workers: int, max_message_bytes: int):
+    def __init__(self, core: PolicyCore, host: str, port: int, workers: int, max_message_bytes: int,
+                 auth: Authenticator | None = None, config: ServerConfig | None = None):
         self.core = core
+        config = config or core.config
         self.server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="palm-grpc"),
             options=[("grpc.max_receive_message_length", max_message_bytes),
                      ("grpc.max_send_message_length", max_message_bytes),
                      ("grpc.so_reuseport", 0)])
-        pb_grpc.add_PolicyServiceServicer_to_server(_Servicer(core), self.server)
+        self.servicer = _Servicer(core, auth or Authenticator())
+        self.server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+            SERVICE_NAME, {m: self.servicer.handler(m) for m in _METHODS}),))
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
-        reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), self.server)
-        self.port = self.server.add_insecure_port(f"{host}:{port}")
+        if config.reflection_on:
+            reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME),
+                                                self.server)
+        creds = server_credentials(config)
+        address = f"{host}:{port}"
+        self.port = self.server.add_secure_port(address, creds) if creds else self.server.add_insecure_port(address)
         if self.port == 0:
             raise OSError(f"grpc_port: could not bind {host}:{port} (in use?)")
         self.set_serving(False)
@@ -92,6 +155,9 @@ class GrpcTransport:
 
     def start(self) -> None:
         self.server.start()
+
+    def idle(self) -> bool:
+        return self.servicer.active == 0
 
     def stop(self, grace: float) -> None:
         """Refuse new calls, let the ones in flight finish (up to `grace` seconds)."""

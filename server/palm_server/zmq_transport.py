@@ -1,6 +1,6 @@
 """ZeroMQ transport: one ROUTER socket speaking msgpack maps that mirror the proto.
 
-Request:  {"method": "Act", "request_id": 7, "params": {<ActRequest fields>}}
+Request:  {"method": "Act", "request_id": 7, "params": {<ActRequest fields>}, "token": "..."}
 Reply:    {"request_id": 7, "result": {<ActResponse fields>}}
       or  {"request_id": 7, "error": {"code": "INVALID_ARGUMENT", "message": "..."}}
 
@@ -9,6 +9,14 @@ the payload), so either client socket works. The README ("ZeroMQ wire format") i
 One I/O thread owns the socket and parses messages; a few decode threads validate and decode the
 observations (OpenCV releases the GIL) and queue them; answers reach the I/O thread through a
 wake-up pipe.
+
+Bounds: at most MAX_FRAMES frames a message, envelope frames of at most MAX_ENVELOPE_FRAME_BYTES
+(a message beyond either is answered INVALID_ARGUMENT on the sender's identity alone, nothing
+echoed). Security: with tokens on, every call but Health needs the `token` key; with
+`--curve-secret-key` the socket is a CURVE server (pyzmq's `zmq.auth` ZAP handler checks client
+keys against `--curve-clients-dir`, and each request's key is checked again, so a key revoked by
+SIGHUP fails on its next request with UNAUTHENTICATED). While the server drains, requests are still
+read and answered (UNAVAILABLE for new Resets and Acts), never left unanswered.
 """
 
 from __future__ import annotations
@@ -24,24 +32,35 @@ import msgpack
 import zmq
 
 from palm_client import wire
-from palm_client.errors import Internal, InvalidArgument, PolicyError, ResourceExhausted
+from palm_client.errors import (Internal, InvalidArgument, PolicyError, ResourceExhausted, Unauthenticated,
+                                clipped, shown)
 from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_server.auth import Authenticator
 from palm_server.core import PolicyCore
 
 log = logging.getLogger("palm_server")
 
 REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
             "EndEpisode": pb.EndEpisodeRequest, "Health": pb.GetMetadataRequest}
-_TOP_KEYS = {"method", "request_id", "params"}
+_TOP_KEYS = {"method", "request_id", "params", "token"}
+MAX_FRAMES = 4                 # identity, an optional REQ delimiter, payload (and one spare)
+MAX_ENVELOPE_FRAME_BYTES = 256
 
 
 class ZmqTransport:
-    def __init__(self, core: PolicyCore, host: str, port: int, max_message_bytes: int, decode_threads: int = 4):
+    def __init__(self, core: PolicyCore, host: str, port: int, max_message_bytes: int, decode_threads: int = 4,
+                 auth: Authenticator | None = None, curve_secret_key: str | None = None):
         self.core = core
+        self.auth = auth or Authenticator()
         self._pool = ThreadPoolExecutor(max_workers=decode_threads, thread_name_prefix="palm-zmq-decode")
         self.max_message_bytes = max_message_bytes
-        self.ctx = zmq.Context.instance()
+        self.curve = curve_secret_key is not None
+        self._zap = None
+        # CURVE needs its own context: the ZAP handler serves a whole context
+        self.ctx = zmq.Context() if self.curve else zmq.Context.instance()
         self.sock = self.ctx.socket(zmq.ROUTER)
+        if self.curve:
+            self._start_curve(curve_secret_key)
         self.sock.setsockopt(zmq.LINGER, 0)
         self.sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
         # a hard cap well above the polite one: bigger messages drop the peer instead of eating memory
@@ -60,17 +79,38 @@ class ZmqTransport:
         self.serving = False
         self._thread = threading.Thread(target=self._loop, name="palm-zmq", daemon=True)
 
+    def _start_curve(self, secret_key_file: str) -> None:
+        import zmq.auth
+        from zmq.auth.thread import ThreadAuthenticator
+
+        public, secret = zmq.auth.load_certificate(secret_key_file)
+        if secret is None:
+            raise ValueError(f"curve_secret_key: {secret_key_file} holds no secret key (pass the .key_secret file)")
+        self._zap = ThreadAuthenticator(self.ctx)
+        self._zap.start()
+        self._configure_zap()
+        self.auth.on_reload.append(self._configure_zap)
+        self.sock.curve_secretkey = secret
+        self.sock.curve_publickey = public
+        self.sock.curve_server = True
+
+    def _configure_zap(self) -> None:
+        import zmq.auth
+
+        location = self.auth.curve_clients_dir or zmq.auth.CURVE_ALLOW_ANY
+        self._zap.configure_curve(domain="*", location=location)
+
     def start(self) -> None:
         self._thread.start()
 
-    def stop_accepting(self) -> None:
-        """Leave new requests unread (they wait in ZeroMQ's queue and die with the socket)."""
-        self._accepting = False
-        self.serving = False
+    def idle(self) -> bool:
+        with self._pending_lock:
+            return self._pending == 0
 
     def stop(self, grace: float) -> None:
         """Stop reading requests, send the answers still owed (up to `grace` s), close the socket."""
-        self.stop_accepting()
+        self.serving = False
+        self._accepting = False
         end = time.monotonic() + grace
         while time.monotonic() < end:
             with self._pending_lock:
@@ -83,6 +123,10 @@ class ZmqTransport:
         self._pool.shutdown(wait=False)
         os.close(self._wake_r)
         os.close(self._wake_w)
+        if self._zap is not None:
+            self.auth.on_reload.remove(self._configure_zap)
+            self._zap.stop()
+            self.ctx.term()
 
     # ------------------------------------------------------------ the I/O thread
     def _loop(self) -> None:
@@ -98,7 +142,7 @@ class ZmqTransport:
                 if self.sock in events and self._accepting:
                     while True:
                         try:
-                            frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=True)
+                            frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
                         except zmq.Again:
                             break
                         self._handle(frames)
@@ -128,60 +172,75 @@ class ZmqTransport:
         self._outbox.put((envelope, msgpack.packb(body, use_bin_type=True)))
         os.write(self._wake_w, b"x")
 
-    def _handle(self, frames: list[bytes]) -> None:
+    def _handle(self, frames: list[zmq.Frame]) -> None:
         received = time.perf_counter()
-        envelope, payload = frames[:-1], frames[-1]
         request_id, method, episode_id = None, "?", "-"
+        envelope = [f.bytes for f in frames[:-1]]
         try:
+            if len(frames) > MAX_FRAMES or any(len(f) > MAX_ENVELOPE_FRAME_BYTES for f in envelope):
+                envelope = envelope[:1]  # the sender's identity only: nothing of the message is echoed
+                raise InvalidArgument(f"message: expected at most {MAX_FRAMES} frames with envelope frames of at "
+                                      f"most {MAX_ENVELOPE_FRAME_BYTES} bytes, got {len(frames)} frames "
+                                      f"({sum(len(f) for f in frames)} bytes); send one msgpack frame")
+            payload = frames[-1].bytes
             if len(payload) > self.max_message_bytes:
                 raise ResourceExhausted(f"message: {len(payload)} bytes exceeds the cap of {self.max_message_bytes} "
                                         "(--max-message-bytes)")
             try:
                 msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
             except Exception as exc:  # noqa: BLE001 - any garbage gets the same precise answer
-                raise InvalidArgument(f"message: not a msgpack map ({type(exc).__name__}: {exc}); expected "
+                raise InvalidArgument(f"message: not a msgpack map ({type(exc).__name__}: {shown(str(exc))}); expected "
                                       '{"method", "request_id", "params"}') from None
             if not isinstance(msg, dict):
                 raise InvalidArgument(f'message: expected a msgpack map {{"method", "request_id", "params"}}, '
                                       f"got {type(msg).__name__}")
             request_id = msg.get("request_id")
-            if not isinstance(request_id, (int, str, type(None))) or isinstance(request_id, bool):
+            if (not isinstance(request_id, (int, str, type(None))) or isinstance(request_id, bool)
+                    or (isinstance(request_id, str) and len(request_id) > 128)
+                    or (isinstance(request_id, int) and not -2**63 <= request_id < 2**64)):
                 request_id = None
-                raise InvalidArgument("request_id: expected an int or a string")
+                raise InvalidArgument("request_id: expected an int (64-bit) or a string of at most 128 characters")
             extra = set(msg) - _TOP_KEYS
             if extra:
-                raise InvalidArgument(f"message.{sorted(map(str, extra))[0]}: unknown key; expected only "
+                raise InvalidArgument(f"message.{clipped(sorted(map(str, extra))[0])}: unknown key; expected only "
                                       f"{sorted(_TOP_KEYS)}")
             method = msg.get("method")
-            if method not in REQUESTS:
-                raise InvalidArgument(f"method: expected one of {list(REQUESTS)}, got {method!r}")
+            if not isinstance(method, str) or method not in REQUESTS:
+                method_shown, method = shown(method), "?"
+                raise InvalidArgument(f"method: expected one of {list(REQUESTS)}, got {method_shown}")
             params = wire.normalize(msg.get("params") or {}, REQUESTS[method].DESCRIPTOR, "params")
             episode_id = params.get("episode_id") or "-"
             self.core.metrics.requests.labels(method, "zmq").inc()
+            credential = None
+            if method != "Health":  # the health check stays open, as on gRPC
+                if self.curve and not self.auth.curve_allowed(frames[-1].get("User-Id")):
+                    raise Unauthenticated("curve: this client's CURVE key is no longer allowed (revoked)")
+                credential = self.auth.credential(msg.get("token"))
         except PolicyError as err:
-            self.core.record_error(method if method in REQUESTS else "?", err, episode_id)
+            self.core.record_error(method, err, episode_id)
             self._reply(envelope, request_id, error=err)
             return
         with self._pending_lock:
             self._pending += 1
-        self._pool.submit(self._serve, envelope, request_id, method, params, received)
+        self._pool.submit(self._serve, envelope, request_id, method, params, received, credential)
 
-    def _serve(self, envelope: list[bytes], request_id, method: str, params: dict, received: float) -> None:
+    def _serve(self, envelope: list[bytes], request_id, method: str, params: dict, received: float,
+               credential: str | None) -> None:
         """On a decode thread: hand the request to the core; the answer is sent when it is ready."""
         try:
-            fut = self._dispatch(method, params, received)
+            fut = self._dispatch(method, params, received, credential)
         except Exception as exc:  # noqa: BLE001 - every request gets an answer
             fut = Future()
             fut.set_exception(Internal(f"{method}: {exc!r}"))
         fut.add_done_callback(lambda f: self._answer(envelope, request_id, f))
 
-    def _dispatch(self, method: str, params: dict, received: float) -> Future:
+    def _dispatch(self, method: str, params: dict, received: float, credential: str | None) -> Future:
         if method == "Act":
-            return self.core.act(params, received=received)
+            return self.core.act(params, received=received, credential=credential)
         if method == "Reset":
-            return self.core.reset(params)
+            return self.core.reset(params, credential)
         if method == "EndEpisode":
-            return self.core.end_episode(params)
+            return self.core.end_episode(params, credential)
         if method == "Health":
             fut: Future = Future()
             fut.set_result({"status": "SERVING" if self.serving and self.core.ready else "NOT_SERVING"})

@@ -1,0 +1,126 @@
+"""The client's side of palm-serve's security: tokens, TLS and CURVE, and the shared CLI options.
+
+URLs stay `grpc://HOST:PORT` and `zmq://HOST:PORT`; security is given explicitly (one style, so a
+URL never hides whether a call is encrypted):
+
+    PolicyClient.connect("grpc://robot-server:50051", token=TOKEN, tls_ca="ca.pem")
+    PolicyClient.connect("grpc://robot-server:50051", token=TOKEN, tls_ca="ca.pem",
+                         tls_cert="client.pem", tls_key="client.key")          # mutual TLS
+    PolicyClient.connect("zmq://robot-server:5555", token=TOKEN,
+                         curve_server_key="server.key", curve_client_key="client.key_secret")
+
+`tls_ca` turns TLS on for gRPC; `curve_server_key` (the server's public key: a .key file or its
+40-character z85 text) turns CURVE on for ZeroMQ; without `curve_client_key` the client makes a
+throwaway key pair (enough for a server that allows any key). Harness CLIs share the flags:
+`add_connection_args(parser)` adds them, `connect_from_args(args, url)` connects with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+TOKEN_ENV = "PALM_TOKEN"  # read when no --token-file is given (a token never goes on a command line)
+
+
+@dataclass
+class ClientSecurity:
+    token: str | None = None
+    tls_ca: str | None = None           # PEM CA bundle that signed the server's certificate
+    tls_cert: str | None = None         # PEM client certificate (mutual TLS)
+    tls_key: str | None = None          # its PEM private key
+    tls_server_name: str | None = None  # the name to check in the server's certificate, if not the URL host
+    curve_server_key: str | None = None  # the server's CURVE public key: a .key file or z85 text
+    curve_client_key: str | None = None  # this client's zmq.auth .key_secret file
+
+    def __post_init__(self):
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("tls_key: tls_cert and tls_key go together (mutual TLS)")
+        if self.tls_cert and not self.tls_ca:
+            raise ValueError("tls_ca: mutual TLS needs tls_ca too (the CA of the server's certificate)")
+        if self.curve_client_key and not self.curve_server_key:
+            raise ValueError("curve_server_key: a CURVE client key needs the server's public key")
+        if self.token is not None and (not self.token or any(c in self.token for c in "\r\n")):
+            raise ValueError("token: expected one non-empty line")
+
+    def check_for(self, scheme: str) -> None:
+        """A TLS option on a ZeroMQ URL (or CURVE on gRPC) is a mistake: say so instead of ignoring it."""
+        if scheme == "zmq" and self.tls_ca:
+            raise ValueError("tls_ca: ZeroMQ is encrypted with CURVE (curve_server_key), not TLS")
+        if scheme == "grpc" and self.curve_server_key:
+            raise ValueError("curve_server_key: gRPC is encrypted with TLS (tls_ca), not CURVE")
+
+    def grpc_credentials(self):
+        """grpc.ChannelCredentials for TLS, or None for a plain channel."""
+        if not self.tls_ca:
+            return None
+        import grpc
+
+        read = lambda p: Path(p).read_bytes() if p else None  # noqa: E731
+        return grpc.ssl_channel_credentials(root_certificates=read(self.tls_ca), private_key=read(self.tls_key),
+                                            certificate_chain=read(self.tls_cert))
+
+    def curve_keys(self) -> tuple[bytes, bytes, bytes] | None:
+        """(server public, client public, client secret) z85 keys, or None without CURVE."""
+        if not self.curve_server_key:
+            return None
+        import zmq
+        import zmq.auth
+
+        server = self.curve_server_key
+        if Path(server).is_file():
+            server_public, _ = zmq.auth.load_certificate(server)
+        elif len(server) == 40:
+            server_public = server.encode()
+        else:
+            raise ValueError(f"curve_server_key: expected a .key file or 40 z85 characters, got {server[:60]!r}")
+        if self.curve_client_key:
+            public, secret = zmq.auth.load_certificate(self.curve_client_key)
+            if secret is None:
+                raise ValueError(f"curve_client_key: {self.curve_client_key} holds no secret key (.key_secret)")
+        else:
+            public, secret = zmq.curve_keypair()
+        return server_public, public, secret
+
+
+# ---------------------------------------------------------------- the harness CLIs' shared options
+
+def add_connection_args(parser: argparse.ArgumentParser) -> None:
+    """The security flags of every harness CLI (palm-sim, palm-eval, palm-xarm, palm-libero, palm-bench)."""
+    g = parser.add_argument_group("server security (README \"Security\")")
+    g.add_argument("--token-file", metavar="FILE", help=f"file whose first line is the token (default: ${TOKEN_ENV})")
+    g.add_argument("--tls-ca", metavar="PEM", help="gRPC over TLS: the CA that signed the server's certificate")
+    g.add_argument("--tls-cert", metavar="PEM", help="mutual TLS: this client's certificate (with --tls-key)")
+    g.add_argument("--tls-key", metavar="PEM", help="mutual TLS: this client's private key")
+    g.add_argument("--curve-server-key", metavar="KEY", help="ZeroMQ over CURVE: the server's public key "
+                   "(.key file or z85 text)")
+    g.add_argument("--curve-client-key", metavar="FILE", help="ZeroMQ over CURVE: this client's .key_secret file "
+                   "(default: a throwaway key pair)")
+
+
+def security_from_args(args: argparse.Namespace) -> ClientSecurity:
+    token = None
+    path = getattr(args, "token_file", None)
+    if path:
+        try:
+            lines = Path(path).read_text().split("\n")
+        except OSError as exc:
+            raise ValueError(f"--token-file: cannot read {path} ({exc.strerror})") from None
+        token = lines[0].strip() or None
+        if token is None:
+            raise ValueError(f"--token-file: {path} is empty; expected the token on its first line")
+    else:
+        token = os.environ.get(TOKEN_ENV) or None
+    return ClientSecurity(token=token, tls_ca=getattr(args, "tls_ca", None), tls_cert=getattr(args, "tls_cert", None),
+                          tls_key=getattr(args, "tls_key", None),
+                          curve_server_key=getattr(args, "curve_server_key", None),
+                          curve_client_key=getattr(args, "curve_client_key", None))
+
+
+def connect_from_args(args: argparse.Namespace, url: str, **kwargs):
+    """`PolicyClient.connect(url, **kwargs)` with the security flags of `add_connection_args`."""
+    from palm_client.client import PolicyClient
+
+    return PolicyClient.connect(url, security=security_from_args(args), **kwargs)
