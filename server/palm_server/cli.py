@@ -31,7 +31,8 @@ format"); an openpi-compatible websocket with --ws-port; Prometheus /metrics wit
 
 A --config FILE (YAML or JSON) may set any of these options by its long name (dashes or
 underscores); flags given on the command line win. SIGTERM/SIGINT finish the requests in flight,
-then exit. SIGUSR1 drains: no new episodes (Reset answers UNAVAILABLE "draining", the gRPC health
+then exit. SIGHUP re-reads --auth-token-file and --curve-clients-dir (revoking a credential
+without a restart). SIGUSR1 drains: no new episodes (Reset answers UNAVAILABLE "draining", the gRPC health
 name palm.v1.Placement turns NOT_SERVING), the open ones are served until they end or expire, then
 the server exits 0.
 """
@@ -84,6 +85,20 @@ def build_parser() -> argparse.ArgumentParser:
     add(eps, "max_subtasks", type=int, metavar="N")
     add(eps, "progress_threshold", type=float, metavar="PHI")
     add(eps, "min_subtask_steps", type=int, metavar="N")
+    sec = p.add_argument_group("security (README \"Security\"): a host beyond loopback needs TLS/CURVE and tokens")
+    add(sec, "auth_token_file", metavar="FILE")
+    add(sec, "tls_cert", metavar="PEM")
+    add(sec, "tls_key", metavar="PEM")
+    add(sec, "tls_client_ca", metavar="PEM")
+    add(sec, "curve_secret_key", metavar="FILE")
+    add(sec, "curve_clients_dir", metavar="DIR")
+    sec.add_argument("--reflection", dest="reflection", action=argparse.BooleanOptionalAction, default=None,
+                     help=f"{f['reflection'].description}")
+    sec.add_argument("--insecure", dest="insecure", action="store_true", default=None,
+                     help=f"{f['insecure'].description} (logged at start)")
+    for name in ("max_episodes_per_credential", "max_inflight_per_credential"):
+        add(sec, name, type=int, metavar="N", help=f[name].description)
+    add(sec, "max_ws_connections", type=int, metavar="N")
     many = p.add_argument_group("one replica of many (README \"Scaling out\")")
     add(many, "replica_id", metavar="NAME")
     p.add_argument("--config", metavar="FILE", help="YAML or JSON file of the options above")
@@ -134,10 +149,14 @@ def serve(argv: list[str] | None = None) -> int:
 
     try:
         policy = load_policy(cfg)
-    except (FileNotFoundError, ValueError) as exc:
-        raise UsageError(None, flag_first(str(exc))) from None
-    server = PolicyServer(policy, cfg)
+    except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback
+        raise UsageError(None, flag_first(" ".join(str(exc).split())[:500] or type(exc).__name__)) from None
+    try:
+        server = PolicyServer(policy, cfg)
+    except (ValueError, OSError) as exc:  # a token file or key that cannot be read
+        raise UsageError(None, flag_first(" ".join(str(exc).split())[:500])) from None
     stop = threading.Event()
+    reload_auth = threading.Event()  # set by SIGHUP
 
     def on_signal(signum, _frame):
         logging.getLogger("palm_server").info("event=signal signal=%s", signal.Signals(signum).name)
@@ -148,12 +167,17 @@ def serve(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGUSR1, lambda signum, frame: drain.set())
+    signal.signal(signal.SIGHUP, lambda signum, frame: reload_auth.set())
     try:
         server.start()
     except OSError as exc:  # a port in use: the message names the option
         raise UsageError(None, flag_first(str(exc))) from None
     print(f"{READY_PREFIX} " + " ".join(server.urls.values()), flush=True)
     while not stop.wait(0.2):
+        if reload_auth.is_set():
+            reload_auth.clear()
+            logging.getLogger("palm_server").info("event=signal signal=SIGHUP (re-reading credentials)")
+            server.reload_auth()
         if drain.is_set() and not server.core.draining:
             logging.getLogger("palm_server").info("event=signal signal=SIGUSR1")
             server.drain()
