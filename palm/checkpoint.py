@@ -12,6 +12,11 @@ Layout of a checkpoint directory:
 file beside the config (`vision_encoder.safetensors`), the official MAE file by path, or
 `random` for random-init serving. `encoders.text` records the text encoder's files likewise.
 Loading never unpickles: safetensors for ours, `torch.load(weights_only=True)` for MAE.
+
+A checkpoint is data from elsewhere, so loading trusts it little: every file it names must lie
+inside the checkpoint directory (no `../`, no absolute path) unless the operator names that file
+explicitly (`vision_weights`, `text_dir`), and the model it describes is bounded in size
+(MAX_PARAMETERS, MAX_DEPTH, MAX_IMAGE_SIZE) before anything is allocated.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import json
 from pathlib import Path
 
 import torch
+from pydantic import ValidationError
 from safetensors.torch import load_file, save_file
 
 from palm.config import PALMConfig
@@ -34,6 +40,35 @@ WEIGHTS_FILE = "model.safetensors"
 VISION_FILE = "vision_encoder.safetensors"
 HEADS_FILE = "heads.safetensors"
 DEFAULT_CHECKPOINT = Path(__file__).parent / "assets" / "checkpoints" / "fruit-tiny"
+MAX_PARAMETERS = 2_000_000_000  # about 8 GB of fp32 weights: beyond that a config.json is refused
+MAX_DEPTH = 64                  # layers of any one transformer
+MAX_IMAGE_SIZE = 1024           # pixels per side
+
+
+def inside(directory: Path, name: str, field: str) -> Path:
+    """`directory / name`, refused (ValueError naming `field`) unless it stays inside `directory`."""
+    root = directory.resolve()
+    path = (root / name).resolve()
+    if not path.is_relative_to(root):
+        raise ValueError(f"ckpt: {field} = {str(name)[:200]!r} points outside the checkpoint directory {directory}; "
+                         "files a checkpoint names must lie inside it (or be given explicitly to palm-serve)")
+    return path
+
+
+def check_model_size(cfg: PALMConfig) -> None:
+    """Refuse a config.json that describes an absurdly large model, before any tensor is allocated."""
+    blocks = {"vision": cfg.vision, "resampler": cfg.resampler, "backbone": cfg.backbone, "dit": cfg.dit}
+    for name, block in blocks.items():
+        if block.depth > MAX_DEPTH:
+            raise ValueError(f"ckpt: {name}.depth = {block.depth} exceeds {MAX_DEPTH}")
+    if cfg.vision.image_size > MAX_IMAGE_SIZE:
+        raise ValueError(f"ckpt: vision.image_size = {cfg.vision.image_size} exceeds {MAX_IMAGE_SIZE}")
+    # a transformer block holds about 12 * width^2 weights
+    estimate = sum(12 * b.width ** 2 * b.depth for b in blocks.values())
+    estimate += 12 * cfg.affordance.decoder_width ** 2 * cfg.affordance.decoder_depth * 4
+    if estimate > MAX_PARAMETERS:
+        raise ValueError(f"ckpt: the config describes about {estimate / 1e9:.1f}G parameters; at most "
+                         f"{MAX_PARAMETERS / 1e9:.0f}G are served (widths and depths in config.json)")
 
 
 def file_sha256(path: str | Path) -> str:
@@ -97,20 +132,39 @@ def read_meta(directory: str | Path) -> dict:
     path = Path(directory) / CONFIG_FILE
     if not path.is_file():
         raise FileNotFoundError(f"ckpt: {Path(directory)} is not a PALM checkpoint (no {CONFIG_FILE})")
-    meta = json.loads(path.read_text())
-    if meta.get("format") != FORMAT:
+    if path.stat().st_size > 1 << 20:
+        raise ValueError(f"ckpt: {path} is over 1 MiB; not a PALM {CONFIG_FILE}")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"ckpt: {path} is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        meta = meta if isinstance(meta, dict) else {}
         raise ValueError(f"ckpt: {path} has format {meta.get('format')!r}, expected {FORMAT!r}")
     return meta
 
 
-def load_checkpoint(directory: str | Path, with_heads: bool = False, vision_weights: str | None = None) -> tuple[PALM, dict]:
+def load_checkpoint(directory: str | Path, with_heads: bool = False, vision_weights: str | None = None,
+                    text_dir: str | None = None, confine: bool = False) -> tuple[PALM, dict]:
     """Build the model from `config.json`, load its weights; returns (model, meta).
 
-    `vision_weights` overrides where the official MAE file lies on this machine.
+    `vision_weights` is where the official MAE file lies on this machine, `text_dir` the CLIP text
+    model's directory. `confine` (palm-serve): every other file the checkpoint names must lie inside
+    its directory; without it (the trainer reading its own runs) recorded absolute paths are followed.
     """
     directory = Path(directory)
     meta = read_meta(directory)
-    cfg = PALMConfig.model_validate(meta["config"])
+    try:
+        cfg = PALMConfig.model_validate(meta.get("config"))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise ValueError(f"ckpt: {CONFIG_FILE} config.{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    check_model_size(cfg)
+    if text_dir is not None:
+        cfg = cfg.model_copy(update={"text": cfg.text.model_copy(update={"path": str(text_dir)})})
+    elif cfg.text.path is not None and confine:
+        path = inside(directory, cfg.text.path, "config.text.path (pass --text-dir DIR to use it)")
+        cfg = cfg.model_copy(update={"text": cfg.text.model_copy(update={"path": str(path)})})
     model = PALM(cfg, with_heads=with_heads)
     state = load_file(str(directory / WEIGHTS_FILE))
     missing, unexpected = model.load_state_dict(state, strict=False)
@@ -118,14 +172,19 @@ def load_checkpoint(directory: str | Path, with_heads: bool = False, vision_weig
     bad_missing = sorted(set(missing) - allowed_missing)
     if bad_missing or unexpected:
         raise ValueError(f"ckpt: {directory / WEIGHTS_FILE} does not match the config: missing {bad_missing[:5]}, unexpected {list(unexpected)[:5]}")
-    src = meta["encoders"]["vision"]
-    if src["kind"] == "file":
-        path = directory / src["file"]
+    src = meta.get("encoders", {}).get("vision", {})
+    if src.get("kind") == "file":
+        path = inside(directory, src["file"], "encoders.vision.file") if confine else directory / src["file"]
         if file_sha256(path) != src["sha256"]:
             raise ValueError(f"ckpt: {path} does not match the sha256 recorded in {CONFIG_FILE}")
         model.vision.load_state_dict(load_file(str(path)), strict=True)
-    elif src["kind"] == "mae":
-        path = Path(vision_weights or src["path"])
+    elif src.get("kind") == "mae":
+        if vision_weights:
+            path = Path(vision_weights)
+        elif confine:
+            path = inside(directory, src["path"], "encoders.vision.path (pass --vision-weights PATH to use it)")
+        else:
+            path = Path(src["path"])
         if src.get("sha256") and file_sha256(path) != src["sha256"]:
             raise ValueError(f"vision.weights: {path} does not match the sha256 recorded in {directory / CONFIG_FILE}")
         load_mae_into(model.vision, path)

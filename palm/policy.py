@@ -127,8 +127,11 @@ class PALMPolicy:
     # construction ---------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str = "fp32", use_cache: bool = True,
-                        vision_weights: str | None = None) -> "PALMPolicy":
-        model, meta = load_checkpoint(path, with_heads=False, vision_weights=vision_weights)
+                        vision_weights: str | None = None, text_dir: str | None = None,
+                        confine: bool = False) -> "PALMPolicy":
+        """`confine` (palm-serve): files the checkpoint names must lie inside it (palm.checkpoint)."""
+        model, meta = load_checkpoint(path, with_heads=False, vision_weights=vision_weights, text_dir=text_dir,
+                                      confine=confine)
         return cls(model, load_text_encoder(model.cfg), device, dtype, use_cache, meta["model_name"], weights_hash(path))
 
     @classmethod

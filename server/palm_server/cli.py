@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "seed", type=int, help="weight seed for --random-init (default: 0)")
     add(what, "device", metavar="DEV", help="torch device: cpu, cuda, cuda:1 ... (default: cpu)")
     add(what, "dtype", choices=["fp32", "bf16"])
+    add(what, "vision_weights", metavar="FILE")
+    add(what, "text_dir", metavar="DIR")
     net = p.add_argument_group("transports")
     add(net, "host")
     add(net, "grpc_port", type=int, metavar="PORT")
@@ -130,7 +132,8 @@ def load_policy(cfg: ServerConfig):
     from palm.policy import PALMPolicy
 
     if cfg.ckpt:
-        return PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype)
+        return PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, confine=True,
+                                          vision_weights=cfg.vision_weights, text_dir=cfg.text_dir)
     if cfg.random_init:
         return PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed)
     from palm.checkpoint import default_checkpoint_dir

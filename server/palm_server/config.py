@@ -24,6 +24,9 @@ class ServerConfig(BaseModel):
     seed: int = Field(0, description="weight seed for random_init")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1 ...")
     dtype: Literal["fp32", "bf16"] = Field("fp32", description="inference precision")
+    vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
+                                       "that records one (a checkpoint's own files must lie inside it)")
+    text_dir: str | None = Field(None, description="the CLIP text model directory, for a checkpoint that records one")
     # transports
     host: str = Field("127.0.0.1", description="address every transport binds")
     grpc_port: int = Field(50051, ge=-1, le=65535, description="gRPC port (0 = off, -1 = any free port)")
