@@ -207,6 +207,20 @@ class PALMPolicy:
             ep.states.append(torch.from_numpy(s.copy()))
         return ep
 
+    @staticmethod
+    def mark(ep: EpisodeState) -> tuple:
+        """Where the episode stands (its history and step count; cheap: references, no copies of tensors)."""
+        return list(ep.frames), list(ep.states), ep.step_index
+
+    @staticmethod
+    def rewind(ep: EpisodeState, mark: tuple) -> None:
+        """Undo the steps since `mark` (the server drops a step whose output was not finite)."""
+        frames, states, ep.step_index = mark
+        ep.frames.clear()
+        ep.frames.extend(frames)
+        ep.states.clear()
+        ep.states.extend(states)
+
     def step(self, ep: EpisodeState, images: dict[str, np.ndarray], state: np.ndarray) -> StepResult:
         return self.step_batch([ep], [images], [state])[0]
 

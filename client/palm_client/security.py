@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 TOKEN_ENV = "PALM_TOKEN"  # read when no --token-file is given (a token never goes on a command line)
@@ -27,7 +27,7 @@ TOKEN_ENV = "PALM_TOKEN"  # read when no --token-file is given (a token never go
 
 @dataclass
 class ClientSecurity:
-    token: str | None = None
+    token: str | None = field(default=None, repr=False)  # never printed
     tls_ca: str | None = None           # PEM CA bundle that signed the server's certificate
     tls_cert: str | None = None         # PEM client certificate (mutual TLS)
     tls_key: str | None = None          # its PEM private key
@@ -101,26 +101,36 @@ def add_connection_args(parser: argparse.ArgumentParser) -> None:
 
 
 def security_from_args(args: argparse.Namespace) -> ClientSecurity:
-    token = None
+    """The ClientSecurity of `add_connection_args`'s flags (a UsageError naming the flag when one is wrong)."""
+    from palm_client.usage import UsageError
+
+    token = os.environ.get(TOKEN_ENV) or None
     path = getattr(args, "token_file", None)
     if path:
         try:
-            lines = Path(path).read_text().split("\n")
+            token = Path(path).read_text().split("\n")[0].strip()
         except OSError as exc:
-            raise ValueError(f"--token-file: cannot read {path} ({exc.strerror})") from None
-        token = lines[0].strip() or None
-        if token is None:
-            raise ValueError(f"--token-file: {path} is empty; expected the token on its first line")
-    else:
-        token = os.environ.get(TOKEN_ENV) or None
-    return ClientSecurity(token=token, tls_ca=getattr(args, "tls_ca", None), tls_cert=getattr(args, "tls_cert", None),
-                          tls_key=getattr(args, "tls_key", None),
-                          curve_server_key=getattr(args, "curve_server_key", None),
-                          curve_client_key=getattr(args, "curve_client_key", None))
+            raise UsageError("--token-file", f"cannot read {path} ({exc.strerror})") from None
+        if not token:
+            raise UsageError("--token-file", f"{path} is empty; expected the token on its first line")
+    for flag in ("tls_ca", "tls_cert", "tls_key", "curve_client_key"):
+        value = getattr(args, flag, None)
+        if value and not Path(value).is_file():
+            raise UsageError("--" + flag.replace("_", "-"), f"no such file: {value}")
+    try:
+        return ClientSecurity(token=token, tls_ca=getattr(args, "tls_ca", None),
+                              tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
+                              curve_server_key=getattr(args, "curve_server_key", None),
+                              curve_client_key=getattr(args, "curve_client_key", None))
+    except ValueError as exc:
+        field, _, message = str(exc).partition(": ")
+        raise UsageError("--" + field.replace("_", "-"), message) from None
 
 
-def connect_from_args(args: argparse.Namespace, url: str, **kwargs):
-    """`PolicyClient.connect(url, **kwargs)` with the security flags of `add_connection_args`."""
-    from palm_client.client import PolicyClient
+def connect_from_args(args: argparse.Namespace, url: str, wait_s: float = 0.0, flag: str = "--server",
+                      prog: str | None = None, **kwargs):
+    """Connect a harness CLI to `url` with the flags of `add_connection_args` (palm_client.usage.connect:
+    a bad or silent server is one line naming `flag`)."""
+    from palm_client.usage import connect
 
-    return PolicyClient.connect(url, security=security_from_args(args), **kwargs)
+    return connect(url, wait_s, flag=flag, prog=prog, security=security_from_args(args), **kwargs)

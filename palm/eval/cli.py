@@ -34,7 +34,8 @@ from palm.eval.report import markdown, write_report
 from palm.eval.rollout import EpisodeOptions, run_episode
 from palm.sim.perturb import SPEC_HELP, Perturbation, parse_perturbations
 from palm_client.contract import IMAGE_SIZE
-from palm_client.usage import ArgumentParser, UsageError, at_least, connect, lower_choice, run_cli
+from palm_client.security import add_connection_args, connect_from_args
+from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
 PROG = "palm-eval"
 EPILOG = """\
@@ -58,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog=PROG, description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = p.add_argument_group("policy (one of)")
     src.add_argument("--server", metavar="URL", help="a running server: grpc://HOST:PORT or zmq://HOST:PORT")
+    add_connection_args(p)
     src.add_argument("--ckpt", metavar="DIR", help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end")
     src.add_argument("--preset", choices=["tiny", "paper"], help="with --random-init: the model size preset")
     src.add_argument("--random-init", nargs="?", const=True, default=None, metavar="PRESET",
@@ -165,7 +167,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                       file=sys.stderr, flush=True)
                 server = ServeProcess(_serve_args(args), out / "server.log").start()
                 url = server.url
-            client = connect(url, 60.0, prog=PROG, encoding=args.encoding)
+            client = connect_from_args(args, url, 60.0, prog=PROG, encoding=args.encoding)
             m = client.metadata
             name = f"{m.get('model_name', 'PALM')} ({m.get('preset', '?')}, {str(m.get('checkpoint_hash', ''))[:12]})"
             size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])

@@ -21,7 +21,8 @@ from palm.eval.rollout import EpisodeOptions, run_episode
 from palm.sim.perturb import SPEC_HELP, parse_perturbations
 from palm_client.chain import chain_table, format_chain_table
 from palm_client.contract import IMAGE_SIZE
-from palm_client.usage import ArgumentParser, UsageError, at_least, connect, lower_choice, run_cli
+from palm_client.security import add_connection_args, connect_from_args
+from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
 PROG = "palm-sim"
 
@@ -40,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "Default: server when --server is given, else expert.")
     p.add_argument("--server", default=None, metavar="URL",
                    help="policy server address, grpc://HOST:PORT or zmq://HOST:PORT")
+    add_connection_args(p)
     p.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run (default 1)")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the first episode; episode i uses seed+i (scene layout, expert noise, "
@@ -101,7 +103,7 @@ def run(argv: list[str] | None = None) -> dict:
     client = None
     size = args.image_size
     if policy == "server":
-        client = connect(args.server, args.timeout, prog=PROG, encoding=args.encoding)
+        client = connect_from_args(args, args.server, args.timeout, prog=PROG, encoding=args.encoding)
         if size is None:
             size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])
     size = size or IMAGE_SIZE

@@ -330,13 +330,15 @@ class PolicyCore:
         """On the model worker: one step_batch, then tracker updates and the responses."""
         works: list[_ActWork] = [j.payload for j in jobs]
         self.metrics.batch_size.observe(len(jobs))
+        marks = [self.policy.mark(w.episode.policy_state) for w in works]
         results = self.policy.step_batch([w.episode.policy_state for w in works], [w.images for w in works],
                                          [w.state for w in works])
         if len(results) != len(works):
             raise Internal(f"policy.step_batch returned {len(results)} results for {len(works)} requests")
-        for job, work, res in zip(jobs, works, results):
+        for job, work, res, mark in zip(jobs, works, results, marks):
             ep = work.episode
             if not (np.isfinite(res.actions).all() and np.isfinite(res.progress).all()):
+                self.policy.rewind(ep.policy_state, mark)  # the bad observation leaves the history too
                 log.error("event=nonfinite_output episode=%s seq=%d (the tracker does not move)", ep.episode_id,
                           work.seq)
                 self._finish(ep, job.future, None, Internal(

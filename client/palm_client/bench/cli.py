@@ -19,6 +19,7 @@ from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
 from palm_client.bench.procs import start_echo, start_server
 from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_client.security import add_connection_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
 MODES = ("inproc", "grpc", "zmq", "openpi")
@@ -122,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--server", action="append", default=[], metavar="URL",
                      help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable); "
                           "modes without a URL are skipped")
+    add_connection_args(p)
     srv.add_argument("--max-batch", type=int, default=8, help="our palm-serve's --max-batch (default: 8)")
     srv.add_argument("--max-wait-ms", type=float, default=2.0, help="our palm-serve's --max-wait-ms (default: 2)")
     load = p.add_argument_group("load")
@@ -227,7 +229,8 @@ def bench(argv: list[str] | None = None) -> int:
                             f"{threads} threads)")
             child, urls = start_server_logged(args, threads, result)
             children.append(child)
-        sizes = _advertised(urls, inproc)
+        security = security_from_args(args) if args.server else None  # our own server is plain loopback
+        sizes = _advertised(urls, inproc, security)
         result["meta"]["cameras"] = sizes
         cams, size = list(sizes), next(iter(sizes.values()))
         openpi_py = find_openpi_python(args.openpi_python) if "openpi" in args.modes else None
@@ -240,7 +243,7 @@ def bench(argv: list[str] | None = None) -> int:
                 if mode in ("grpc", "zmq") and mode in urls:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_client(urls[mode], mode, n, args.steps, args.warmup, args.encoding,
-                                                          size, cams, **flops))
+                                                          size, cams, security=security, **flops))
                 elif mode == "openpi" and openpi_py and "ws" in urls:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_openpi(openpi_py, urls["ws"], n, args.steps, args.warmup, size, cams,
@@ -278,11 +281,11 @@ def start_server_logged(args, threads: int, result: dict):
     return child, urls
 
 
-def _advertised(urls: dict, inproc: dict | None) -> dict[str, int]:
+def _advertised(urls: dict, inproc: dict | None, security=None) -> dict[str, int]:
     """Camera name -> image size, from the server's metadata (or the in-process policy's spec)."""
     for scheme in ("zmq", "grpc"):
         if scheme in urls:
-            with PolicyClient.connect(urls[scheme], wait_s=30.0) as client:
+            with PolicyClient.connect(urls[scheme], wait_s=30.0, security=security) as client:
                 return {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     if inproc is not None:
         return dict(inproc["model"]["cameras"])

@@ -104,8 +104,9 @@ def _request_sizes(client: PolicyClient, mode: str, request: dict) -> tuple[int,
 
 
 def run_client(url: str, mode: str, concurrency: int, steps: int, warmup: int, encoding: str, size: int,
-               cameras: list[str], **flops) -> dict:
-    """`mode` grpc or zmq: full round trips through palm-serve with `palm_client.PolicyClient`."""
+               cameras: list[str], security=None, **flops) -> dict:
+    """`mode` grpc or zmq: full round trips through palm-serve with `palm_client.PolicyClient`
+    (`security`: a palm_client.security.ClientSecurity for a protected server)."""
     lat: list[list[float]] = [[] for _ in range(concurrency)]
     rtt: list[list[float]] = [[] for _ in range(concurrency)]
     server: list[list[dict]] = [[] for _ in range(concurrency)]
@@ -113,7 +114,7 @@ def run_client(url: str, mode: str, concurrency: int, steps: int, warmup: int, e
 
     def episode(k: int, timed) -> None:
         obs = observation(cameras, size, k, PROMPT)
-        with PolicyClient.connect(url, wait_s=10.0, encoding=encoding) as client:
+        with PolicyClient.connect(url, wait_s=10.0, encoding=encoding, security=security) as client:
             with client.reset(f"{PROMPT} (episode {k})", seed=k) as ep:
                 for i in range(warmup + steps):
                     if i == warmup:

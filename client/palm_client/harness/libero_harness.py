@@ -28,7 +28,8 @@ import numpy as np
 
 from palm_client import ChunkExecutor
 from palm_client.harness.libero_mapping import LIBERO_CAMERAS, NOOP_ACTION, LiberoMapping, upright
-from palm_client.usage import ArgumentParser, UsageError, at_least, connect, run_cli
+from palm_client.security import ClientSecurity, add_connection_args, connect_from_args, security_from_args
+from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
 SUITE = "libero_10"
 MAX_STEPS = 520  # LIBERO-LONG's episode budget (the longest demonstration plus margin)
@@ -194,6 +195,7 @@ class EvalConfig:
     videos: str = "none"  # none | all | failures | T:I,T:I,...
     record: bool = False
     connect_wait_s: float = 60.0
+    security: ClientSecurity | None = None  # token, TLS, CURVE (palm_client.security)
 
 
 def _wants_video(spec: str, task_id: int, init_id: int) -> bool:
@@ -211,7 +213,7 @@ class EpisodeRunner:
         from palm_client import PolicyClient
 
         self.cfg = cfg
-        self.client = PolicyClient.connect(cfg.server, wait_s=cfg.connect_wait_s)
+        self.client = PolicyClient.connect(cfg.server, wait_s=cfg.connect_wait_s, security=cfg.security)
         self.sizes = camera_sizes(self.client.metadata)
         self.suite = load_suite(cfg.suite)
         self._task_id: int | None = None
@@ -396,6 +398,7 @@ Camera mapping: agentview_image -> the server's `base` camera, robot0_eye_in_han
 Euler angles from robot0_eef_quat, last gripper command. Action: dx,dy,dz / 0.05 m, the Euler
 delta turned into LIBERO's world-frame axis-angle / 0.5 rad, gripper >= 0.5 -> +1 (close) else -1.""")
     p.add_argument("--server", required=True, help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
+    add_connection_args(p)
     p.add_argument("--tasks", default="0-9", help="task indices of libero_10 (default 0-9, all ten)")
     p.add_argument("--init-states", default="0-49", help="official init-state indices per task (default 0-49)")
     p.add_argument("--workers", type=at_least(1), default=1,
@@ -431,10 +434,11 @@ def _main(argv: list[str] | None) -> int:
     inits = parse_range(args.init_states, "--init-states", n_init)
     cfg = EvalConfig(server=args.server, suite=args.suite, max_steps=args.max_steps, wait_steps=args.wait_steps,
                      render_size=args.render_size, seed=args.seed, camera_keys=parse_camera_map(args.camera_map),
-                     video_dir=args.video_dir, videos=args.videos, record=args.record)
+                     video_dir=args.video_dir, videos=args.videos, record=args.record,
+                     security=security_from_args(args))
     jobs = [(t, i) for t in tasks for i in inits]
     # Check the server once here: a wrong URL fails now, not in every worker.
-    probe = connect(args.server, args.connect_wait, prog="palm-libero")
+    probe = connect_from_args(args, args.server, args.connect_wait, prog="palm-libero")
     meta = probe.metadata
     probe.close()
     cfg.connect_wait_s = args.connect_wait

@@ -37,7 +37,8 @@ from palm_client.harness.xarm_config import EXAMPLE_CONFIG, DriverConfig
 from palm_client.harness.xarm_log import StepLog
 from palm_client.harness.xarm_robot import XArmRobot, connect_xarm
 from palm_client.harness.xarm_safety import SafeCommand, SafetyFilter, Watchdog
-from palm_client.usage import ArgumentParser, UsageError, at_least, connect, run_cli
+from palm_client.security import add_connection_args, connect_from_args
+from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
 # ------------------------------------------------------------------------------------------------
 # The control loop
@@ -182,6 +183,7 @@ Exit status: 0 when the episode ended (server done or --max-steps), 4 when the w
 the arm, 3 on another error, 2 on a usage error (a bad flag or config), 130 on Ctrl-C. The arm is stopped (set_state(4)) and disconnected in
 every case.""")
     p.add_argument("--server", help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
+    add_connection_args(p)
     p.add_argument("--config", help="YAML config (arm, cameras, safety, log_dir); see --print-config")
     p.add_argument("--instruction", help="the task instruction sent with Reset")
     p.add_argument("--subtask", action="append", default=None,
@@ -233,7 +235,7 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
         raise UsageError("arm.ip", "virtual is the fruit-table simulator's arm: run python -m palm.sim.xarm_virtual "
                                    "with the same flags (it needs the palm package)")
     # A late chunk is a stale chunk: no retries, and a timeout just above the watchdog's.
-    client = connect(args.server, 0.0, prog="palm-xarm", timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
+    client = connect_from_args(args, args.server, 0.0, prog="palm-xarm", timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
     sizes = {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     cams = {}
     robot = None
