@@ -24,7 +24,7 @@ def test_tensor_is_little_endian_and_checked():
     assert t["data"] == np.arange(3, dtype="<f4").tobytes()
     with pytest.raises(InvalidArgument, match=r"x.dtype: expected one of .* got 'complex64'"):
         codec.decode_tensor({"dtype": "complex64", "shape": [1], "data": b"\x00" * 8}, "x")
-    with pytest.raises(InvalidArgument, match=r"x.shape: expected at most 8 non-negative sizes, got \[-1\]"):
+    with pytest.raises(InvalidArgument, match=r"x.shape: expected at most 8 sizes in 0..2147483647, got \[-1\]"):
         codec.decode_tensor({"dtype": "uint8", "shape": [-1], "data": b""}, "x")
     with pytest.raises(InvalidArgument, match="x.data: shape \\[2\\] float32 needs 8 bytes, got 3"):
         codec.decode_tensor({"dtype": "float32", "shape": [2], "data": b"abc"}, "x")
