@@ -1,5 +1,6 @@
 # palm-serve on CPU.   docker build -f docker/Dockerfile -t palm-serve:cpu .
-#                      docker run --rm -p 50051:50051 -p 5555:5555 palm-serve:cpu --preset tiny --random-init
+#                      docker run --rm -p 127.0.0.1:50051:50051 -p 127.0.0.1:5555:5555 palm-serve:cpu --preset tiny --random-init --insecure
+#   (--insecure: loopback-published trial only; the secure way is docker/compose.yaml)
 FROM python:3.11-slim
 
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
@@ -24,9 +25,13 @@ RUN pip install . && useradd --create-home --uid 1000 palm
 USER 1000:1000
 EXPOSE 50051 5555 9090
 
-# healthy = the gRPC health service says SERVING (only after the model has warmed up)
+# healthy = the gRPC health service says SERVING (only after the model has warmed up). With TLS on,
+# set PALM_HEALTH_ARGS="--tls-ca /secrets/ca.pem --tls-server-name NAME" (+ --tls-cert/--tls-key for mTLS).
 HEALTHCHECK --interval=10s --timeout=5s --start-period=120s --retries=3 \
-    CMD ["python", "-c", "import grpc,sys; from grpc_health.v1 import health_pb2 as h, health_pb2_grpc as g; s=g.HealthStub(grpc.insecure_channel('127.0.0.1:50051')).Check(h.HealthCheckRequest(), timeout=4).status; sys.exit(0 if s == h.HealthCheckResponse.SERVING else 1)"]
+    CMD python -m palm_client grpc://127.0.0.1:50051 --health $PALM_HEALTH_ARGS
 
+# 0.0.0.0 inside the container (so published ports reach it): palm-serve then refuses to start
+# unprotected. Pass the secure options (README "Security", docker/compose.yaml) or, for a trial
+# published on the host's loopback only, --insecure.
 ENTRYPOINT ["palm-serve", "--host", "0.0.0.0"]
 CMD []

@@ -18,12 +18,14 @@ x-replica: &replica
 services:
   replica-0:
     <<: *replica
-    command: ["--preset", "tiny", "--random-init", "--replica-id", "replica-0"]
+    # --insecure: the replicas bind 0.0.0.0 inside their containers, published on the host's loopback
+    # only; beyond one machine give them tokens and TLS (README "Security")
+    command: ["--preset", "tiny", "--random-init", "--replica-id", "replica-0", "--insecure"]
     ports: ["127.0.0.1:50061:50051", "127.0.0.1:5561:5555"]
 
   replica-1:
     <<: *replica
-    command: ["--preset", "tiny", "--random-init", "--replica-id", "replica-1"]
+    command: ["--preset", "tiny", "--random-init", "--replica-id", "replica-1", "--insecure"]
     ports: ["127.0.0.1:50062:50051", "127.0.0.1:5562:5555"]
 
   envoy:

@@ -8,6 +8,8 @@ import sys
 import numpy as np
 
 from palm_client import PolicyClient, errors
+from palm_client.security import add_connection_args, security_from_args
+from palm_client.usage import UsageError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -21,9 +23,18 @@ def main(argv: list[str] | None = None) -> int:
                    "and the orange on the blue bowl.", help="the episode's instruction")
     p.add_argument("--wait-s", type=float, default=60.0, help="how long to wait for the server to come up (default: 60)")
     p.add_argument("--encoding", choices=["raw", "jpeg", "png"], default="raw", help="image encoding (default: raw)")
+    p.add_argument("--health", action="store_true", help="only ask the health service: exit 0 when SERVING, else 1 "
+                   "(the Docker HEALTHCHECK)")
+    add_connection_args(p)
     args = p.parse_args(argv)
     try:
-        client = PolicyClient.connect(args.url, wait_s=args.wait_s, encoding=args.encoding)
+        security = security_from_args(args)
+        if args.health:
+            client = PolicyClient(args.url, security=security, timeout_s=4.0)
+            status = client.health()
+            print(status)
+            return 0 if status == "SERVING" else 1
+        client = PolicyClient.connect(args.url, wait_s=args.wait_s, encoding=args.encoding, security=security)
         m = client.metadata
         print(f"{args.url}: {m['model_name']} ({m['preset']}, {m['checkpoint_hash'][:12]}) health={client.health()} "
               f"cameras={[(c['name'], c['height'], c['width']) for c in m['cameras']]} chunk={m['chunk']}")
@@ -38,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"subtask={r.subtask_index}/{r.subtask_count} server_ms={r.timings_ms['total']:.1f} rtt_ms={r.rtt_ms:.1f}")
         print(f"ended after {ep.end()} steps")
         client.close()
-    except errors.PolicyError as err:
+    except (errors.PolicyError, UsageError, ValueError) as err:
         print(f"python -m palm_client: {err}", file=sys.stderr)
         return 1
     return 0

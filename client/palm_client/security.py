@@ -94,6 +94,8 @@ def add_connection_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--tls-ca", metavar="PEM", help="gRPC over TLS: the CA that signed the server's certificate")
     g.add_argument("--tls-cert", metavar="PEM", help="mutual TLS: this client's certificate (with --tls-key)")
     g.add_argument("--tls-key", metavar="PEM", help="mutual TLS: this client's private key")
+    g.add_argument("--tls-server-name", metavar="NAME", help="the name the server's certificate holds, when the URL "
+                   "uses another (e.g. a container reaching itself on 127.0.0.1)")
     g.add_argument("--curve-server-key", metavar="KEY", help="ZeroMQ over CURVE: the server's public key "
                    "(.key file or z85 text)")
     g.add_argument("--curve-client-key", metavar="FILE", help="ZeroMQ over CURVE: this client's .key_secret file "
@@ -120,6 +122,7 @@ def security_from_args(args: argparse.Namespace) -> ClientSecurity:
     try:
         return ClientSecurity(token=token, tls_ca=getattr(args, "tls_ca", None),
                               tls_cert=getattr(args, "tls_cert", None), tls_key=getattr(args, "tls_key", None),
+                              tls_server_name=getattr(args, "tls_server_name", None),
                               curve_server_key=getattr(args, "curve_server_key", None),
                               curve_client_key=getattr(args, "curve_client_key", None))
     except ValueError as exc:

@@ -40,7 +40,9 @@ spec:
       containers:
         - name: palm-serve
           image: palm-serve:cpu
-          args: ["--replica-id", "$(POD_NAME)", "--episode-ttl-s", "300", "--metrics-port", "9090"]
+          # --insecure: plain gRPC inside the cluster behind Envoy's TLS; give the replicas tokens and TLS
+          # (README "Security") where the pod network is not trusted
+          args: ["--replica-id", "$(POD_NAME)", "--episode-ttl-s", "300", "--metrics-port", "9090", "--insecure"]
           env:
             - name: POD_NAME
               valueFrom: {fieldRef: {fieldPath: metadata.name}}

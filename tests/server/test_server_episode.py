@@ -89,9 +89,10 @@ def test_client_timeout_retries_with_same_seq(policy, make_obs):
     stored answer comes back, and the model steps once."""
     with running_server(policy, max_wait_ms=300) as server:
         for transport in TRANSPORTS:
-            client = PolicyClient.connect(server.urls[transport], timeout_s=0.05, retries=100)
+            client = PolicyClient.connect(server.urls[transport], retries=100)
             ep = client.reset("put the pineapple on the white plate", seed=3)
             idle = client.reset("a second open episode makes the batcher wait max_wait_ms")
+            client.timeout_s = 0.05  # only the Acts race the model (connect and Reset may be slow on a busy machine)
             r = ep.act(*make_obs(0))
             assert r.seq == 0 and client.retried >= 1
             assert ep.act(*make_obs(1)).seq == 1
