@@ -50,8 +50,9 @@ def run_inproc(policy, concurrency: int, steps: int, warmup: int, mode: str = "i
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m palm.bench_inproc", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m palm.bench_inproc", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
     p.add_argument("--ckpt", default=None)
     p.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32", help="the served precision")
@@ -82,27 +83,48 @@ def main(argv: list[str] | None = None) -> int:
     def variant(name: str) -> PALMPolicy:
         if name not in built:
             dtype, _, cache = name.partition("-")
-            built[name] = base if name == "fp32" else PALMPolicy(
-                base.model, base.text_encoder, device=str(base.device), dtype=dtype, use_cache=cache != "uncached")
+            built[name] = (
+                base
+                if name == "fp32"
+                else PALMPolicy(
+                    base.model, base.text_encoder, device=str(base.device), dtype=dtype, use_cache=cache != "uncached"
+                )
+            )
         return built[name]
 
     served = variant(args.dtype)
     mm = {"fp32": matmul_gflops(torch.float32, seconds=0.5), "bf16": matmul_gflops(torch.bfloat16, seconds=0.5)}
-    out = {"matmul_gflops": mm, "gpu": None, "runs": [],
-           "model": {"flops_per_act": step_flops(served), "spec": repr(served.spec),
-                     "cameras": {name: h for name, h, _ in served.spec.cameras}}}
+    out = {
+        "matmul_gflops": mm,
+        "gpu": None,
+        "runs": [],
+        "model": {
+            "flops_per_act": step_flops(served),
+            "spec": repr(served.spec),
+            "cameras": {name: h for name, h, _ in served.spec.cameras},
+        },
+    }
     if args.device != "cpu" and torch.cuda.is_available():
         out["gpu"] = torch.cuda.get_device_name(torch.device(args.device))
     on_cpu = args.device == "cpu"  # the matmul probe runs on the CPU: no share of it for a GPU
     flops_of: dict[str, float] = {}
-    for n in ([] if args.no_runs else [int(c) for c in args.concurrency.split(",")]):
-        for v in (args.variants.split(",") if args.variants else [args.dtype]):
+    for n in [] if args.no_runs else [int(c) for c in args.concurrency.split(",")]:
+        for v in args.variants.split(",") if args.variants else [args.dtype]:
             pol = variant(v)
             if v not in flops_of:  # uncached steps re-encode every frame: more FLOPs
                 flops_of[v] = step_flops(pol) if v.endswith("uncached") else out["model"]["flops_per_act"]
             print(f"inproc {v} x{n}", file=sys.stderr, flush=True)
-            out["runs"].append(run_inproc(pol, n, args.steps, args.warmup, mode="inproc" if v == args.dtype else f"inproc-{v}",
-                                          flops_per_act=flops_of[v], matmul_gflops=mm[v.split("-")[0]] if on_cpu else None))
+            out["runs"].append(
+                run_inproc(
+                    pol,
+                    n,
+                    args.steps,
+                    args.warmup,
+                    mode="inproc" if v == args.dtype else f"inproc-{v}",
+                    flops_per_act=flops_of[v],
+                    matmul_gflops=mm[v.split("-")[0]] if on_cpu else None,
+                )
+            )
     print(json.dumps(out, default=float))
     return 0
 

@@ -36,8 +36,15 @@ class ChildProcess:
     """`cmd` as a child; `start()` returns once a stdout line starts with `ready_prefix` (kept in
     `ready_line`). Its stdout and stderr go to `log_path` (a temporary file if None)."""
 
-    def __init__(self, cmd: list[str], ready_prefix: str, start_timeout_s: float = 240.0,
-                 log_path: str | Path | None = None, env: dict | None = None, stop_timeout_s: float = 15.0):
+    def __init__(
+        self,
+        cmd: list[str],
+        ready_prefix: str,
+        start_timeout_s: float = 240.0,
+        log_path: str | Path | None = None,
+        env: dict | None = None,
+        stop_timeout_s: float = 15.0,
+    ):
         self.cmd = list(cmd)
         self.ready_prefix = ready_prefix
         self.start_timeout_s = start_timeout_s
@@ -63,20 +70,24 @@ class ChildProcess:
             os.close(fd)
             self._log = open(path, "a+")
             os.unlink(path)  # gone when closed
-        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log,
-                                     text=True, env=self.env)
+        self.proc = subprocess.Popen(
+            self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, text=True, env=self.env
+        )
         threading.Thread(target=self._pump, daemon=True, name="child-stdout").start()
         deadline = time.monotonic() + self.start_timeout_s
         while not self._ready.wait(0.1):
             if self.proc.poll() is not None:
                 self._ready.wait(0.5)  # the pump may still hold the last lines
                 self.stop()
-                raise RuntimeError(f"{self.name} exited with code {self.proc.returncode} before it was ready; "
-                                   f"its output:\n{self.output_tail()}")
+                raise RuntimeError(
+                    f"{self.name} exited with code {self.proc.returncode} before it was ready; "
+                    f"its output:\n{self.output_tail()}"
+                )
             if time.monotonic() > deadline:
                 self.stop()
-                raise TimeoutError(f"{self.name} not ready after {self.start_timeout_s:.0f} s; its output:\n"
-                                   f"{self.output_tail()}")
+                raise TimeoutError(
+                    f"{self.name} not ready after {self.start_timeout_s:.0f} s; its output:\n{self.output_tail()}"
+                )
         return self
 
     def _pump(self) -> None:
@@ -160,8 +171,14 @@ def palm_serve_command(args: list[str]) -> list[str]:
 class ServeProcess(ChildProcess):
     """`palm-serve ARGS` as a child, ready when it prints its URLs; `urls` by scheme, `url` the gRPC one."""
 
-    def __init__(self, args: list[str], log_path: str | Path | None = None, start_timeout_s: float = 240.0,
-                 env: dict | None = None, stop_timeout_s: float = 15.0):
+    def __init__(
+        self,
+        args: list[str],
+        log_path: str | Path | None = None,
+        start_timeout_s: float = 240.0,
+        env: dict | None = None,
+        stop_timeout_s: float = 15.0,
+    ):
         super().__init__(palm_serve_command(args), READY_PREFIX, start_timeout_s, log_path, env, stop_timeout_s)
         self.urls: dict[str, str] = {}
 
@@ -176,7 +193,7 @@ class ServeProcess(ChildProcess):
                 if lines:
                     raise UsageError(None, lines[-1]) from None
             raise
-        self.urls = {u.split("://")[0]: u for u in self.ready_line[len(READY_PREFIX):].split()}
+        self.urls = {u.split("://")[0]: u for u in self.ready_line[len(READY_PREFIX) :].split()}
         return self
 
     @property

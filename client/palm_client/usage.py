@@ -46,8 +46,9 @@ def _value(v: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def from_validation_error(exc: Any, name_of: Callable[[str], str] | None = None, file: str | None = None,
-                          hint: str = "") -> UsageError:
+def from_validation_error(
+    exc: Any, name_of: Callable[[str], str] | None = None, file: str | None = None, hint: str = ""
+) -> UsageError:
     """The first error of a pydantic ValidationError as one line naming the flag of its field.
 
     `name_of` turns a field path ("max_batch", "model.backbone.width") into what the user typed
@@ -72,7 +73,7 @@ def from_validation_error(exc: Any, name_of: Callable[[str], str] | None = None,
 
 
 def flag_first(message: str, fields: Any = None) -> str:
-    """"ckpt: /x is not a checkpoint" -> "--ckpt: /x is not a checkpoint" (messages of config
+    """ "ckpt: /x is not a checkpoint" -> "--ckpt: /x is not a checkpoint" (messages of config
     validators and loaders name the field, a CLI user knows the flag); `fields` limits the names
     (default: any lower-case identifier)."""
     name, sep, rest = message.partition(": ")
@@ -86,7 +87,7 @@ class ArgumentParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         flag = None
         if message.startswith("argument "):
-            flag, _, message = message[len("argument "):].partition(": ")
+            flag, _, message = message[len("argument ") :].partition(": ")
             flag = flag.split("/")[-1]
         elif message.startswith("unrecognized arguments: "):
             flag, message = message.split(": ", 1)[1].split()[0], f"unknown option (see {self.prog} --help)"
@@ -102,8 +103,9 @@ def at_least(low: float, kind: type = int) -> Callable[[str], Any]:
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} >= {low}, "
-                                             f"got {text!r}") from None
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if kind is int else 'a number'} >= {low}, got {text!r}"
+            ) from None
         if value < low:
             raise argparse.ArgumentTypeError(f"expected >= {low}, got {text}")
         return value
@@ -144,13 +146,17 @@ def _silent_server(url: str, wait_s: float, exc: Exception) -> str:
     text = str(exc)
     host_port = url.split("://", 1)[-1]
     if "HTTP/2" in text and url.startswith("grpc://"):
-        return (f"{url} answered, but not in gRPC: this looks like a ZeroMQ endpoint; use zmq://{host_port} "
-                "(palm-serve's ZeroMQ port, 5555 by default)")
+        return (
+            f"{url} answered, but not in gRPC: this looks like a ZeroMQ endpoint; use zmq://{host_port} "
+            "(palm-serve's ZeroMQ port, 5555 by default)"
+        )
     hint = ""
     if url.startswith("zmq://") and isinstance(exc, errors.DeadlineExceeded):
         hint = f" (if {host_port} is palm-serve's gRPC port, 50051 by default, use grpc://{host_port})"
-    return (f"no policy server answered at {url} within {max(wait_s, 0):g} s ({type(exc).__name__}: {text[:200]}); "
-            f"start one with palm-serve, or check the address{hint}")
+    return (
+        f"no policy server answered at {url} within {max(wait_s, 0):g} s ({type(exc).__name__}: {text[:200]}); "
+        f"start one with palm-serve, or check the address{hint}"
+    )
 
 
 def connect(url: str, wait_s: float, flag: str = "--server", prog: str | None = None, **kwargs: Any):
@@ -165,8 +171,11 @@ def connect(url: str, wait_s: float, flag: str = "--server", prog: str | None = 
         except (errors.Unavailable, errors.DeadlineExceeded):
             if time.monotonic() >= end:
                 raise
-        print(f"{prog + ': ' if prog else ''}waiting for the server at {url} (up to {wait_s:g} s)",
-              file=sys.stderr, flush=True)
+        print(
+            f"{prog + ': ' if prog else ''}waiting for the server at {url} (up to {wait_s:g} s)",
+            file=sys.stderr,
+            flush=True,
+        )
         return PolicyClient.connect(url, wait_s=max(end - time.monotonic(), 0.1), **kwargs)
     except ValueError as exc:
         raise UsageError(flag, str(exc)) from None

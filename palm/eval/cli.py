@@ -56,34 +56,83 @@ def _perturb_arg(text: str) -> list[Perturbation]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(prog=PROG, description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(
+        prog=PROG, description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     src = p.add_argument_group("policy (one of)")
     src.add_argument("--server", metavar="URL", help="a running server: grpc://HOST:PORT or zmq://HOST:PORT")
     add_connection_args(p)
-    src.add_argument("--ckpt", metavar="DIR", help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end")
+    src.add_argument(
+        "--ckpt", metavar="DIR", help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end"
+    )
     src.add_argument("--preset", choices=["tiny", "paper"], help="with --random-init: the model size preset")
-    src.add_argument("--random-init", nargs="?", const=True, default=None, metavar="PRESET",
-                     help="start palm-serve --preset PRESET --random-init (random weights; as in palm-serve, the preset "
-                          "comes from --preset; the older form --random-init PRESET still works)")
-    src.add_argument("--policy", choices=["server", "expert"], default="server", help="'expert': the scripted expert, no server (default server)")
-    src.add_argument("--serve-arg", action="append", default=[], metavar="ARG", help="extra argument for the started palm-serve (repeat), e.g. --serve-arg=--device=cuda")
+    src.add_argument(
+        "--random-init",
+        nargs="?",
+        const=True,
+        default=None,
+        metavar="PRESET",
+        help="start palm-serve --preset PRESET --random-init (random weights; as in palm-serve, the preset "
+        "comes from --preset; the older form --random-init PRESET still works)",
+    )
+    src.add_argument(
+        "--policy",
+        choices=["server", "expert"],
+        default="server",
+        help="'expert': the scripted expert, no server (default server)",
+    )
+    src.add_argument(
+        "--serve-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="extra argument for the started palm-serve (repeat), e.g. --serve-arg=--device=cuda",
+    )
     run = p.add_argument_group("episodes")
     run.add_argument("--episodes", type=at_least(1), default=10, help="episodes per condition (default 10)")
-    run.add_argument("--workers", type=at_least(1), default=1,
-                     help="simulator processes running episodes in parallel, each with its own connection; the server "
-                          "micro-batches their Acts (default 1)")
+    run.add_argument(
+        "--workers",
+        type=at_least(1),
+        default=1,
+        help="simulator processes running episodes in parallel, each with its own connection; the server "
+        "micro-batches their Acts (default 1)",
+    )
     run.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed + i (default 0)")
-    run.add_argument("--variant", default="paper", help="task variant: paper (six subtasks), random, chain1..chain3 (default paper)")
-    run.add_argument("--max-steps", type=at_least(1), default=400, help="control steps per episode at 10 Hz (default 400)")
-    run.add_argument("--perturb", type=_perturb_arg, action="append", default=[], metavar="KIND[@STEP]",
-                     help=f"also run this perturbation as its own condition beside the unperturbed one (repeatable, or a "
-                          f"comma list). {SPEC_HELP}")
-    run.add_argument("--no-progress", action="store_true", help="the no-progress ablation: whole instruction, no subtask switching (see above)")
-    run.add_argument("--no-stop-on-done", action="store_true", help="keep running after the server declares the episode done")
-    run.add_argument("--replan", choices=["chunk", "step"], default="chunk", help="play whole chunks (default) or re-ask every step")
-    run.add_argument("--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)")
-    run.add_argument("--encoding", type=lower_choice(("raw", "jpeg", "png")), default="raw",
-                     help="image encoding on the wire: raw, jpeg or png (default raw)")
+    run.add_argument(
+        "--variant", default="paper", help="task variant: paper (six subtasks), random, chain1..chain3 (default paper)"
+    )
+    run.add_argument(
+        "--max-steps", type=at_least(1), default=400, help="control steps per episode at 10 Hz (default 400)"
+    )
+    run.add_argument(
+        "--perturb",
+        type=_perturb_arg,
+        action="append",
+        default=[],
+        metavar="KIND[@STEP]",
+        help=f"also run this perturbation as its own condition beside the unperturbed one (repeatable, or a "
+        f"comma list). {SPEC_HELP}",
+    )
+    run.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="the no-progress ablation: whole instruction, no subtask switching (see above)",
+    )
+    run.add_argument(
+        "--no-stop-on-done", action="store_true", help="keep running after the server declares the episode done"
+    )
+    run.add_argument(
+        "--replan", choices=["chunk", "step"], default="chunk", help="play whole chunks (default) or re-ask every step"
+    )
+    run.add_argument(
+        "--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)"
+    )
+    run.add_argument(
+        "--encoding",
+        type=lower_choice(("raw", "jpeg", "png")),
+        default="raw",
+        help="image encoding on the wire: raw, jpeg or png (default raw)",
+    )
     out = p.add_argument_group("output")
     out.add_argument("--out", default="out/eval", help="output directory (default out/eval)")
     out.add_argument("--plots", type=at_least(0), default=4, help="progress plots per condition (default 4)")
@@ -103,7 +152,9 @@ def _init_worker(job: dict) -> None:
         from palm_client import PolicyClient
 
         client = PolicyClient.connect(job["url"], wait_s=60.0, encoding=job["encoding"])
-    env = FruitTableEnv(image_size=job["size"], render_images=client is not None, variant=job["variant"], max_steps=job["max_steps"])
+    env = FruitTableEnv(
+        image_size=job["size"], render_images=client is not None, variant=job["variant"], max_steps=job["max_steps"]
+    )
     _WORKER.update(env=env, client=client, opts=job["opts"])
 
 
@@ -142,8 +193,9 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.policy == "expert" and started:
         raise UsageError("--policy", "expert takes no --server/--ckpt/--random-init")
     if args.policy == "server" and len(started) != 1:
-        raise UsageError(None, "give exactly one of --server URL, --ckpt DIR or --preset PRESET --random-init "
-                               "(or --policy expert)")
+        raise UsageError(
+            None, "give exactly one of --server URL, --ckpt DIR or --preset PRESET --random-init (or --policy expert)"
+        )
 
 
 def evaluate(args: argparse.Namespace) -> dict:
@@ -152,9 +204,14 @@ def evaluate(args: argparse.Namespace) -> dict:
     specs = {p.label: [p] for group in args.perturb for p in group}
     conditions = {"none": [], **specs}
     out = Path(args.out)
-    opts = EpisodeOptions(max_steps=args.max_steps, variant=args.variant, progress=not args.no_progress,
-                          stop_on_done=not (args.no_stop_on_done or args.no_progress), replan=args.replan,
-                          ensemble=args.ensemble)
+    opts = EpisodeOptions(
+        max_steps=args.max_steps,
+        variant=args.variant,
+        progress=not args.no_progress,
+        stop_on_done=not (args.no_stop_on_done or args.no_progress),
+        replan=args.replan,
+        ensemble=args.ensemble,
+    )
     server = client = None
     name, url = "scripted expert", None
     try:
@@ -163,8 +220,11 @@ def evaluate(args: argparse.Namespace) -> dict:
             if not url:
                 from palm_client.serve_process import ServeProcess
 
-                print(f"{PROG}: starting palm-serve {' '.join(_serve_args(args))} (log: {out / 'server.log'})",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"{PROG}: starting palm-serve {' '.join(_serve_args(args))} (log: {out / 'server.log'})",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 server = ServeProcess(_serve_args(args), out / "server.log").start()
                 url = server.url
             client = connect_from_args(args, url, 60.0, prog=PROG, encoding=args.encoding)
@@ -173,8 +233,14 @@ def evaluate(args: argparse.Namespace) -> dict:
             size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])
         else:
             size = IMAGE_SIZE
-        job = {"url": url if args.policy == "server" else None, "encoding": args.encoding, "size": size, "variant": args.variant,
-               "max_steps": args.max_steps, "opts": opts}
+        job = {
+            "url": url if args.policy == "server" else None,
+            "encoding": args.encoding,
+            "size": size,
+            "variant": args.variant,
+            "max_steps": args.max_steps,
+            "opts": opts,
+        }
         tasks = [(cond, specs_, args.seed + i) for cond, specs_ in conditions.items() for i in range(args.episodes)]
         logs: dict[str, list] = {cond: [] for cond in conditions}
         t0 = time.perf_counter()
@@ -187,8 +253,11 @@ def evaluate(args: argparse.Namespace) -> dict:
             for lg in results:
                 logs[lg.condition].append(lg)
                 if not args.quiet:
-                    print(f"[{lg.condition}] seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
-                          f"{lg.num_steps} steps, {lg.num_steps / max(lg.wall_s, 1e-9):.1f} steps/s", flush=True)
+                    print(
+                        f"[{lg.condition}] seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
+                        f"{lg.num_steps} steps, {lg.num_steps / max(lg.wall_s, 1e-9):.1f} steps/s",
+                        flush=True,
+                    )
             finished = True
         finally:
             if pool is not None:
@@ -196,11 +265,24 @@ def evaluate(args: argparse.Namespace) -> dict:
                 pool.join()
             else:
                 _close_worker()
-        meta = {"policy_name": name, "policy": args.policy, "server": args.server, "ckpt": args.ckpt,
-                "random_init": args.preset if args.random_init else None,
-                "episodes": args.episodes, "seed": args.seed, "variant": args.variant, "max_steps": args.max_steps,
-                "no_progress": args.no_progress, "stop_on_done": opts.stop_on_done, "replan": args.replan,
-                "image_size": size, "workers": args.workers, "wall_s": round(time.perf_counter() - t0, 1), "command": sys.argv}
+        meta = {
+            "policy_name": name,
+            "policy": args.policy,
+            "server": args.server,
+            "ckpt": args.ckpt,
+            "random_init": args.preset if args.random_init else None,
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "variant": args.variant,
+            "max_steps": args.max_steps,
+            "no_progress": args.no_progress,
+            "stop_on_done": opts.stop_on_done,
+            "replan": args.replan,
+            "image_size": size,
+            "workers": args.workers,
+            "wall_s": round(time.perf_counter() - t0, 1),
+            "command": sys.argv,
+        }
         summary = write_report(out, logs, meta, args.plots)
     finally:
         if client is not None:

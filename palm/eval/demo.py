@@ -12,7 +12,6 @@ OUT/server.log (--server-log shows it in the terminal instead).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from palm.eval import sim_cli
@@ -27,13 +26,20 @@ def build_parser() -> argparse.ArgumentParser:
     src = ap.add_argument_group("what to serve (default: the shipped fruit-table checkpoint)")
     src.add_argument("--ckpt", metavar="DIR", help="a checkpoint directory to serve instead")
     src.add_argument("--preset", choices=["tiny", "paper"], help="with --random-init: the model size preset")
-    src.add_argument("--random-init", nargs="?", const=True, default=None, metavar="PRESET",
-                     help="serve random weights of --preset (as palm-serve; the older form --random-init PRESET "
-                          "still works)")
+    src.add_argument(
+        "--random-init",
+        nargs="?",
+        const=True,
+        default=None,
+        metavar="PRESET",
+        help="serve random weights of --preset (as palm-serve; the older form --random-init PRESET still works)",
+    )
     ap.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
     ap.add_argument("--out", default="out/demo", help="where the videos, plots and logs go (default out/demo)")
-    ap.add_argument("--max-steps", type=at_least(1), default=400, help="control steps per episode at 10 Hz (default 400)")
+    ap.add_argument(
+        "--max-steps", type=at_least(1), default=400, help="control steps per episode at 10 Hz (default 400)"
+    )
     ap.add_argument("--server-log", action="store_true", help="show the server's log in the terminal too, at the end")
     return ap
 
@@ -60,15 +66,33 @@ def demo(argv: list[str] | None = None) -> int:
     print(f"{PROG}: starting palm-serve ({what}); its log: {log}", flush=True)
     with ServeProcess(serve, log_path=log) as server:
         print(f"{PROG}: serving at {server.url}; running {args.episodes} episode(s), recording to {out}", flush=True)
-        summary = sim_cli.run(["--server", server.url, "--episodes", str(args.episodes), "--seed", str(args.seed),
-                               "--record", str(out), "--max-steps", str(args.max_steps), "--timeout", "60"])
+        summary = sim_cli.run(
+            [
+                "--server",
+                server.url,
+                "--episodes",
+                str(args.episodes),
+                "--seed",
+                str(args.seed),
+                "--record",
+                str(out),
+                "--max-steps",
+                str(args.max_steps),
+                "--timeout",
+                "60",
+            ]
+        )
     if args.server_log:
         print(log.read_text(), end="")
     print()
-    print(f"{PROG}: done. {summary['avg_len']:.2f} of {max(e['subtask_count'] for e in summary['episodes_detail'])} "
-          f"subtasks completed in a row on average, {summary['steps_per_s']:.1f} control steps/s")
+    print(
+        f"{PROG}: done. {summary['avg_len']:.2f} of {max(e['subtask_count'] for e in summary['episodes_detail'])} "
+        f"subtasks completed in a row on average, {summary['steps_per_s']:.1f} control steps/s"
+    )
     for ep in summary["episodes_detail"]:
-        print(f"  episode {ep['episode']} (seed {ep['seed']}): {ep['subtasks_completed']}/{ep['subtask_count']} subtasks")
+        print(
+            f"  episode {ep['episode']} (seed {ep['seed']}): {ep['subtasks_completed']}/{ep['subtask_count']} subtasks"
+        )
         for f in ep["files"]:
             print(f"    {f}")
     print(f"  summary: {summary['summary_path']}")

@@ -185,7 +185,14 @@ def switch_ahead_events(log: EpisodeLog) -> list[dict[str, Any]]:
     for t, a in enumerate(ahead):
         run = run + 1 if a else 0
         if run == AHEAD_STEPS:
-            ev.append({"rule": "A", "step": t + 1 - AHEAD_STEPS, "server_subtask": int(log.server_subtask[t]), "subtask": int(log.subtask[t])})
+            ev.append(
+                {
+                    "rule": "A",
+                    "step": t + 1 - AHEAD_STEPS,
+                    "server_subtask": int(log.server_subtask[t]),
+                    "subtask": int(log.subtask[t]),
+                }
+            )
     return ev
 
 
@@ -193,8 +200,12 @@ MODES = ("repeat", "skip", "premature_stop", "switch_ahead")
 
 
 def failure_modes(log: EpisodeLog) -> dict[str, list[dict[str, Any]]]:
-    return {"repeat": repeat_events(log), "skip": skip_events(log), "premature_stop": premature_stop_events(log),
-            "switch_ahead": switch_ahead_events(log)}
+    return {
+        "repeat": repeat_events(log),
+        "skip": skip_events(log),
+        "premature_stop": premature_stop_events(log),
+        "switch_ahead": switch_ahead_events(log),
+    }
 
 
 def failure_rates(logs: Sequence[EpisodeLog]) -> dict[str, float]:

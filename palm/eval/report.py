@@ -26,9 +26,16 @@ def summarize(logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mappi
             "progress": progress_error(logs),
             "steps_per_s": float(sum(lg.num_steps for lg in logs) / max(sum(lg.wall_s for lg in logs), 1e-9)),
             "episodes_detail": [
-                {"seed": lg.seed, "completed": lg.completed, "subtasks": len(lg.subtask_kinds), "steps": lg.num_steps,
-                 "server_done_step": lg.server_done_step, "perturbations": lg.events, "failures": failure_modes(lg),
-                 "wall_s": round(lg.wall_s, 2)}
+                {
+                    "seed": lg.seed,
+                    "completed": lg.completed,
+                    "subtasks": len(lg.subtask_kinds),
+                    "steps": lg.num_steps,
+                    "server_done_step": lg.server_done_step,
+                    "perturbations": lg.events,
+                    "failures": failure_modes(lg),
+                    "wall_s": round(lg.wall_s, 2),
+                }
                 for lg in logs
             ],
         }
@@ -41,19 +48,32 @@ def markdown(summary: Mapping[str, Any]) -> str:
     K = max(len(c["in_a_row"]) for c in conds.values())
     name = summary.get("policy_name", "policy")
     lines = [f"## {name}: {summary.get('episodes')} episodes per condition, seeds {summary.get('seed')}..", ""]
-    lines += ["| Condition | " + " | ".join(str(k) for k in range(1, K + 1)) + " | Avg. Len. |",
-              "|---|" + "---|" * K + "---|"]
+    lines += [
+        "| Condition | " + " | ".join(str(k) for k in range(1, K + 1)) + " | Avg. Len. |",
+        "|---|" + "---|" * K + "---|",
+    ]
     for cond, c in conds.items():
         rates = [f"{100 * c['in_a_row'].get(k, c['in_a_row'].get(str(k), 0.0)):.1f}%" for k in range(1, K + 1)]
         lines.append(f"| {cond} | " + " | ".join(rates) + f" | {c['avg_len']:.2f} |")
-    lines += ["", "| Condition | Avg. Len. | Repeat | Skip | Premature Stop | Switch Ahead | progress MAE |", "|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| Condition | Avg. Len. | Repeat | Skip | Premature Stop | Switch Ahead | progress MAE |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for cond, c in conds.items():
         f = c["failure_rates"]
         mae = c["progress"]["mae"]
-        lines.append(f"| {cond} | {c['avg_len']:.2f} | {100 * f['repeat']:.0f}% | {100 * f['skip']:.0f}% | "
-                     f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | {'-' if mae is None else f'{mae:.3f}'} |")
-    lines += ["", "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
-              "Switch Ahead (the server's subtask ahead of the simulator's for 10 steps) is a diagnostic, not one of the paper's modes."]
+        lines.append(
+            f"| {cond} | {c['avg_len']:.2f} | {100 * f['repeat']:.0f}% | {100 * f['skip']:.0f}% | "
+            f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | "
+            f"{'-' if mae is None else f'{mae:.3f}'} |"
+        )
+    lines += [
+        "",
+        "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
+        "Switch Ahead (the server's subtask ahead of the simulator's for 10 steps) is a diagnostic, "
+        "not one of the paper's modes.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -81,7 +101,9 @@ def plot_progress(log: EpisodeLog, path: str | Path) -> Path:
     for e in log.events:
         for a in (ax, bx):
             a.axvline(e["step"], color="tab:red", ls=":", lw=1)
-    ax.set_title(f"seed {log.seed} [{log.condition}]: {log.completed}/{len(log.subtask_kinds)} subtasks in a row", fontsize=9)
+    ax.set_title(
+        f"seed {log.seed} [{log.condition}]: {log.completed}/{len(log.subtask_kinds)} subtasks in a row", fontsize=9
+    )
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=100)
@@ -111,7 +133,12 @@ def plot_chain(summary: Mapping[str, Any], path: str | Path) -> Path:
     return path
 
 
-def write_report(out: str | Path, logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mapping[str, Any], plots_per_condition: int = 4) -> dict[str, Any]:
+def write_report(
+    out: str | Path,
+    logs_by_condition: Mapping[str, Sequence[EpisodeLog]],
+    meta: Mapping[str, Any],
+    plots_per_condition: int = 4,
+) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(logs_by_condition, meta)
@@ -123,4 +150,3 @@ def write_report(out: str | Path, logs_by_condition: Mapping[str, Sequence[Episo
     (out / "results.json").write_text(json.dumps(summary, indent=1, default=json_default))
     (out / "results.md").write_text(markdown(summary))
     return summary
-

@@ -44,9 +44,15 @@ def _held_fruit(env: Any) -> str | None:
     return None
 
 
-def run_episode(env: Any, seed: int, opts: EpisodeOptions, client: Any = None,
-                perturbations: Sequence[Perturbation] = (), condition: str = "none",
-                recorder: Any = None) -> EpisodeLog:
+def run_episode(
+    env: Any,
+    seed: int,
+    opts: EpisodeOptions,
+    client: Any = None,
+    perturbations: Sequence[Perturbation] = (),
+    condition: str = "none",
+    recorder: Any = None,
+) -> EpisodeLog:
     """Reset `env` with `seed`, run the policy until every subtask is done, the step budget ends,
     or (with `opts.stop_on_done`) the server says episode_done; returns the per-step log."""
     from palm.sim.expert import ScriptedExpert
@@ -94,8 +100,14 @@ def run_episode(env: Any, seed: int, opts: EpisodeOptions, client: Any = None,
             pred.append(np.nan if progress is None else progress)
             srv.append(-1 if subtask_pred is None else subtask_pred)
             if recorder is not None:
-                recorder.add(obs.get("images"), env.subtask_index, len(variant.subtasks),
-                             info["subtask_instruction"], progress, subtask_pred)
+                recorder.add(
+                    obs.get("images"),
+                    env.subtask_index,
+                    len(variant.subtasks),
+                    info["subtask_instruction"],
+                    progress,
+                    subtask_pred,
+                )
             grip.append(float(gripper_closed(action[GRIPPER_INDEX])))
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated or (opts.stop_on_done and server_done is not None):

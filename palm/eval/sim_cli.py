@@ -36,39 +36,83 @@ def _perturb_arg(text: str):
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--policy", choices=("server", "expert"), default=None,
-                   help="who acts: 'server' (needs --server) or the privileged scripted 'expert'. "
-                        "Default: server when --server is given, else expert.")
-    p.add_argument("--server", default=None, metavar="URL",
-                   help="policy server address, grpc://HOST:PORT or zmq://HOST:PORT")
+    p.add_argument(
+        "--policy",
+        choices=("server", "expert"),
+        default=None,
+        help="who acts: 'server' (needs --server) or the privileged scripted 'expert'. "
+        "Default: server when --server is given, else expert.",
+    )
+    p.add_argument(
+        "--server", default=None, metavar="URL", help="policy server address, grpc://HOST:PORT or zmq://HOST:PORT"
+    )
     add_connection_args(p)
     p.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run (default 1)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="seed of the first episode; episode i uses seed+i (scene layout, expert noise, "
-                        "random perturbation steps, policy noise)")
-    p.add_argument("--variant", default="paper",
-                   help="task: 'paper' (the paper's six subtasks), 'random' (1-3 fruits, random "
-                        "assignment, drawn per seed) or 'chain1'/'chain2'/'chain3' (default paper)")
-    p.add_argument("--max-steps", type=at_least(1), default=400,
-                   help="control steps per episode at 10 Hz (default 400)")
-    p.add_argument("--image-size", type=at_least(16), default=None,
-                   help=f"render size of both cameras; default: the server's camera size, or {IMAGE_SIZE}")
-    p.add_argument("--record", default=None, metavar="DIR",
-                   help="write per episode a video (both cameras, subtask and progress overlaid), a PNG "
-                        "plot of progress and subtask index over time, a PNG frame, and summary.json")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the first episode; episode i uses seed+i (scene layout, expert noise, "
+        "random perturbation steps, policy noise)",
+    )
+    p.add_argument(
+        "--variant",
+        default="paper",
+        help="task: 'paper' (the paper's six subtasks), 'random' (1-3 fruits, random "
+        "assignment, drawn per seed) or 'chain1'/'chain2'/'chain3' (default paper)",
+    )
+    p.add_argument(
+        "--max-steps", type=at_least(1), default=400, help="control steps per episode at 10 Hz (default 400)"
+    )
+    p.add_argument(
+        "--image-size",
+        type=at_least(16),
+        default=None,
+        help=f"render size of both cameras; default: the server's camera size, or {IMAGE_SIZE}",
+    )
+    p.add_argument(
+        "--record",
+        default=None,
+        metavar="DIR",
+        help="write per episode a video (both cameras, subtask and progress overlaid), a PNG "
+        "plot of progress and subtask index over time, a PNG frame, and summary.json",
+    )
     p.add_argument("--video-format", choices=("mp4", "gif"), default="mp4", help="video container (default mp4)")
-    p.add_argument("--perturb", action="append", type=_perturb_arg, default=[], metavar="KIND[@STEP]",
-                   help=f"inject perturbations into every episode (repeatable, or a comma list). {SPEC_HELP}")
-    p.add_argument("--replan", choices=("chunk", "step"), default="chunk",
-                   help="server policy: play whole chunks (default) or re-ask every step")
-    p.add_argument("--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)")
-    p.add_argument("--encoding", type=lower_choice(("raw", "jpeg", "png")), default="raw",
-                   help="image encoding on the wire: raw, jpeg or png (default raw)")
-    p.add_argument("--timeout", type=at_least(0.0, float), default=30.0,
-                   help="seconds to wait for the server to answer its first call (default 30)")
-    p.add_argument("--no-stop-on-done", action="store_true",
-                   help="keep running after the server reports episode_done (default: the episode ends there, as "
-                        "in palm-eval; the simulator's detectors and --max-steps end it too)")
+    p.add_argument(
+        "--perturb",
+        action="append",
+        type=_perturb_arg,
+        default=[],
+        metavar="KIND[@STEP]",
+        help=f"inject perturbations into every episode (repeatable, or a comma list). {SPEC_HELP}",
+    )
+    p.add_argument(
+        "--replan",
+        choices=("chunk", "step"),
+        default="chunk",
+        help="server policy: play whole chunks (default) or re-ask every step",
+    )
+    p.add_argument(
+        "--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)"
+    )
+    p.add_argument(
+        "--encoding",
+        type=lower_choice(("raw", "jpeg", "png")),
+        default="raw",
+        help="image encoding on the wire: raw, jpeg or png (default raw)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=at_least(0.0, float),
+        default=30.0,
+        help="seconds to wait for the server to answer its first call (default 30)",
+    )
+    p.add_argument(
+        "--no-stop-on-done",
+        action="store_true",
+        help="keep running after the server reports episode_done (default: the episode ends there, as "
+        "in palm-eval; the simulator's detectors and --max-steps end it too)",
+    )
     p.add_argument("--stop-on-server-done", action="store_true", help=argparse.SUPPRESS)  # old flag, now the default
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     return p
@@ -98,8 +142,13 @@ def run(argv: list[str] | None = None) -> dict:
     from palm.sim.record import EpisodeRecorder
 
     perturbations = [p for group in args.perturb for p in group]
-    opts = EpisodeOptions(max_steps=args.max_steps, variant=args.variant, stop_on_done=not args.no_stop_on_done,
-                          replan=args.replan, ensemble=args.ensemble)
+    opts = EpisodeOptions(
+        max_steps=args.max_steps,
+        variant=args.variant,
+        stop_on_done=not args.no_stop_on_done,
+        replan=args.replan,
+        ensemble=args.ensemble,
+    )
     client = None
     size = args.image_size
     if policy == "server":
@@ -116,15 +165,30 @@ def run(argv: list[str] | None = None) -> dict:
         for i in range(args.episodes):
             recorder = EpisodeRecorder() if args.record else None
             log = run_episode(env, args.seed + i, opts, client, perturbations, recorder=recorder)
-            files = _write_files(recorder, Path(args.record), i, log, client is None, args.video_format) if recorder else []
-            results.append({"episode": i, "seed": log.seed, "instruction": log.instruction,
-                            "subtasks_completed": log.completed, "subtask_count": len(log.subtask_kinds),
-                            "steps": log.num_steps, "wall_s": log.wall_s, "server_done_step": log.server_done_step,
-                            "events": log.events, "files": files})
+            files = (
+                _write_files(recorder, Path(args.record), i, log, client is None, args.video_format) if recorder else []
+            )
+            results.append(
+                {
+                    "episode": i,
+                    "seed": log.seed,
+                    "instruction": log.instruction,
+                    "subtasks_completed": log.completed,
+                    "subtask_count": len(log.subtask_kinds),
+                    "steps": log.num_steps,
+                    "wall_s": log.wall_s,
+                    "server_done_step": log.server_done_step,
+                    "events": log.events,
+                    "files": files,
+                }
+            )
             if not args.quiet:
                 ev = "".join(f" {e['kind']}@{e['step']}" for e in log.events)
-                print(f"episode {i} seed {log.seed}: {log.completed}/{len(log.subtask_kinds)} subtasks in a row, "
-                      f"{log.num_steps} steps, {log.num_steps / max(log.wall_s, 1e-9):.1f} steps/s{ev}", flush=True)
+                print(
+                    f"episode {i} seed {log.seed}: {log.completed}/{len(log.subtask_kinds)} subtasks in a row, "
+                    f"{log.num_steps} steps, {log.num_steps / max(log.wall_s, 1e-9):.1f} steps/s{ev}",
+                    flush=True,
+                )
     finally:
         if env is not None:
             env.close()
@@ -134,8 +198,13 @@ def run(argv: list[str] | None = None) -> dict:
     print(format_chain_table(table, name="scripted expert" if policy == "expert" else "policy server"))
     print(f"episodes with every subtask done: {100 * table['all_done']:.1f}%")
     steps, wall = sum(r["steps"] for r in results), sum(r["wall_s"] for r in results)
-    summary = {**table, "policy": policy, "server": args.server, "steps_per_s": steps / max(wall, 1e-9),
-               "episodes_detail": results}
+    summary = {
+        **table,
+        "policy": policy,
+        "server": args.server,
+        "steps_per_s": steps / max(wall, 1e-9),
+        "episodes_detail": results,
+    }
     if args.record:
         Path(args.record).mkdir(parents=True, exist_ok=True)
         summary["summary_path"] = str(Path(args.record) / "summary.json")

@@ -39,9 +39,11 @@ LIGHT_PRESETS = {
     "warm": (1.0, (1.0, 0.72, 0.45)),
     "cool": (1.0, (0.55, 0.7, 1.0)),
 }
-SPEC_HELP = ("KIND[@STEP]: KIND is relocate, lighting or distractors; KIND alone strikes twice at seeded random steps "
-             f"in [{PERTURB_WINDOW[0]}, {PERTURB_WINDOW[1]}) (the paper's protocol), KIND@STEP once at control step "
-             "STEP, KIND@random once at a seeded random step")
+SPEC_HELP = (
+    "KIND[@STEP]: KIND is relocate, lighting or distractors; KIND alone strikes twice at seeded random steps "
+    f"in [{PERTURB_WINDOW[0]}, {PERTURB_WINDOW[1]}) (the paper's protocol), KIND@STEP once at control step "
+    "STEP, KIND@random once at a seeded random step"
+)
 
 
 @dataclass(frozen=True)
@@ -85,16 +87,21 @@ def parse_perturbations(text: str) -> list[Perturbation]:
 # ------------------------------------------------------------------------------------------------
 
 
-def free_spot(env: Any, radius: float, exclude: set[str], near: np.ndarray | None = None,
-               spread: float = 0.12, avoid=()) -> np.ndarray:
+def free_spot(
+    env: Any, radius: float, exclude: set[str], near: np.ndarray | None = None, spread: float = 0.12, avoid=()
+) -> np.ndarray:
     """A table spot for a disc of `radius` clear of every object on the table (except
     `exclude`) and farther than d from each (xy, d) in `avoid`; near a point if given."""
-    keep_out = [(env.data.xpos[env.index.body[n]][:2], radius + r + OBJECT_GAP) for n, r in
-                [(c.name, c.footprint) for c in CONTAINERS] + [(f.name, f.footprint) for f in FRUITS]
-                if n not in exclude]
-    keep_out += [(env.data.xpos[env.model.body(dd.name).id][:2], radius + dd.footprint + OBJECT_GAP)
-                 for dd in DISTRACTORS
-                 if dd.name not in exclude and env.data.xpos[env.model.body(dd.name).id][2] > -0.1]
+    keep_out = [
+        (env.data.xpos[env.index.body[n]][:2], radius + r + OBJECT_GAP)
+        for n, r in [(c.name, c.footprint) for c in CONTAINERS] + [(f.name, f.footprint) for f in FRUITS]
+        if n not in exclude
+    ]
+    keep_out += [
+        (env.data.xpos[env.model.body(dd.name).id][:2], radius + dd.footprint + OBJECT_GAP)
+        for dd in DISTRACTORS
+        if dd.name not in exclude and env.data.xpos[env.model.body(dd.name).id][2] > -0.1
+    ]
     keep_out += list(avoid)
     low, high = OBJECT_AREA_LOW - [0.03, 0.03], OBJECT_AREA_HIGH + [0.0, 0.03]
     for _ in range(4000):
@@ -104,8 +111,10 @@ def free_spot(env: Any, radius: float, exclude: set[str], near: np.ndarray | Non
             return xy
     raise RuntimeError(f"no free spot of radius {radius:.3f} m on the table for the perturbation")
 
-def relocate(env: Any, obj: str | None = None, xy=None, yaw: float | None = None,
-             min_shift: float = 0.08) -> ScheduledEvent:
+
+def relocate(
+    env: Any, obj: str | None = None, xy=None, yaw: float | None = None, min_shift: float = 0.08
+) -> ScheduledEvent:
     """Move a fruit (default: the current subtask's) to a free spot on the table at least
     `min_shift` metres from where it was."""
     obj = obj or (env.subtask.obj if env.subtask else env.variant.subtasks[-1].obj)
@@ -118,13 +127,14 @@ def relocate(env: Any, obj: str | None = None, xy=None, yaw: float | None = None
     yaw = float(env.rng.uniform(-np.pi, np.pi)) if yaw is None else float(yaw)
     env._set_free_pose(obj, [xy[0], xy[1], spec.rest_height + 0.001], yaw)
     mujoco.mj_forward(env.model, env.data)
-    event = ScheduledEvent("relocate", env.step_count,
-                           {"object": obj, "from": old.tolist(), "to": [float(xy[0]), float(xy[1])]})
+    event = ScheduledEvent(
+        "relocate", env.step_count, {"object": obj, "from": old.tolist(), "to": [float(xy[0]), float(xy[1])]}
+    )
     env.events.append(event)
     return event
 
-def set_lighting(env: Any, preset: str = "random", intensity: float | None = None,
-                 color=None) -> ScheduledEvent:
+
+def set_lighting(env: Any, preset: str = "random", intensity: float | None = None, color=None) -> ScheduledEvent:
     """Switch the lights: a preset name ("default", "dim", "bright", "warm", "cool", "random")
     or an explicit intensity scale and RGB colour. Physics is untouched."""
     base_diffuse, head_diffuse, head_ambient = env._light_defaults
@@ -132,19 +142,19 @@ def set_lighting(env: Any, preset: str = "random", intensity: float | None = Non
         if preset == "random":
             preset = str(env.rng.choice([p for p in LIGHT_PRESETS if p != "default"]))
         if preset not in LIGHT_PRESETS:
-            raise ValueError(f"lighting preset: expected one of {sorted(LIGHT_PRESETS) + ['random']}, "
-                             f"got {preset!r}")
+            raise ValueError(f"lighting preset: expected one of {sorted(LIGHT_PRESETS) + ['random']}, got {preset!r}")
         intensity, color = LIGHT_PRESETS[preset] or (1.0, (1.0, 1.0, 1.0))
     scale = float(intensity if intensity is not None else 1.0) * np.asarray(
-        color if color is not None else (1.0, 1.0, 1.0), dtype=np.float64)
+        color if color is not None else (1.0, 1.0, 1.0), dtype=np.float64
+    )
     env.model.light_diffuse[:] = base_diffuse * scale
     env.model.vis.headlight.diffuse[:] = head_diffuse * scale
     env.model.vis.headlight.ambient[:] = head_ambient * scale
-    event = ScheduledEvent("lighting", getattr(env, "step_count", 0),
-                           {"preset": preset, "scale": scale.tolist()})
+    event = ScheduledEvent("lighting", getattr(env, "step_count", 0), {"preset": preset, "scale": scale.tolist()})
     if preset != "default" or intensity is not None:
         env.events.append(event)
     return event
+
 
 def add_distractors(env: Any, n: int | None = None) -> ScheduledEvent:
     """Drop n (default: 1 to 3 at random) distractor objects onto the table near the current
@@ -166,8 +176,7 @@ def add_distractors(env: Any, n: int | None = None) -> ScheduledEvent:
                 xy = free_spot(env, spec.footprint, exclude={spec.name})
             except RuntimeError:
                 continue
-        env._set_free_pose(spec.name, [xy[0], xy[1], spec.rest_height + 0.001],
-                            float(env.rng.uniform(-np.pi, np.pi)))
+        env._set_free_pose(spec.name, [xy[0], xy[1], spec.rest_height + 0.001], float(env.rng.uniform(-np.pi, np.pi)))
         mujoco.mj_forward(env.model, env.data)
         names.append(spec.name)
     if not names:
@@ -175,6 +184,7 @@ def add_distractors(env: Any, n: int | None = None) -> ScheduledEvent:
     event = ScheduledEvent("distractors", env.step_count, {"objects": names})
     env.events.append(event)
     return event
+
 
 def perturb(env: Any, kind: str) -> ScheduledEvent:
     """One perturbation by name: "relocate", "lighting" or "distractors"."""

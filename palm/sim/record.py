@@ -1,6 +1,6 @@
 """Recording an episode: both cameras side by side with the subtask and progress overlaid, written
-as an H.264 mp4 (PyAV; OpenCV's MPEG-4 Part 2 when PyAV is missing) or a GIF, and a PNG plot of progress and subtask index over time (matplotlib,
-Agg backend)."""
+as an H.264 mp4 (PyAV; OpenCV's MPEG-4 Part 2 when PyAV is missing) or a GIF, and a PNG plot of
+progress and subtask over time (matplotlib, Agg backend)."""
 
 from __future__ import annotations
 
@@ -15,17 +15,22 @@ BAND = 34  # pixels of text band above the images
 DISPLAY_SIZE = 256  # each camera is shown at this size in videos
 
 
-def compose_frame(images: dict[str, np.ndarray], text_lines: list[str] | None = None,
-                  progress: float | None = None, display: int = DISPLAY_SIZE) -> np.ndarray:
+def compose_frame(
+    images: dict[str, np.ndarray],
+    text_lines: list[str] | None = None,
+    progress: float | None = None,
+    display: int = DISPLAY_SIZE,
+) -> np.ndarray:
     """Cameras side by side (upscaled to `display`), a text band on top, a progress bar under it.
     Returns (BAND + display, display * n_cameras, 3) uint8 RGB."""
-    tiles = [cv2.resize(np.ascontiguousarray(img), (display, display), interpolation=cv2.INTER_NEAREST)
-             for img in images.values()]
+    tiles = [
+        cv2.resize(np.ascontiguousarray(img), (display, display), interpolation=cv2.INTER_NEAREST)
+        for img in images.values()
+    ]
     body = np.concatenate(tiles, axis=1)
     band = np.full((BAND, body.shape[1], 3), 24, dtype=np.uint8)
     for i, line in enumerate((text_lines or [])[:2]):
-        cv2.putText(band, line[:90], (6, 13 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (235, 235, 235), 1,
-                    cv2.LINE_AA)
+        cv2.putText(band, line[:90], (6, 13 + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (235, 235, 235), 1, cv2.LINE_AA)
     if progress is not None:
         width = int(np.clip(progress, 0.0, 1.0) * body.shape[1])
         band[-4:, :width] = (80, 200, 90)
@@ -53,7 +58,9 @@ def write_h264(path: Path, frames: list[np.ndarray], fps: float) -> bool:
             stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"  # 4:2:0 needs even sizes
             stream.options = {"crf": "20", "preset": "veryfast"}
             for f in frames:
-                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f[: stream.height, : stream.width]), format="rgb24")
+                frame = av.VideoFrame.from_ndarray(
+                    np.ascontiguousarray(f[: stream.height, : stream.width]), format="rgb24"
+                )
                 box.mux(stream.encode(frame))
             box.mux(stream.encode())
     except (av.FFmpegError, ValueError):  # no libx264 in this build of FFmpeg
@@ -87,8 +94,15 @@ class EpisodeRecorder:
         self.subtask_count = 0
         self.events: list[tuple[int, str]] = []
 
-    def add(self, images: dict[str, np.ndarray] | None, subtask_true: int, subtask_count: int,
-            instruction: str, progress: float | None = None, subtask_pred: int | None = None) -> None:
+    def add(
+        self,
+        images: dict[str, np.ndarray] | None,
+        subtask_true: int,
+        subtask_count: int,
+        instruction: str,
+        progress: float | None = None,
+        subtask_pred: int | None = None,
+    ) -> None:
         self.images.append(None if images is None else {k: np.array(v) for k, v in images.items()})
         self.progress.append(np.nan if progress is None else float(progress))
         self.subtask_pred.append(np.nan if subtask_pred is None else float(subtask_pred))
@@ -107,8 +121,11 @@ class EpisodeRecorder:
                 continue
             sub, progress, pred = self.subtask_true[t], self.progress[t], self.subtask_pred[t]
             n = self.subtask_count
-            head = (f"t={t:3d}  subtask {sub + 1} of {n}: {self.captions[t]}" if sub < n
-                    else f"t={t:3d}  all {n} subtasks done")
+            head = (
+                f"t={t:3d}  subtask {sub + 1} of {n}: {self.captions[t]}"
+                if sub < n
+                else f"t={t:3d}  all {n} subtasks done"
+            )
             extra = []
             if not np.isnan(progress):
                 extra.append(f"progress {progress:.2f}")
@@ -163,8 +180,14 @@ class EpisodeRecorder:
         ax2 = ax.twinx()
         ax2.step(steps, np.asarray(self.subtask_true) + 1, where="post", color="tab:blue", label="subtask (simulator)")
         if not np.all(np.isnan(self.subtask_pred)):
-            ax2.step(steps, np.asarray(self.subtask_pred) + 1, where="post", color="tab:orange", linestyle="--",
-                     label="subtask (policy)")
+            ax2.step(
+                steps,
+                np.asarray(self.subtask_pred) + 1,
+                where="post",
+                color="tab:orange",
+                linestyle="--",
+                label="subtask (policy)",
+            )
         subtask_axis(ax2, self.subtask_count)
         for step, kind in self.events:
             ax.axvline(step, color="gray", linestyle=":", linewidth=1)

@@ -21,8 +21,10 @@ import numpy as np  # noqa: E402
 
 from palm_client.usage import UsageError  # noqa: E402
 
-GL_HELP = ("install the system GL libraries (Debian/Ubuntu: apt-get install libegl1 libgl1; Mesa renders on the CPU) "
-           "or choose another backend: MUJOCO_GL=egl (headless, default), osmesa (libosmesa6) or glfw (a display)")
+GL_HELP = (
+    "install the system GL libraries (Debian/Ubuntu: apt-get install libegl1 libgl1; Mesa renders on the CPU) "
+    "or choose another backend: MUJOCO_GL=egl (headless, default), osmesa (libosmesa6) or glfw (a display)"
+)
 
 
 class GLUnavailable(UsageError):
@@ -31,11 +33,13 @@ class GLUnavailable(UsageError):
     def __init__(self, cause: BaseException):
         backend = os.environ.get("MUJOCO_GL", "egl")
         reason = (str(cause).strip().splitlines() or [type(cause).__name__])[0][:160]
-        super().__init__(f"MUJOCO_GL={backend}", f"cannot render offscreen ({type(cause).__name__}: {reason}); {GL_HELP}")
+        super().__init__(
+            f"MUJOCO_GL={backend}", f"cannot render offscreen ({type(cause).__name__}: {reason}); {GL_HELP}"
+        )
+
 
 # Scene flags that cost time and do not read at 128 px.
-_OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-              mujoco.mjtRndFlag.mjRND_SKYBOX)
+_OFF_FLAGS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX)
 
 
 def _gl_context_class():
@@ -102,8 +106,9 @@ class FrameRenderer:
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = int(segment)
         self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = int(segment)
         for cam, viewport in zip(self._cams, self._viewports):
-            mujoco.mjv_updateScene(self.model, data, self.option, self._pert, cam,
-                                   mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            mujoco.mjv_updateScene(
+                self.model, data, self.option, self._pert, cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+            )
             mujoco.mjr_render(viewport, self._scene, self._con)
         if segment:  # geom index in the scene -> body id, for the scene as drawn (same each camera)
             self._geom_body = self._scene_body_ids()
@@ -120,7 +125,7 @@ class FrameRenderer:
     def _split(self, strip: np.ndarray) -> dict[str, np.ndarray]:
         s = self.size
         flipped = strip[::-1]  # OpenGL rows start at the bottom
-        return {name: flipped[:, i * s:(i + 1) * s] for i, name in enumerate(self.cameras)}
+        return {name: flipped[:, i * s : (i + 1) * s] for i, name in enumerate(self.cameras)}
 
     # ------------------------------------------------------------------ public
 
@@ -138,8 +143,9 @@ class FrameRenderer:
         mujoco.mjr_readPixels(self._seg, self._depth, self._strip, self._con)
         seg = self._seg.astype(np.int32)
         geom_index = seg[..., 0] + seg[..., 1] * 256 + seg[..., 2] * 65536 - 1  # -1: background
-        geom_index = np.where((geom_index < 0) | (geom_index >= len(self._geom_body) - 1),
-                              len(self._geom_body) - 1, geom_index)
+        geom_index = np.where(
+            (geom_index < 0) | (geom_index >= len(self._geom_body) - 1), len(self._geom_body) - 1, geom_index
+        )
         np.take(self._geom_body, geom_index, out=self._seg_ids)
         return self._split(self._seg_ids), self._split(self._linear_depth(self._depth))
 

@@ -110,8 +110,9 @@ class VirtualXArm:
         ang = rpy if rad else np.rad2deg(rpy)
         return 0, [*(pos * 1000.0).tolist(), *np.asarray(ang).tolist()]
 
-    def set_servo_cartesian(self, mvpose, speed=None, mvacc=None, mvtime=0, is_radian=None,
-                            is_tool_coord=False, **kwargs) -> int:
+    def set_servo_cartesian(
+        self, mvpose, speed=None, mvacc=None, mvtime=0, is_radian=None, is_tool_coord=False, **kwargs
+    ) -> int:
         self._log("set_servo_cartesian", list(mvpose), is_radian=is_radian)
         with self._lock:
             if not self.connected or not self._enabled or self.state != 0:

@@ -84,3 +84,17 @@ def test_ckpt_starts_palm_serve_on_a_checkpoint(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert res["policy_name"].startswith("palm-micro-test") and res["image_size"] == 32 and res["ckpt"] == str(ckpt)
     assert res["conditions"]["none"]["episodes_detail"][0]["steps"] >= 1
+
+
+def test_palm_demo_ends_with_a_summary_and_keeps_the_server_log_out_of_the_terminal(tmp_path, capsys):
+    from palm.eval.demo import main as demo
+
+    out = tmp_path / "demo"
+    assert demo(["--preset", "tiny", "--random-init", "--max-steps", "4", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "event=act" not in text  # the server's per-Act log lines go to the log file
+    assert "event=act" in (out / "server.log").read_text()
+    tail = text[text.index("palm-demo: done."):]
+    assert "subtasks completed in a row on average" in tail and "control steps/s" in tail
+    for name in ("episode000_seed0.mp4", "episode000_seed0_progress.png", "summary.json", "server.log"):
+        assert str(out / name) in tail, name

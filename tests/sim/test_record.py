@@ -9,8 +9,25 @@ from palm.eval import sim_cli
 
 
 def test_record_writes_mp4_plot_frame_and_summary(tmp_path):
-    sim_cli.run(["--policy", "expert", "--episodes", "1", "--seed", "2", "--max-steps", "12",
-                  "--image-size", "64", "--record", str(tmp_path), "--quiet", "--perturb", "lighting@5"])
+    sim_cli.run(
+        [
+            "--policy",
+            "expert",
+            "--episodes",
+            "1",
+            "--seed",
+            "2",
+            "--max-steps",
+            "12",
+            "--image-size",
+            "64",
+            "--record",
+            str(tmp_path),
+            "--quiet",
+            "--perturb",
+            "lighting@5",
+        ]
+    )
     video = tmp_path / "episode000_seed2.mp4"
     cap = cv2.VideoCapture(str(video))
     frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -30,8 +47,23 @@ def test_record_writes_mp4_plot_frame_and_summary(tmp_path):
 
 
 def test_record_gif(tmp_path):
-    sim_cli.run(["--policy", "expert", "--episodes", "1", "--max-steps", "4", "--image-size", "32",
-                  "--record", str(tmp_path), "--video-format", "gif", "--quiet"])
+    sim_cli.run(
+        [
+            "--policy",
+            "expert",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "4",
+            "--image-size",
+            "32",
+            "--record",
+            str(tmp_path),
+            "--video-format",
+            "gif",
+            "--quiet",
+        ]
+    )
     gif = tmp_path / "episode000_seed0.gif"
     assert gif.exists() and gif.read_bytes()[:3] == b"GIF"
 

@@ -11,15 +11,30 @@ from palm_client.serve_process import ServeProcess, free_port
 
 @pytest.fixture(scope="module")
 def server():
-    with ServeProcess(["--preset", "tiny", "--random-init", "--log-level", "warning"],
-                      env={"OMP_NUM_THREADS": "1"}) as srv:
+    with ServeProcess(
+        ["--preset", "tiny", "--random-init", "--log-level", "warning"], env={"OMP_NUM_THREADS": "1"}
+    ) as srv:
         yield srv
 
 
 @pytest.mark.parametrize("transport", ["grpc", "zmq"])
 def test_palm_sim_runs_an_episode_against_palm_serve(server, transport, tmp_path, capsys):
-    summary = sim_cli.run(["--server", server.urls[transport], "--episodes", "1", "--seed", "1", "--max-steps", "6",
-                           "--timeout", "120", "--record", str(tmp_path)])
+    summary = sim_cli.run(
+        [
+            "--server",
+            server.urls[transport],
+            "--episodes",
+            "1",
+            "--seed",
+            "1",
+            "--max-steps",
+            "6",
+            "--timeout",
+            "120",
+            "--record",
+            str(tmp_path),
+        ]
+    )
     out = capsys.readouterr().out
     assert "episode 0 seed 1:" in out and "Subtasks completed in a row" in out
     assert summary["policy"] == "server"

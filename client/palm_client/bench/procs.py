@@ -15,11 +15,27 @@ from palm_client.serve_process import ChildProcess, ServeProcess
 
 def start_server(args, threads: int) -> tuple[ServeProcess, dict[str, str]]:
     """palm-serve on free loopback ports with every transport; returns it and its URLs by scheme."""
-    serve = ["--ws-port", "-1", "--dtype", args.dtype, "--device", args.device, "--max-batch", str(args.max_batch),
-             "--max-wait-ms", str(args.max_wait_ms), "--log-level", "warning"]
+    serve = [
+        "--ws-port",
+        "-1",
+        "--dtype",
+        args.dtype,
+        "--device",
+        args.device,
+        "--max-batch",
+        str(args.max_batch),
+        "--max-wait-ms",
+        str(args.max_wait_ms),
+        "--log-level",
+        "warning",
+    ]
     serve += ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset, "--random-init"]
-    env = {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1",
-           "TRANSFORMERS_OFFLINE": "1"}
+    env = {
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+    }
     t0 = time.monotonic()
     child = ServeProcess(serve, start_timeout_s=600, env=env).start()
     urls = {**child.urls, "_startup_s": f"{time.monotonic() - t0:.1f}"}

@@ -53,14 +53,23 @@ class DriverConfig:
         d = dict(d or {})
         unknown = set(d) - {"arm", "cameras", "safety", "log_dir", "control_hz"}
         if unknown:
-            raise ValueError(f"config: unknown keys {sorted(unknown)}; expected arm, cameras, safety, log_dir, control_hz")
+            raise ValueError(
+                f"config: unknown keys {sorted(unknown)}; expected arm, cameras, safety, log_dir, control_hz"
+            )
         arm = d.get("arm") or {}
         bad = set(arm) - set(ArmConfig.__dataclass_fields__)
         if bad:
-            raise ValueError(f"arm: unknown keys {sorted(bad)}; expected some of {sorted(ArmConfig.__dataclass_fields__)}")
+            raise ValueError(
+                f"arm: unknown keys {sorted(bad)}; expected some of {sorted(ArmConfig.__dataclass_fields__)}"
+            )
         cams = {name: CameraConfig.from_dict(name, c or {}) for name, c in (d.get("cameras") or {}).items()}
-        return cls(arm=ArmConfig(**arm), cameras=cams, safety=SafetyLimits.from_dict(d.get("safety")),
-                   log_dir=d.get("log_dir", "runs/xarm"), control_hz=d.get("control_hz"))
+        return cls(
+            arm=ArmConfig(**arm),
+            cameras=cams,
+            safety=SafetyLimits.from_dict(d.get("safety")),
+            log_dir=d.get("log_dir", "runs/xarm"),
+            control_hz=d.get("control_hz"),
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> "DriverConfig":
@@ -71,7 +80,9 @@ class DriverConfig:
         try:
             import yaml
         except ImportError:
-            raise UsageError("--config", f"reading {path} needs pyyaml (pip install pyyaml), or give a .json config") from None
+            raise UsageError(
+                "--config", f"reading {path} needs pyyaml (pip install pyyaml), or give a .json config"
+            ) from None
         return cls.from_dict(yaml.safe_load(text) or {})
 
 

@@ -35,7 +35,7 @@ from palm_client.contract import CONTROL_HZ
 from palm_client.harness.xarm_cameras import CameraRig, open_camera
 from palm_client.harness.xarm_config import EXAMPLE_CONFIG, DriverConfig
 from palm_client.harness.xarm_log import StepLog
-from palm_client.harness.xarm_robot import XArmRobot, connect_xarm
+from palm_client.harness.xarm_robot import XArmError, XArmRobot, connect_xarm
 from palm_client.harness.xarm_safety import SafeCommand, SafetyFilter, Watchdog
 from palm_client.security import add_connection_args, connect_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
@@ -59,8 +59,9 @@ class RunReport:
 class XArmDriver:
     """One policy-driven episode on one arm: the loop, the safety filter, the watchdog, the log."""
 
-    def __init__(self, client: Any, robot: XArmRobot, rig: CameraRig, cfg: DriverConfig,
-                 echo: Callable[[str], None] = print):
+    def __init__(
+        self, client: Any, robot: XArmRobot, rig: CameraRig, cfg: DriverConfig, echo: Callable[[str], None] = print
+    ):
         self.client = client
         self.robot = robot
         self.rig = rig
@@ -113,10 +114,22 @@ class XArmDriver:
                 self._execute(pose, cmd, next_tick, period, n_servo)
                 executed = np.concatenate([cmd.pose[:3] - pose[:3], cmd.pose[3:] - pose[3:], [cmd.gripper]])
                 executed[3:6] = (executed[3:6] + np.pi) % (2 * np.pi) - np.pi
-                log.add(images, state, executed, action, int(res.subtask_index), progress,
-                        res.subtask_instruction or instruction,
-                        {"t": time.time(), "obs_time": stamps, "act_rtt_ms": rtt, "clamps": cmd.clamps,
-                         "seq": int(res.seq)})
+                log.add(
+                    images,
+                    state,
+                    executed,
+                    action,
+                    int(res.subtask_index),
+                    progress,
+                    res.subtask_instruction or instruction,
+                    {
+                        "t": time.time(),
+                        "obs_time": stamps,
+                        "act_rtt_ms": rtt,
+                        "clamps": cmd.clamps,
+                        "seq": int(res.seq),
+                    },
+                )
                 report.steps += 1
                 next_tick += period
                 now = time.monotonic()
@@ -145,8 +158,15 @@ class XArmDriver:
                 except Exception:  # noqa: BLE001 - the server may be gone; the arm is stopped already
                     pass
             if self.cfg.log_dir:
-                path = log.write(self.cfg.log_dir, {"outcome": report.outcome, "reason": report.reason,
-                                                    "control_hz": self.control_hz, "dry_run": self.robot.dry_run})
+                path = log.write(
+                    self.cfg.log_dir,
+                    {
+                        "outcome": report.outcome,
+                        "reason": report.reason,
+                        "control_hz": self.control_hz,
+                        "dry_run": self.robot.dry_run,
+                    },
+                )
                 report.log_path = str(path) if path else None
         return report
 
@@ -172,23 +192,33 @@ class XArmDriver:
 
 def build_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
-        prog="palm-xarm", formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__,
+        prog="palm-xarm",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=__doc__,
         epilog="""examples:
   palm-xarm --print-config > xarm.yaml                      # then edit ip, camera serials, box
   palm-xarm --config xarm.yaml --server grpc://gpu-box:50051 --dry-run \\
-      --instruction "Put the pineapple on the white plate, the grape on the white bowl, and the orange on the blue bowl."
+      --instruction "Put the pineapple on the white plate, the grape on the white bowl, and the orange on the \
+blue bowl."
   palm-xarm --config xarm.yaml --server zmq://gpu-box:5555 --max-steps 900 --instruction "..."
 
 Exit status: 0 when the episode ended (server done or --max-steps), 4 when the watchdog stopped
-the arm, 3 on another error, 2 on a usage error (a bad flag or config), 130 on Ctrl-C. The arm is stopped (set_state(4)) and disconnected in
-every case.""")
+the arm, 3 on another error, 2 on a usage error (a bad flag or config), 130 on Ctrl-C. The arm is
+stopped (set_state(4)) and disconnected in every case.""",
+    )
     p.add_argument("--server", help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
     add_connection_args(p)
     p.add_argument("--config", help="YAML config (arm, cameras, safety, log_dir); see --print-config")
     p.add_argument("--instruction", help="the task instruction sent with Reset")
-    p.add_argument("--subtask", action="append", default=None,
-                   help="subtask instruction, in order (repeatable; default: the server's own split)")
-    p.add_argument("--max-steps", type=at_least(1), default=600, help="control steps before the episode ends (default 600)")
+    p.add_argument(
+        "--subtask",
+        action="append",
+        default=None,
+        help="subtask instruction, in order (repeatable; default: the server's own split)",
+    )
+    p.add_argument(
+        "--max-steps", type=at_least(1), default=600, help="control steps before the episode ends (default 600)"
+    )
     p.add_argument("--seed", type=int, default=0, help="episode seed for the policy's sampling noise (default 0)")
     p.add_argument("--ip", help="override arm.ip from the config")
     p.add_argument("--dry-run", action="store_true", help="run the loop, print arm commands, send none")
@@ -232,8 +262,11 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
     if args.no_log:
         cfg.log_dir = None
     if cfg.arm.ip == "virtual" and virtual is None:
-        raise UsageError("arm.ip", "virtual is the fruit-table simulator's arm: run python -m palm.sim.xarm_virtual "
-                                   "with the same flags (it needs the palm package)")
+        raise UsageError(
+            "arm.ip",
+            "virtual is the fruit-table simulator's arm: run python -m palm.sim.xarm_virtual "
+            "with the same flags (it needs the palm package)",
+        )
     # A late chunk is a stale chunk: no retries, and a timeout just above the watchdog's.
     client = connect_from_args(args, args.server, 0.0, prog="palm-xarm", timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
     sizes = {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
@@ -247,8 +280,9 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
         else:
             for name in sizes:
                 if name not in cfg.cameras:
-                    raise UsageError(f"cameras.{name}", f"the server expects a camera named {name!r}; add it to "
-                                                        f"{args.config}")
+                    raise UsageError(
+                        f"cameras.{name}", f"the server expects a camera named {name!r}; add it to {args.config}"
+                    )
                 cams[name] = open_camera(cfg.cameras[name])
             api = connect_xarm(cfg.arm.ip)
         rig = CameraRig(cams, sizes)
@@ -256,8 +290,11 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
         # SIGTERM (systemd, docker stop) takes the same clean-stop path as Ctrl-C.
         signal.signal(signal.SIGTERM, _raise_interrupt)
         driver = XArmDriver(client, robot, rig, cfg)
-        print(f"palm-xarm: {cfg.arm.ip} at {driver.control_hz:g} Hz, server {args.server}"
-              f"{' (dry run)' if args.dry_run else ''}", flush=True)
+        print(
+            f"palm-xarm: {cfg.arm.ip} at {driver.control_hz:g} Hz, server {args.server}"
+            f"{' (dry run)' if args.dry_run else ''}",
+            flush=True,
+        )
         report = driver.run(args.instruction, args.max_steps, seed=args.seed, subtasks=args.subtask)
     finally:
         for cam in cams.values():
@@ -266,9 +303,11 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
             robot.disconnect()
         client.close()
     clamps = ", ".join(f"{k} x{v}" for k, v in sorted(report.clamps.items())) or "none"
-    print(f"palm-xarm: {report.outcome} after {report.steps} steps ({report.acts} Acts); clamps: {clamps}; "
-          f"overruns: {report.overruns}{'; ' + report.reason if report.reason else ''}"
-          f"{'; log ' + report.log_path if report.log_path else ''}")
+    print(
+        f"palm-xarm: {report.outcome} after {report.steps} steps ({report.acts} Acts); clamps: {clamps}; "
+        f"overruns: {report.overruns}{'; ' + report.reason if report.reason else ''}"
+        f"{'; log ' + report.log_path if report.log_path else ''}"
+    )
     return EXIT_CODES.get(report.outcome, EXIT_CODES["error"])
 
 

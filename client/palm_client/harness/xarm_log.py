@@ -29,8 +29,13 @@ class StepLog:
     def add(self, images, state, action, policy_action, stage, progress, subtask, meta: dict) -> None:
         for c, img in images.items():
             self.images[c].append(img)
-        for k, v in (("state", state), ("action", action), ("policy_action", policy_action),
-                     ("stage", stage), ("progress", progress)):
+        for k, v in (
+            ("state", state),
+            ("action", action),
+            ("policy_action", policy_action),
+            ("stage", stage),
+            ("progress", progress),
+        ):
             self.rows[k].append(v)
         while len(self.subtasks) <= stage:
             self.subtasks.append(subtask if len(self.subtasks) == stage else "")
@@ -52,15 +57,22 @@ class StepLog:
             "progress": np.clip(np.asarray(self.rows["progress"], np.float32), 0, 1),
         }
         images = {f"images_{c}": np.stack(v).astype(np.uint8) for c, v in self.images.items()}
-        info = {**info, "source": "palm-xarm", "policy_action": np.asarray(self.rows["policy_action"]).tolist(),
-                "steps": self.steps}
+        info = {
+            **info,
+            "source": "palm-xarm",
+            "policy_action": np.asarray(self.rows["policy_action"]).tolist(),
+            "steps": self.steps,
+        }
         subtasks = [s or self.instruction for s in self.subtasks]
         idx = len(list(root.glob("episode_*.npz")))
         path = root / f"episode_{idx:06d}.npz"
         np.savez_compressed(path, **arrays, **images)
-        path.with_suffix(".json").write_text(json.dumps(
-            {"instruction": self.instruction, "subtasks": subtasks, "cameras": list(self.images), "info": info},
-            default=float))
+        path.with_suffix(".json").write_text(
+            json.dumps(
+                {"instruction": self.instruction, "subtasks": subtasks, "cameras": list(self.images), "info": info},
+                default=float,
+            )
+        )
         return path
 
 

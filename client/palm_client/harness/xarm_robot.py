@@ -36,9 +36,18 @@ class XArmRobot:
     (and recorded in `dry_commands`) instead of sent; the pose then follows the commanded targets.
     """
 
-    MOTION_CALLS = ("motion_enable", "set_mode", "set_state", "set_servo_cartesian",
-                    "set_gripper_position", "set_gripper_g2_position", "set_gripper_enable", "set_gripper_mode",
-                    "set_gripper_speed", "emergency_stop")
+    MOTION_CALLS = (
+        "motion_enable",
+        "set_mode",
+        "set_state",
+        "set_servo_cartesian",
+        "set_gripper_position",
+        "set_gripper_g2_position",
+        "set_gripper_enable",
+        "set_gripper_mode",
+        "set_gripper_speed",
+        "emergency_stop",
+    )
 
     def __init__(self, api: Any, cfg: ArmConfig, dry_run: bool = False, echo: Callable[[str], None] = print):
         self.api = api
@@ -55,8 +64,15 @@ class XArmRobot:
     def _motion(self, name: str, *args, **kwargs) -> Any:
         if self.dry_run:
             self.dry_commands.append((name, args, kwargs))
-            shown = ", ".join([*(f"{a!r}" if not isinstance(a, list) else "[" + ", ".join(f"{v:.2f}" for v in a) + "]"
-                                 for a in args), *(f"{k}={v!r}" for k, v in kwargs.items())])
+            shown = ", ".join(
+                [
+                    *(
+                        f"{a!r}" if not isinstance(a, list) else "[" + ", ".join(f"{v:.2f}" for v in a) + "]"
+                        for a in args
+                    ),
+                    *(f"{k}={v!r}" for k, v in kwargs.items()),
+                ]
+            )
             self.echo(f"[dry-run] arm.{name}({shown})")
             return 0
         return _check(name, getattr(self.api, name)(*args, **kwargs))
@@ -138,6 +154,7 @@ def connect_xarm(ip: str) -> Any:
     try:
         from xarm.wrapper import XArmAPI
     except ImportError as e:
-        raise UsageError("arm.ip", "the xArm SDK is not installed: pip install xarm-python-sdk "
-                         "(or pip install 'palm-client[xarm]')") from e
+        raise UsageError(
+            "arm.ip", "the xArm SDK is not installed: pip install xarm-python-sdk (or pip install 'palm-client[xarm]')"
+        ) from e
     return XArmAPI(ip, is_radian=False)
