@@ -268,7 +268,9 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
             "with the same flags (it needs the palm package)",
         )
     # A late chunk is a stale chunk: no retries, and a timeout just above the watchdog's.
-    client = connect_from_args(args, args.server, 0.0, prog="palm-xarm", timeout_s=2 * cfg.safety.act_timeout_s, retries=0)
+    client = connect_from_args(
+        args, args.server, 0.0, prog="palm-xarm", timeout_s=2 * cfg.safety.act_timeout_s, retries=0
+    )
     sizes = {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     cams = {}
     robot = None
