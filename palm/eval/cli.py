@@ -34,7 +34,7 @@ from palm.eval.report import markdown, write_report
 from palm.eval.rollout import EpisodeOptions, run_episode
 from palm.sim.perturb import SPEC_HELP, Perturbation, parse_perturbations
 from palm_client.contract import IMAGE_SIZE
-from palm_client.security import add_connection_args, connect_from_args
+from palm_client.security import add_connection_args, connect_from_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
 PROG = "palm-eval"
@@ -61,6 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     src = p.add_argument_group("policy (one of)")
     src.add_argument("--server", metavar="URL", help="a running server: grpc://HOST:PORT or zmq://HOST:PORT")
+    src.add_argument(
+        "--timeout",
+        type=at_least(0.0, float),
+        default=60.0,
+        help="seconds to wait for the server to answer its first call (default 60)",
+    )
     add_connection_args(p)
     src.add_argument(
         "--ckpt", metavar="DIR", help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end"
@@ -151,7 +157,9 @@ def _init_worker(job: dict) -> None:
     if job["url"]:
         from palm_client import PolicyClient
 
-        client = PolicyClient.connect(job["url"], wait_s=60.0, encoding=job["encoding"])
+        client = PolicyClient.connect(
+            job["url"], wait_s=job["timeout"], encoding=job["encoding"], security=job["security"]
+        )
     env = FruitTableEnv(
         image_size=job["size"], render_images=client is not None, variant=job["variant"], max_steps=job["max_steps"]
     )
@@ -227,7 +235,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                 )
                 server = ServeProcess(_serve_args(args), out / "server.log").start()
                 url = server.url
-            client = connect_from_args(args, url, 60.0, prog=PROG, encoding=args.encoding)
+            client = connect_from_args(args, url, args.timeout, prog=PROG, encoding=args.encoding)
             m = client.metadata
             name = f"{m.get('model_name', 'PALM')} ({m.get('preset', '?')}, {str(m.get('checkpoint_hash', ''))[:12]})"
             size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])
@@ -240,6 +248,8 @@ def evaluate(args: argparse.Namespace) -> dict:
             "variant": args.variant,
             "max_steps": args.max_steps,
             "opts": opts,
+            "timeout": args.timeout,  # each worker connects on its own, with the same credentials
+            "security": security_from_args(args) if args.policy == "server" else None,
         }
         tasks = [(cond, specs_, args.seed + i) for cond, specs_ in conditions.items() for i in range(args.episodes)]
         logs: dict[str, list] = {cond: [] for cond in conditions}

@@ -98,3 +98,17 @@ def test_palm_demo_ends_with_a_summary_and_keeps_the_server_log_out_of_the_termi
     assert "subtasks completed in a row on average" in tail and "control steps/s" in tail
     for name in ("episode000_seed0.mp4", "episode000_seed0_progress.png", "summary.json", "server.log"):
         assert str(out / name) in tail, name
+
+
+def test_every_worker_connects_with_the_credentials(tmp_path):
+    """--workers 2 against a server that wants a token: each worker process presents --token-file."""
+    tokens = tmp_path / "tokens.txt"
+    tokens.write_text("s3cret-token-for-eval\n")
+    with ServeProcess(["--preset", "tiny", "--random-init", "--auth-token-file", str(tokens), "--zmq-port", "0"],
+                      tmp_path / "server.log", env={"OMP_NUM_THREADS": "1"}) as srv:
+        out = tmp_path / "ev"
+        argv = ["--server", srv.url, "--episodes", "2", "--workers", "2", "--max-steps", "3", "--out", str(out), "--quiet"]
+        assert main(argv) == 2  # no token: refused, in one line
+        assert main([*argv, "--token-file", str(tokens), "--timeout", "30"]) == 0
+        res = json.loads((out / "results.json").read_text())
+        assert res["conditions"]["none"]["episodes"] == 2

@@ -414,8 +414,8 @@ delta turned into LIBERO's world-frame axis-angle / 0.5 rad, gripper >= 0.5 -> +
     p.add_argument("--videos", default="failures",
                    help="which episodes get a video with --video-dir: all, failures, none, or TASK:INIT,... (default failures)")
     p.add_argument("--out", default=None, help="write per-episode results and the summary as JSON here")
-    p.add_argument("--connect-wait", type=float, default=60.0,
-                   help="seconds to wait for the server to come up (default 60)")
+    p.add_argument("--timeout", "--connect-wait", dest="connect_wait", type=at_least(0.0, float), default=60.0,
+                   help="seconds to wait for the server to come up (default 60; --connect-wait is the older name)")
     p.add_argument("--suite", default=SUITE, help=argparse.SUPPRESS)
     p.add_argument("--record", action="store_true", help="keep the actions and eef positions in --out (replay checks)")
     return p
