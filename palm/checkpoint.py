@@ -155,7 +155,10 @@ def load_checkpoint(directory: str | Path, with_heads: bool = False, vision_weig
     directory = Path(directory)
     meta = read_meta(directory)
     try:
-        cfg = PALMConfig.model_validate(meta.get("config"))
+        tree = meta.get("config")
+        if isinstance(tree, dict):  # checkpoints from before `history_stride` existed were trained on consecutive steps
+            tree = {"history_stride": 1, **tree}
+        cfg = PALMConfig.model_validate(tree)
     except ValidationError as exc:
         first = exc.errors()[0]
         raise ValueError(f"ckpt: {CONFIG_FILE} config.{'.'.join(map(str, first['loc']))}: {first['msg']}") from None

@@ -76,6 +76,7 @@ class ResamplerConfig(_Strict):
     depth: PositiveInt = Field(3, description="cross-attention layers")
     heads: PositiveInt = Field(8, description="attention heads")
     num_latents: PositiveInt = Field(6, description="latents per view (Seer uses 6)")
+    conditioned: bool = Field(False, description="the latents also see the step's instruction and state (added to the learned latents), so they can pick out the instructed object; the paper's resampler is unconditioned")
 
     @model_validator(mode="after")
     def _check(self) -> "ResamplerConfig":
@@ -158,6 +159,7 @@ class PALMConfig(_Strict):
     preset: str = Field("paper", description="name of the preset this config came from")
     cameras: list[str] = Field(default_factory=lambda: list(CAMERA_NAMES), description="camera view names, in token order (eye-on-base, eye-in-hand)")
     history: PositiveInt = Field(7, description="observation steps in the backbone window")
+    history_stride: PositiveInt = Field(3, description="control ticks between two observations of the window, in training and serving: the client Acts every history_stride ticks (at most `chunk`)")
     chunk: PositiveInt = Field(3, description="n: action steps predicted per call; affordances are predicted at t+n")
     action_dim: PositiveInt = Field(7, description="6-D end-effector delta + gripper")
     pose_dim: PositiveInt = Field(6, description="end-effector pose (xyz + roll pitch yaw) in the state")
@@ -185,6 +187,8 @@ class PALMConfig(_Strict):
     def _check(self) -> "PALMConfig":
         if self.pose_dim >= self.action_dim:
             raise ValueError(f"pose_dim: {self.pose_dim} must be smaller than action_dim {self.action_dim} (the last action entry is the gripper)")
+        if self.history_stride > self.chunk:
+            raise ValueError(f"history_stride: {self.history_stride} exceeds chunk {self.chunk}: the client would run out of actions between Acts")
         if self.affordance.map_size % self.vision.grid != 0:
             raise ValueError(f"affordance.map_size: {self.affordance.map_size} must be a multiple of the ViT patch grid {self.vision.grid}")
         return self
@@ -215,12 +219,18 @@ def paper_config() -> PALMConfig:
 
 
 def tiny_config() -> PALMConfig:
-    """Same architecture, scaled to train on a 2-core CPU at 128x128 (the simulator task)."""
+    """Same architecture, scaled to train on a 2-core CPU at 128x128 (the simulator task).
+
+    One change beyond size: the resampler's latents are conditioned on the step's instruction and
+    state (`resampler.conditioned`) and there are 8 per view in 2 layers, so the frame tokens keep
+    where the instructed fruit is (a linear probe of the fruit positions from 4 unconditioned
+    latents in 1 layer scored far below the patch tokens they read).
+    """
     return PALMConfig(
         preset="tiny",
         vision=VisionConfig(kind="tiny_vit", image_size=128, patch_size=16, width=192, depth=4, heads=3),
         text=TextConfig(kind="minilm", dim=384),
-        resampler=ResamplerConfig(width=192, depth=1, heads=4, num_latents=4),
+        resampler=ResamplerConfig(width=192, depth=2, heads=4, num_latents=8, conditioned=True),
         backbone=BackboneConfig(width=128, depth=4, heads=4),
         affordance=AffordanceConfig(queries_per_group=2, decoder_width=128, decoder_depth=2, decoder_heads=4, map_size=32, num_candidates=8, dynamic_latent=16),
         dit=DiTConfig(width=128, depth=4, heads=4, train_timesteps=100, sampling_steps=10),

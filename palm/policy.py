@@ -1,8 +1,11 @@
 """Inference API used by the server: per-episode feature cache -> actions, progress, stage.
 
-Padding rule (the same in training, `palm.data` sampler): until an episode has `history` frames,
-the window is left-padded by repeating its first frame's features and state. The newest frame is
-always the last window position.
+Window rule (the same in training, `palm.data` sampler): each `step` adds one observation to the
+episode's window (the client Acts every `history_stride` control ticks, so the window is spaced
+as the training windows are); until an episode has `history` observations the window is
+left-padded by repeating its first one. Each observation keeps the instruction that was active
+when it arrived (a subtask switch changes the newest steps only, as in training). The newest
+observation is always the last window position.
 
 Noise: the DiT's initial noise for an episode's k-th step comes from a generator seeded by
 (episode seed, k), so `step_batch` equals the `step`s and a rerun equals the first run.
@@ -44,6 +47,7 @@ class PolicySpec:
     control_hz: float
     max_stages: int
     predicts_progress: bool
+    history_stride: int = 1  # control ticks between the observations of the window (the client Acts this often)
     state_names: list[str] = field(default_factory=lambda: list(STATE_NAMES))
     action_names: list[str] = field(default_factory=lambda: list(ACTION_NAMES))
     # the accepted range of each state dimension (empty: any finite value)
@@ -77,9 +81,10 @@ class EpisodeState:
 
     seed: int
     instruction: str
-    text_emb: torch.Tensor  # (Dt,) cached instruction embedding
+    text_emb: torch.Tensor  # (Dt,) the current instruction's embedding (cached per instruction)
     frames: deque  # per step: frame tokens (Nf, D) when cached, raw images (C, H, W, 3) uint8 when not
     states: deque  # per step: state (7,) float32 tensor
+    texts: deque  # per step: the instruction embedding (Dt,) active when the observation arrived
     step_index: int = 0
 
 
@@ -122,6 +127,7 @@ class PALMPolicy:
             cameras=[(name, size, size) for name in c.cameras], state_dim=c.pose_dim + 1, action_dim=c.action_dim,
             chunk=c.chunk, history=c.history, control_hz=c.control_hz, max_stages=c.max_stages,
             predicts_progress=c.predict_progress, state_min=state_min, state_max=state_max,
+            history_stride=c.history_stride,
         )
 
     # construction ---------------------------------------------------------------------------
@@ -156,7 +162,7 @@ class PALMPolicy:
     def new_episode(self, instruction: str, seed: int = 0) -> EpisodeState:
         h = self.cfg.history
         return EpisodeState(seed=int(seed), instruction=instruction, text_emb=self.text_encoder.embed(instruction),
-                            frames=deque(maxlen=h), states=deque(maxlen=h))
+                            frames=deque(maxlen=h), states=deque(maxlen=h), texts=deque(maxlen=h))
 
     def set_instruction(self, ep: EpisodeState, instruction: str) -> None:
         """Switch the instruction (a new subtask); the frame history is kept."""
@@ -261,27 +267,29 @@ class PALMPolicy:
         m, h = self.model, self.cfg.history
         t0 = time.perf_counter()
         new_images = self._stack_images(images)  # (B, C, H, W, 3) uint8
+        for ep, s in zip(eps, states):
+            ep.states.append(torch.as_tensor(np.asarray(s, np.float32)))
+            ep.texts.append(ep.text_emb)
+        state = torch.stack([torch.stack(self._window(ep.states, h)) for ep in eps]).to(self.device)  # (B, T, 7)
+        text = torch.stack([torch.stack(self._window(ep.texts, h)) for ep in eps]).to(self.device)  # (B, T, Dt)
         with self._autocast():
+            text_tok = m.text_token(text)  # (B, T, D)
+            state_tok = m.state_token(state)  # (B, T, D)
+            cond = m.step_condition(text_tok, state_tok)  # (B, T, D)
             if self.use_cache:
-                new_tokens = m.frame_tokens(m.vision_features(new_images))  # (B, Nf, D)
+                new_tokens = m.frame_tokens(m.vision_features(new_images), cond[:, -1])  # (B, Nf, D)
                 for ep, tok in zip(eps, new_tokens):
                     ep.frames.append(tok)
-                for ep, s in zip(eps, states):
-                    ep.states.append(torch.as_tensor(np.asarray(s, np.float32)))
                 frame_tok = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, Nf, D)
             else:
-                for ep, im, s in zip(eps, new_images, states):
+                for ep, im in zip(eps, new_images):
                     ep.frames.append(im)
-                    ep.states.append(torch.as_tensor(np.asarray(s, np.float32)))
                 raw = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, C, H, W, 3)
                 feats = m.vision_features(raw.flatten(0, 1))  # (B*T, C, 1+P, Dv)
-                frame_tok = m.frame_tokens(feats).unflatten(0, raw.shape[:2])  # (B, T, Nf, D)
+                frame_tok = m.frame_tokens(feats, cond.flatten(0, 1)).unflatten(0, raw.shape[:2])  # (B, T, Nf, D)
             self._sync()
             t1 = time.perf_counter()
-            state = torch.stack([torch.stack(self._window(ep.states, h)) for ep in eps]).to(self.device)  # (B, T, 7)
-            text = torch.stack([ep.text_emb for ep in eps]).to(self.device)  # (B, Dt)
-            text_tok = m.text_token(text)[:, None].expand(-1, h, -1)  # (B, T, D)
-            out = m.run_window(text_tok, m.state_token(state), frame_tok)
+            out = m.run_window(text_tok, state_tok, frame_tok)
             self._sync()
             t2 = time.perf_counter()
             noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim)

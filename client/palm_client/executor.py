@@ -3,8 +3,12 @@
 Each Act returns a chunk of `n` actions for the steps t..t+n-1. The executor turns that into one
 action per control tick:
 
-- `replan="chunk"`: Act once, play all n actions, Act again (n ticks per Act);
-- `replan="step"`: Act every tick and play the first action of the newest chunk;
+- `replan="chunk"`: Act once, play the chunk's first `history_stride` actions (the server's
+  Metadata: the ticks between the observations the model was trained on; n when absent), Act
+  again. The server adds one observation to the episode's history per Act, so this keeps the
+  served history spaced as in training;
+- `replan="step"`: Act every tick and play the first action of the newest chunk (only for a model
+  trained with `history_stride` 1);
 - `ensemble=True` (with replan="step"): average every chunk's prediction for the current tick,
   weighted w_i = exp(-ensemble_decay * i) with i = 0 for the oldest (ACT's temporal ensembling).
   With replan="chunk" chunks do not overlap, so ensembling changes nothing.
@@ -43,6 +47,10 @@ class ChunkExecutor:
         self.ensemble_decay = ensemble_decay
         meta = getattr(getattr(episode, "client", None), "metadata", {}) or {}
         self.control_hz = float(control_hz or meta.get("control_hz") or 10.0)
+        self.stride = int(meta.get("history_stride") or meta.get("chunk") or 1)  # ticks per Act with replan="chunk"
+        if replan == "step" and self.stride > 1:
+            raise ValueError(f"replan: 'step' Acts every tick, but this model was trained on observations {self.stride} ticks "
+                             "apart (Metadata.history_stride): use replan='chunk'")
         self.tick = 0
         self.acts = 0
         self.last = None  # the newest ActResult
@@ -53,7 +61,7 @@ class ChunkExecutor:
 
     def needs_act(self) -> bool:
         cur = self._current()
-        return self.replan == "step" or cur is None or self.tick - cur[0] >= len(cur[1])
+        return self.replan == "step" or cur is None or self.tick - cur[0] >= min(self.stride, len(cur[1]))
 
     def step(self, images: dict[str, np.ndarray], state) -> np.ndarray:
         """One control tick: Act if this tick needs a new chunk, then the action (action_dim,) to apply."""

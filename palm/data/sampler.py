@@ -1,7 +1,10 @@
 """The window sampler: 7-step histories with 3-step action/progress targets, as numpy dicts.
 
-Every step t of every episode is one sample: the window of `history` steps ending at t. The
-padding rules (documented in palm/data/README.md, and matched by inference in `palm.policy`):
+Every step t of every episode is one sample: the window of `history` observations ending at t,
+`stride` control steps apart (t - stride * (history - 1), ..., t - stride, t): the server adds one
+observation per Act and the client Acts every `stride` ticks, so a served window is spaced the
+same way. The padding rules (documented in palm/data/README.md, and matched by inference in
+`palm.policy`):
 
 - window start: steps before 0 repeat step 0 (left pad) and are marked `valid = False`;
 - action chunk: for window step s, actions s..s+chunk-1; past the episode end, the last action
@@ -33,6 +36,7 @@ class WindowSampler:
     Args:
         dataset: an `EpisodeDataset` or the path of one.
         history: H, observation steps per window (7 in the paper).
+        stride: control steps between two observations of the window (the model's `history_stride`).
         chunk: n, action steps per prediction (3); affordances are targets at t+n.
         map_size: S, side of the affordance maps and future frames returned (nearest/area resize
             from the stored resolution; 32 for the `tiny` model).
@@ -41,9 +45,10 @@ class WindowSampler:
         image_size: resize window images to this side (default: as stored).
         load_images: False skips window images (when the trainer uses cached encoder features,
             looked up by `episode` and `frame_index`).
-        instruction_mode: "subtask" returns the instruction of step t's subtask (the server
-            switches to it when progress crosses the threshold); "task" the whole-task instruction
-            (the no-progress ablation, which never switches).
+        instruction_mode: "subtask": each window step carries the instruction of its own subtask
+            (the server switches to the next one when progress crosses the threshold, and the
+            policy keeps the instruction each observation arrived with); "task": the whole-task
+            instruction on every step (the no-progress ablation, which never switches).
     """
 
     def __init__(
@@ -51,6 +56,7 @@ class WindowSampler:
         dataset: "EpisodeDataset | str | os.PathLike[str]",
         history: int = 7,
         chunk: int = 3,
+        stride: int = 1,
         map_size: int = 32,
         max_points: int = 8,
         cameras: Sequence[str] | None = None,
@@ -59,12 +65,13 @@ class WindowSampler:
         instruction_mode: InstructionMode = "subtask",
     ):
         self.ds = dataset if isinstance(dataset, EpisodeDataset) else EpisodeDataset(dataset)
-        for name, v in (("history", history), ("chunk", chunk), ("map_size", map_size), ("max_points", max_points)):
+        for name, v in (("history", history), ("chunk", chunk), ("stride", stride), ("map_size", map_size), ("max_points", max_points)):
             if int(v) < 1:
                 raise ValueError(f"{name}: expected a positive int, got {v}")
         if instruction_mode not in ("subtask", "task"):
             raise ValueError(f"instruction_mode: expected 'subtask' or 'task', got {instruction_mode!r}")
         self.history, self.chunk, self.map_size, self.max_points = int(history), int(chunk), int(map_size), int(max_points)
+        self.stride = int(stride)
         self.cameras = list(cameras) if cameras is not None else self.ds.cameras
         if not self.cameras:
             raise ValueError("cameras: the dataset lists no cameras; pass cameras=[...]")
@@ -97,7 +104,7 @@ class WindowSampler:
         T, H, n, S = f.num_steps, self.history, self.chunk, self.map_size
         if not 0 <= t < T:
             raise IndexError(f"t: expected a step in [0, {T - 1}] of episode {episode}, got {t}")
-        raw = np.arange(t - H + 1, t + 1)
+        raw = t - self.stride * np.arange(H - 1, -1, -1)  # (H,) oldest first, `stride` steps apart
         steps = np.clip(raw, 0, None)  # (H,) left pad repeats step 0
         valid = raw >= 0
         future = np.minimum(steps + n, T - 1)  # (H,) affordance targets at t+n
@@ -118,6 +125,7 @@ class WindowSampler:
             "progress": progress,
             "stage": stage.astype(np.int64),
             "instruction": f.subtask_instruction(t) if self.instruction_mode == "subtask" else f.instruction,
+            "step_instructions": tuple(f.subtask_instruction(s) if self.instruction_mode == "subtask" else f.instruction for s in steps),
             "task_instruction": f.instruction,
             "subtask_instruction": f.subtask_instruction(t),
             "episode": int(episode),

@@ -16,7 +16,9 @@ class ChunkDiffusion:
     def __init__(self, cfg: DiTConfig):
         common = dict(num_train_timesteps=cfg.train_timesteps, beta_schedule=cfg.schedule, prediction_type="epsilon", clip_sample=True, clip_sample_range=1.0)
         self.train_scheduler = DDPMScheduler(**common)
-        self.sampler = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0)
+        # "trailing": the first sampling step is the last training timestep (T - 1), pure noise; the
+        # default "leading" spacing starts at T - T/steps, where the cosine schedule still keeps signal
+        self.sampler = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0, timestep_spacing="trailing")
         self.sampler.set_timesteps(cfg.sampling_steps)
         self.train_timesteps = cfg.train_timesteps
 

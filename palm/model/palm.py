@@ -44,6 +44,14 @@ class WindowOutputs:
         return self.affordance[:, :, g * per_group : (g + 1) * per_group]  # (b, T, q, D)
 
 
+def window_steps(rows: torch.Tensor, steps: slice) -> torch.Tensor:
+    """rows (b, T, ...) -> the window steps `steps`; rows that hold only the newest step (b, 1, ...),
+    as the trainer's fast path gives targets, are that step already."""
+    if rows.shape[1] == 1 and steps.stop is not None and steps.start == steps.stop - 1 and steps.step in (None, 1):
+        return rows
+    return rows[:, steps]
+
+
 class PALM(nn.Module):
     def __init__(self, cfg: PALMConfig, with_heads: bool = True):
         super().__init__()
@@ -57,7 +65,7 @@ class PALM(nn.Module):
         self.vision = ViTEncoder(cfg.vision)
         if cfg.vision.frozen:
             self.vision.requires_grad_(False)
-        self.resampler = PerceiverResampler(cfg.resampler, cfg.vision.width)
+        self.resampler = PerceiverResampler(cfg.resampler, cfg.vision.width, cond_width=d)
         self.latent_proj = nn.Linear(cfg.resampler.width, d)
         self.cls_proj = nn.Linear(cfg.vision.width, d)
         self.view_embed = nn.Parameter(torch.randn(n_cams, 1, d) * 0.02)
@@ -97,18 +105,25 @@ class PALM(nn.Module):
         """Frozen ViT tokens (b, T', C, 1 + P, Dv) of the window `steps`: batch[feats_key], or the
         encoder run on batch[images_key] (b, T, C, H, W, 3) uint8; None when the batch has neither."""
         if feats_key in batch:
-            return batch[feats_key][:, steps]
+            return window_steps(batch[feats_key], steps)
         if images_key not in batch:
             return None
-        imgs = batch[images_key][:, steps]
+        imgs = window_steps(batch[images_key], steps)
         return self.vision_features(imgs.flatten(0, 1)).unflatten(0, imgs.shape[:2])
 
-    def frame_tokens(self, feats: torch.Tensor) -> torch.Tensor:
-        """ViT tokens (..., C, 1 + P, Dv) -> context tokens of the views (..., C * (L + 1), D)."""
+    def frame_tokens(self, feats: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """ViT tokens (..., C, 1 + P, Dv) [+ the step's condition (..., D)] -> context tokens of the views (..., C * (L + 1), D).
+
+        `cond` (`step_condition`: the step's instruction and state tokens) is used by a conditioned
+        resampler (`resampler.conditioned`) and ignored otherwise.
+        """
         lead = feats.shape[:-3]
         c, n, dv = feats.shape[-3:]
         flat = feats.reshape(-1, n, dv).to(self.view_embed.dtype)  # (m*C, 1 + P, Dv)
-        latents = self.latent_proj(self.resampler(flat))  # (m*C, L, D)
+        flat_cond = None
+        if cond is not None and self.cfg.resampler.conditioned:
+            flat_cond = cond.reshape(-1, cond.shape[-1]).repeat_interleave(c, dim=0)  # (m*C, D)
+        latents = self.latent_proj(self.resampler(flat, flat_cond))  # (m*C, L, D)
         cls = self.cls_proj(flat[:, :1])  # (m*C, 1, D)
         view = torch.cat([latents, cls], dim=1).view(-1, c, latents.shape[1] + 1, latents.shape[2])  # (m, C, L+1, D)
         view = view + self.view_embed
@@ -123,6 +138,11 @@ class PALM(nn.Module):
     def text_token(self, text_emb: torch.Tensor) -> torch.Tensor:
         return self.text_proj(text_emb)  # (..., Dt) -> (..., D)
 
+    @staticmethod
+    def step_condition(text_tok: torch.Tensor, state_tok: torch.Tensor) -> torch.Tensor:
+        """What a conditioned resampler sees of a step: its instruction and state tokens, (..., D)."""
+        return text_tok + state_tok
+
     # ------------------------------------------------------------------------------------------
     # window
     # ------------------------------------------------------------------------------------------
@@ -136,6 +156,16 @@ class PALM(nn.Module):
         mask = self.attn_mask[: t * self.layout.per_step, : t * self.layout.per_step]
         y = self.backbone(x.flatten(1, 2), mask).view(b, t, self.layout.per_step, -1)  # (b, T, per_step, D)
         return WindowOutputs(affordance=y[:, :, self.layout.affordance_slice], action=y[:, :, self.layout.action_slice])
+
+    def window(self, text_emb: torch.Tensor, state: torch.Tensor, feats: torch.Tensor) -> WindowOutputs:
+        """A whole window from scratch: text_emb (b, T, Dt), state (b, T, 7), ViT features (b, T, C, 1+P, Dv).
+
+        (`palm.policy` does the same from its per-frame cache: each frame's tokens are made once.)
+        """
+        text_tok = self.text_token(text_emb)  # (b, T, D)
+        state_tok = self.state_token(state)  # (b, T, D)
+        frame_tok = self.frame_tokens(feats, self.step_condition(text_tok, state_tok))  # (b, T, Nf, D)
+        return self.run_window(text_tok, state_tok, frame_tok)
 
     def stage_logits(self, affordance: torch.Tensor) -> torch.Tensor:
         return self.stage_head(affordance.flatten(-2))  # (..., 4q, D) -> (..., max_stages)
@@ -177,7 +207,7 @@ class PALM(nn.Module):
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """One training loss over every valid step of the window.
 
-        batch: text_emb (b, Dt); state (b, T, 7); valid (b, T); actions (b, T, chunk, 7);
+        batch: text_emb (b, T, Dt) or (b, Dt); state (b, T, 7); valid (b, T); actions (b, T, chunk, 7);
         progress (b, T, chunk); stage (b, T); either images (b, T, C, H, W, 3) uint8 or
         vision_feats (b, T, C, 1 + P, Dv). Optional targets at t+n: global_mask, local_heatmap,
         dynamic_mask (b, T, C, S, S); spatial_points (b, T, C, Pt, 2) + spatial_valid;
@@ -189,9 +219,8 @@ class PALM(nn.Module):
         w = self.cfg.loss
         feats = self.window_features(batch, "vision_feats", "images")  # (b, T, C, 1+P, Dv)
         b, t = batch["state"].shape[:2]
-        frame_tok = self.frame_tokens(feats)  # (b, T, Nf, D)
-        text_tok = self.text_token(batch["text_emb"])[:, None].expand(b, t, -1)
-        out = self.run_window(text_tok, self.state_token(batch["state"]), frame_tok)
+        text_emb = batch["text_emb"]  # (b, T, Dt): each step's own instruction; (b, Dt): one for the window
+        out = self.window(text_emb if text_emb.dim() == 3 else text_emb[:, None].expand(b, t, -1), batch["state"], feats)
 
         valid = batch["valid"].reshape(-1).float()  # (b*T,)
         n_valid = valid.sum().clamp_min(1)
@@ -229,7 +258,7 @@ class PALM(nn.Module):
                 return (per_row.float() * head_valid).sum() / n_head
 
             def target(name: str) -> torch.Tensor:
-                return batch[name][:, steps].flatten(0, 1)
+                return window_steps(batch[name], steps).flatten(0, 1)
 
             group = {name: out.group(i, q)[:, steps].flatten(0, 1) for i, name in enumerate(GROUPS)}  # (b*T', q, D)
             patches = feats[:, steps, :, 1:].flatten(0, 1)  # (b*T', C, P, Dv): the frame's frozen patch tokens

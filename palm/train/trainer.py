@@ -2,6 +2,10 @@
 
 One process or many under `torchrun` (DDP; gloo on CPU, NCCL on GPU). Batches are a pure
 function of (seed, step, rank), so a resumed run sees exactly the batches it would have seen.
+Windows are gathered from the flat training arrays (`palm.data.arrays`) and the memory-mapped
+feature cache in a few vectorized reads, one batch ahead of the model. With `val_episodes` the
+dataset's last episodes are held out and scored open loop every `val_every` steps (reach
+direction, gripper timing, progress); the best checkpoint is kept in `out/best`.
 """
 
 from __future__ import annotations
@@ -11,28 +15,32 @@ import json
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 import torch.distributed as dist
+import torch.nn.functional as F
 from safetensors.torch import load_file
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from palm.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from palm.config import PALMConfig, preset
+from palm.data.arrays import TrainingArrays
 from palm.data.format import EpisodeDataset
-from palm.data.sampler import WindowSampler
-from palm.data.torch_dataset import WindowDataset
 from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
 from palm.train.config import TrainConfig
 
 STATE_FILE = "train_state.pt"
-FINETUNE_TARGETS = ("global_mask", "local_heatmap", "spatial_points", "spatial_valid", "dynamic_mask", "future_frame")
+BEST_DIR = "best"
+FINETUNE_TARGETS = ("global_mask", "local_heatmap", "spatial_points", "spatial_valid", "dynamic_mask")
+EXPENSIVE_TARGETS = ("local_heatmap", "dynamic_mask")  # the transformer heads: every `heads_every`-th step
+MAX_POINTS = 8  # spatial placement points per camera in a batch
 
 
 def deep_merge(base: dict, over: dict) -> dict:
@@ -83,6 +91,7 @@ class FeatureCache:
     """Frozen-encoder features of every frame of a dataset, computed once, memory-mapped from disk."""
 
     def __init__(self, model: PALM, ds: EpisodeDataset, cameras: list[str], directory: Path, key: str, bf16: bool, rank: int = 0):
+        directory.mkdir(parents=True, exist_ok=True)
         self.offsets = np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64)
         c, n, d = len(cameras), model.cfg.vision.num_patches + 1, model.cfg.vision.width
         path = directory / f"features-{key}.npy"
@@ -106,8 +115,11 @@ class FeatureCache:
 
     def lookup(self, episode: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
         """episode (b,), frame_index (b, T) -> features (b, T, C, 1 + P, Dv) float32."""
-        rows = (torch.as_tensor(self.offsets)[episode][:, None] + frame_index).numpy()
-        return torch.from_numpy(self.store[rows.reshape(-1)].astype(np.float32)).view(*rows.shape, *self.store.shape[1:])
+        rows = (np.asarray(self.offsets)[np.asarray(episode)][:, None] + np.asarray(frame_index)).reshape(-1)
+        order = np.argsort(rows, kind="stable")  # read the memmap in file order, then put rows back
+        feats = np.empty((len(rows), *self.store.shape[1:]), np.float32)
+        feats[order] = self.store[rows[order]]
+        return torch.from_numpy(feats).view(*np.shape(frame_index), *self.store.shape[1:])
 
 
 class Trainer:
@@ -139,13 +151,25 @@ class Trainer:
         self.model.to(self.device)
         self.text = build_text_encoder(self.mcfg.text)
 
-        sampler = WindowSampler(self.ds, history=self.mcfg.history, chunk=self.mcfg.chunk, map_size=self.mcfg.affordance.map_size,
-                                cameras=self.mcfg.cameras, load_images=not cfg.cache_features, instruction_mode=cfg.instruction_mode)
-        self.windows = WindowDataset(sampler)
+        cache_dir = Path(cfg.cache_dir) if cfg.cache_dir else self.out
+        if cfg.val_episodes >= len(self.ds):
+            raise ValueError(f"val_episodes: {cfg.val_episodes} leaves no training episode (the dataset has {len(self.ds)})")
+        arrays = dict(cameras=self.mcfg.cameras, map_size=self.mcfg.affordance.map_size, max_points=MAX_POINTS, workers=cfg.workers)
+        if self.rank == 0:
+            TrainingArrays(self.ds, cache_dir, **arrays)  # built once, by one process
+        if dist.is_initialized():
+            dist.barrier()
+        self.arrays = TrainingArrays(self.ds, cache_dir, **arrays, progress=False)
+        first_val = int(self.arrays.offsets[len(self.ds) - cfg.val_episodes])
+        self.train_rows = np.arange(first_val)  # episodes are contiguous rows: the last ones are held out
+        self.val_rows = np.arange(first_val, len(self.arrays))
+        self.text_table = torch.stack([self.text.embed(t) for t in self.arrays.texts]).float()  # (K, Dt), one per distinct instruction
         self.features = None
         if cfg.cache_features:
             key = hashlib.sha256(json.dumps([str(Path(cfg.data).resolve()), self._vision_hash()]).encode()).hexdigest()[:16]
-            self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, self.out, key, cfg.bf16, self.rank)
+            self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, key, cfg.bf16, self.rank)
+        kept = self.out / BEST_DIR / "validation.json"
+        self.best_score = json.loads(kept.read_text())["score"] if kept.is_file() else -math.inf  # survives a resume
 
         decay = [p for p in self.model.trainable_parameters() if p.dim() >= 2]
         no_decay = [p for p in self.model.trainable_parameters() if p.dim() < 2]
@@ -172,29 +196,44 @@ class Trainer:
         return c.min_lr_ratio + (1 - c.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
 
     # batches ------------------------------------------------------------------------------------
-    def to_model_batch(self, raw: dict[str, Any]) -> dict[str, torch.Tensor]:
-        dev = self.device
+    def model_batch(self, rows: np.ndarray, with_heads: bool = True) -> dict[str, torch.Tensor]:
+        """The windows ending at dataset rows `rows` (b,), as the model's batch (see `PALM.loss`)."""
+        m = self.mcfg
+        finetune = self.cfg.stage == "finetune"
+        raw = self.arrays.batch(rows, m.history, m.history_stride, m.chunk, self.cfg.instruction_mode)
         b: dict[str, torch.Tensor] = {
-            "text_emb": torch.stack([self.text.embed(s) for s in raw["instruction"]]),
-            "state": raw["state"], "valid": raw["valid"], "actions": raw["actions"],
-            "progress": raw["progress"], "stage": raw["stage"],
+            "text_emb": self.text_table[torch.from_numpy(raw["text_id"])],  # (b, T, Dt): each step's own instruction
+            **{k: torch.from_numpy(np.ascontiguousarray(raw[k])) for k in ("state", "valid", "actions", "progress", "stage")},
         }
         if self.features is not None:
-            b["vision_feats"] = self.features.lookup(raw["episode"], raw["frame_index"])
+            b["vision_feats"] = self.features.lookup(raw["episode"], raw["frame_index"])  # (b, T, C, 1+P, Dv)
         else:
-            b["images"] = torch.stack([raw["images"][c] for c in self.mcfg.cameras], dim=2)  # (b, T, C, H, W, 3)
-        b["future_frame"] = raw["future_frame"].float() / 255.0
-        if self.cfg.stage == "finetune":
-            for k in FINETUNE_TARGETS[:-1]:
-                b[k] = raw[k]
-        return {k: v.to(dev) for k, v in b.items()}
+            b["images"] = torch.from_numpy(self._window_images(raw["episode"], raw["frame_index"]))  # (b, T, C, H, W, 3)
+        if not finetune or with_heads:  # the future frame feeds the Dynamic head (finetune) or the frame head (pretrain)
+            b["future_frame"] = torch.from_numpy(raw["future_frame"]).float() / 255.0
+        if finetune:
+            for k in FINETUNE_TARGETS:
+                if with_heads or k not in EXPENSIVE_TARGETS:
+                    b[k] = torch.from_numpy(np.asarray(raw[k]))
+        return {k: v.to(self.device) for k, v in b.items()}
 
-    def loader(self) -> torch.utils.data.DataLoader:
-        plan = BatchPlan(len(self.windows), self.cfg.batch_size, self.cfg.steps, self.cfg.seed, self.step, self.rank, self.world)
-        # its own generator: creating the iterator must not consume the global RNG (resume exactness)
-        return torch.utils.data.DataLoader(self.windows, batch_sampler=plan, num_workers=self.cfg.workers,
-                                           generator=torch.Generator().manual_seed(self.cfg.seed + self.step),
-                                           prefetch_factor=4 if self.cfg.workers else None)
+    def _window_images(self, episode: np.ndarray, frame_index: np.ndarray) -> np.ndarray:
+        """uint8 (b, T, C, H, W, 3) read from the episode files (training without the feature cache)."""
+        return np.stack([np.stack([self.ds.episode(int(e)).images(c, fi) for c in self.mcfg.cameras], axis=1)
+                         for e, fi in zip(episode, frame_index)])
+
+    def batches(self):
+        """Batches from `self.step` on; the next one is gathered while the model works on this one."""
+        plan = BatchPlan(len(self.train_rows), self.cfg.batch_size, self.cfg.steps, self.cfg.seed, self.step, self.rank, self.world)
+        with ThreadPoolExecutor(1) as pool:
+            pending = None
+            for step, positions in zip(range(self.step, self.cfg.steps), plan):
+                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0)
+                if pending is not None:
+                    yield pending.result()
+                pending = job
+            if pending is not None:
+                yield pending.result()
 
     # checkpoints --------------------------------------------------------------------------------
     def save(self) -> Path:
@@ -222,6 +261,49 @@ class Trainer:
         if self.rank == 0:
             print(f"resumed from {self.ckpt_dir} at step {self.step}")
 
+    # open-loop validation -----------------------------------------------------------------------
+    def validate(self) -> dict[str, float]:
+        """What the served policy answers on a fixed set of held-out windows, against the expert.
+
+        reach_cos: cosine of the chunk's summed xy motion with the expert's (windows where the
+        expert moves); gripper_acc: open/closed agreement of every chunk step; progress_mae and
+        stage_acc at the newest step. The DiT samples from fixed noise, as the server would.
+        """
+        n = min(self.cfg.val_windows, len(self.val_rows))
+        rows = self.val_rows[np.linspace(0, len(self.val_rows) - 1, n).astype(np.int64)]
+        batch = self.model_batch(rows, with_heads=False)
+        m, was_training = self.model, self.model.training
+        m.eval()
+        with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
+            feats = batch["vision_feats"] if "vision_feats" in batch else m.vision_features(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
+            out = m.window(batch["text_emb"], batch["state"], feats)
+            noise = torch.randn(n, m.cfg.chunk, m.y_dim, generator=torch.Generator().manual_seed(self.cfg.seed)).to(self.device)
+            pred = m.sample_chunk(out, noise)
+        m.train(was_training)
+        expert = batch["actions"][:, -1].float()  # (n, chunk, 7)
+        actions = pred["actions"].float()
+        motion, expert_motion = actions[..., :2].sum(1), expert[..., :2].sum(1)  # (n, 2)
+        moving = expert_motion.norm(dim=-1) > 1e-3
+        g = m.cfg.pose_dim  # the gripper entry
+        figures = {
+            "reach_cos": float(F.cosine_similarity(motion[moving], expert_motion[moving], dim=-1).mean()) if moving.any() else float("nan"),
+            "gripper_acc": float(((actions[..., g] > 0.5) == (expert[..., g] > 0.5)).float().mean()),
+            "stage_acc": float((pred["stage"] == batch["stage"][:, -1]).float().mean()),
+        }
+        if m.cfg.predict_progress:
+            figures["progress_mae"] = float((pred["progress"].float() - batch["progress"][:, -1].float()).abs().mean())
+        return figures
+
+    def _keep_if_best(self, figures: dict[str, float]) -> bool:
+        score = figures["reach_cos"] + figures["gripper_acc"] - figures.get("progress_mae", 0.0)
+        if not score > self.best_score:
+            return False
+        self.best_score = score
+        best = self.out / BEST_DIR
+        save_checkpoint(self.model, best, self.text, train_config=self.cfg.model_dump(), vision_source=self.vision_source)
+        (best / "validation.json").write_text(json.dumps({"step": self.step, "score": score, **figures}, indent=1))
+        return True
+
     # the loop -----------------------------------------------------------------------------------
     def fit(self) -> list[dict[str, float]]:
         cfg = self.cfg
@@ -234,8 +316,7 @@ class Trainer:
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"palm-train {cfg.stage}", unit="step", disable=self.rank != 0)
         start, seen = time.time(), 0
         self.model.train()
-        for raw in self.loader():
-            batch = self.to_model_batch(raw)
+        for batch in self.batches():
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 loss, info = self.net(batch)
             self.opt.zero_grad(set_to_none=True)
@@ -254,6 +335,13 @@ class Trainer:
             bar.set_postfix({k: f"{info[k]:.3f}" for k in info if k not in ("lr", "grad_norm", "stage_acc")} | {"samples/s": f"{seen / (time.time() - start):.1f}"})
             if self.step % cfg.save_every == 0 or self.step == cfg.steps:
                 self.save()
+            if self.rank == 0 and cfg.val_every and cfg.val_episodes and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
+                figures = self.validate()
+                best = self._keep_if_best(figures)
+                if writer:
+                    for k, v in figures.items():
+                        writer.add_scalar(f"val/{k}", v, self.step)
+                tqdm.write(f"step {self.step} held-out " + " ".join(f"{k}={v:.3f}" for k, v in figures.items()) + ("  (best: saved to out/best)" if best else ""))
         bar.close()
         if writer:
             writer.close()

@@ -68,7 +68,8 @@ class ServerConfig(BaseModel):
     max_subtasks: int = Field(32, ge=1, description="most subtask instructions in one Reset")
     # subtask tracking
     progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask")
-    min_subtask_steps: int = Field(1, ge=1, description="Acts an episode spends in a subtask before it may advance")
+    min_subtask_steps: int = Field(3, ge=1, le=1000, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
+    progress_confirm_acts: int = Field(2, ge=1, le=100, description="consecutive Acts whose progress is >= phi that complete a subtask (one confident Act is not enough)")
     # running as one replica of many
     replica_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_:-]{1,64}$", description="this replica's name, "
                                    "the prefix of the episode ids it makes (default: host name and port)")

@@ -160,6 +160,7 @@ class PolicyCore:
             "max_batch": int(c.max_batch), "max_message_bytes": int(c.max_message_bytes),
             "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(c.min_subtask_steps),
             "state_min": [float(v) for v in self.state_min], "state_max": [float(v) for v in self.state_max],
+            "history_stride": int(s.history_stride), "progress_confirm_acts": int(c.progress_confirm_acts),
         }
 
     def get_metadata(self, request: dict | None = None) -> Future:
@@ -198,7 +199,8 @@ class PolicyCore:
             episode_id = self.store.reserve(request.get("episode_id"), credential)
         except PolicyError as err:
             return _failed(err)
-        tracker = SubtaskTracker(count, self.config.progress_threshold, self.config.min_subtask_steps, subtasks)
+        tracker = SubtaskTracker(count, self.config.progress_threshold, self.config.min_subtask_steps, subtasks,
+                                 confirm_acts=self.config.progress_confirm_acts)
         first = tracker.instruction(instruction)
         out: Future = Future()
 

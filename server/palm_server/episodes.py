@@ -45,20 +45,24 @@ class SubtaskTracker:
     """Advances the subtask index from the policy's progress signal.
 
     Rule: after each Act, with p = progress[0] (the predicted progress at the current step), the
-    subtask completes when p >= `threshold` and the episode has spent at least `min_steps` Acts in
-    it (a minimum dwell, so a progress value carried over from the previous subtask cannot skip one).
-    Completing subtask i makes i+1 active and, where subtask instructions were given, switches the
-    policy to instruction i+1. Completing the last one sets `episode_done`; `index` then equals
-    `count` and the instruction is empty. Acts after that are still served (the policy keeps the
-    last instruction) and keep `episode_done` set; stopping is the client's decision.
+    subtask completes when p >= `threshold` on `confirm_acts` consecutive Acts and the episode has
+    spent at least `min_steps` Acts in it (a minimum dwell, so a progress value carried over from
+    the previous subtask cannot skip one; the confirmation, so one confident but wrong Act cannot
+    switch ahead). A non-finite p never counts. Completing subtask i makes i+1 active and, where
+    subtask instructions were given, switches the policy to instruction i+1. Completing the last
+    one sets `episode_done`; `index` then equals `count` and the instruction is empty. Acts after
+    that are still served (the policy keeps the last instruction) and keep `episode_done` set;
+    stopping is the client's decision.
     """
 
     count: int
     threshold: float = 0.9
     min_steps: int = 1
     instructions: list[str] = field(default_factory=list)  # empty: one instruction for every subtask
+    confirm_acts: int = 1
     index: int = 0
     steps_in_subtask: int = 0
+    acts_above: int = 0  # consecutive Acts of this subtask with p >= threshold
 
     @property
     def done(self) -> bool:
@@ -73,11 +77,14 @@ class SubtaskTracker:
         if self.done:
             return TrackerUpdate(False, True, None)
         self.steps_in_subtask += 1
+        p = np.float32(progress[0])
         # compared in float32, the dtype of the progress: float32(0.9) < 0.9 in float64; NaN never completes
-        if self.steps_in_subtask < self.min_steps or not np.float32(progress[0]) >= np.float32(self.threshold):
+        self.acts_above = self.acts_above + 1 if np.isfinite(p) and p >= np.float32(self.threshold) else 0
+        if self.steps_in_subtask < self.min_steps or self.acts_above < self.confirm_acts:
             return TrackerUpdate(False, False, None)
         self.index += 1
         self.steps_in_subtask = 0
+        self.acts_above = 0
         switch = self.instructions[self.index] if self.instructions and not self.done else None
         return TrackerUpdate(True, self.done, switch)
 

@@ -1,5 +1,7 @@
 """ChunkExecutor against a real server: chunk and step replanning, temporal ensembling, run()."""
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,25 @@ def client(policy):
             yield c
 
 
+@contextlib.contextmanager
+def _client_of_a_model_with_stride(stride: int):
+    """A server whose model was trained with observations `stride` ticks apart (Metadata.history_stride)."""
+    from palm.config import preset
+    from palm.policy import PALMPolicy
+    from palm_server.testing import running_server
+
+    policy = PALMPolicy.random_init("tiny", seed=0, config=preset("tiny").model_copy(update={"history_stride": stride}))
+    with running_server(policy, ws_port=0) as srv, PolicyClient.connect(srv.urls["zmq"]) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def client_stride1():
+    """replan='step' is allowed for a model trained on consecutive ticks."""
+    with _client_of_a_model_with_stride(1) as c:
+        yield c
+
+
 def _obs(i):
     rng = np.random.default_rng(i)
     return ({"base": rng.integers(0, 256, (128, 128, 3), dtype=np.uint8),
@@ -44,7 +65,27 @@ def test_replan_every_chunk_plays_each_chunk_in_order(client):
     assert ex.control_hz == client.metadata["control_hz"]
 
 
-def test_replan_every_step_plays_the_newest_first_action(client):
+def test_chunk_replanning_follows_the_models_history_stride():
+    with _client_of_a_model_with_stride(2) as c:
+        assert c.metadata["history_stride"] == 2
+        ex = ChunkExecutor(c.reset("put the grape in the white bowl", seed=4), replan="chunk")
+        chunks, played = [], []
+        for tick in range(6):
+            played.append(ex.step(*_obs(tick)))
+            if tick % 2 == 0:
+                chunks.append(ex.last.actions)
+        assert ex.acts == 3  # one Act (one history observation) every 2 ticks, as in training
+        np.testing.assert_array_equal(np.stack(played), np.concatenate([a[:2] for a in chunks]))
+
+
+def test_step_replanning_is_refused_for_a_strided_model(client):
+    assert client.metadata["history_stride"] == 3
+    with pytest.raises(ValueError, match="history_stride"):
+        ChunkExecutor(client.reset("put the grape in the white bowl", seed=2), replan="step")
+
+
+def test_replan_every_step_plays_the_newest_first_action(client_stride1):
+    client = client_stride1
     ex = ChunkExecutor(client.reset("put the grape in the white bowl", seed=2), replan="step")
     for tick in range(4):
         a = ex.step(*_obs(tick))
@@ -52,7 +93,8 @@ def test_replan_every_step_plays_the_newest_first_action(client):
     assert ex.acts == 4
 
 
-def test_temporal_ensembling_averages_overlapping_chunks(client):
+def test_temporal_ensembling_averages_overlapping_chunks(client_stride1):
+    client = client_stride1
     decay = 0.7
     ex = ChunkExecutor(client.reset("put the orange in the blue bowl", seed=3), replan="step", ensemble=True,
                        ensemble_decay=decay)
@@ -69,7 +111,7 @@ def test_temporal_ensembling_averages_overlapping_chunks(client):
 def test_run_at_the_control_rate_and_stop_when_done(policy):
     from palm_server.testing import running_server
 
-    with running_server(policy, progress_threshold=0.0, ws_port=0) as srv:
+    with running_server(policy, progress_threshold=0.0, min_subtask_steps=1, progress_confirm_acts=1, ws_port=0) as srv:
         with PolicyClient.connect(srv.urls["grpc"]) as c:
             applied = []
             ex = ChunkExecutor(c.reset("put the fruits away", num_subtasks=2), control_hz=200)

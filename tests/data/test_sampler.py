@@ -122,6 +122,21 @@ def test_instruction_modes(ds):
     assert WindowSampler(ds, instruction_mode="task")[8]["instruction"] == "put the fruit away"
 
 
+def test_window_steps_are_stride_apart_with_the_left_pad(ds):
+    x = WindowSampler(ds, stride=3)[8]  # t = 8 of episode 0: steps -10, -7, -4, -1, 2, 5, 8
+    np.testing.assert_array_equal(x["frame_index"], [0, 0, 0, 0, 2, 5, 8])
+    np.testing.assert_array_equal(x["valid"], [False] * 4 + [True] * 3)
+    np.testing.assert_array_equal(x["state"][:, 0], [0, 0, 0, 0, 2, 5, 8])
+    # each step's action chunk starts at that step: with stride = chunk they tile the window's span
+    np.testing.assert_array_equal(x["actions"][4:, :, 0], [[2, 3, 4], [5, 6, 7], [8, 9, 0]])  # past the end: no motion
+
+
+def test_each_window_step_carries_its_own_subtask_instruction(ds):
+    x = WindowSampler(ds)[8]  # steps 2..8; the subtask changes at step 5
+    assert x["step_instructions"] == ("pick the fruit",) * 3 + ("place the fruit",) * 4
+    assert WindowSampler(ds, instruction_mode="task")[8]["step_instructions"] == ("put the fruit away",) * 7
+
+
 def test_no_images_and_resize(ds):
     assert "images" not in WindowSampler(ds, load_images=False)[3]
     assert WindowSampler(ds, image_size=8)[3]["images"]["base"].shape == (7, 8, 8, 3)

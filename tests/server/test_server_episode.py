@@ -104,7 +104,7 @@ def test_client_timeout_retries_with_same_seq(policy, make_obs):
 def test_subtasks_switch_and_episode_done(policy, make_obs):
     """phi = 0 completes a subtask on every Act: instructions switch in order, then the episode is done."""
     subtasks = ["pick up the pineapple", "place it on the white plate", "pick up the grape"]
-    with running_server(policy, progress_threshold=0.0) as server:
+    with running_server(policy, progress_threshold=0.0, min_subtask_steps=1, progress_confirm_acts=1) as server:
         client = PolicyClient.connect(server.urls["grpc"])
         ep = client.reset("put the fruits away", subtasks=subtasks, seed=0)
         assert ep.subtask_count == 3 and ep.subtask_instruction == subtasks[0]

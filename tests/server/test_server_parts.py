@@ -36,6 +36,20 @@ def test_tracker_minimum_dwell_and_single_instruction():
     assert t.instruction("the task") == "the task" and t.index == 2
 
 
+def test_tracker_needs_consecutive_confident_acts():
+    t = SubtaskTracker(count=2, threshold=0.9, confirm_acts=2)
+    # one confident Act between unsure ones never switches; two in a row do
+    done = [t.update(_p(x)).subtask_done for x in (0.95, 0.3, 0.95, 0.5, 0.92, 0.97, 0.99)]
+    assert done == [False, False, False, False, False, True, False]
+    assert t.index == 1
+
+
+def test_tracker_nan_progress_never_completes():
+    t = SubtaskTracker(count=1, threshold=0.9)
+    assert [t.update(_p(float("nan"))).subtask_done for _ in range(5)] == [False] * 5
+    assert not t.done
+
+
 def test_tracker_uses_progress_at_the_current_step():
     t = SubtaskTracker(count=1, threshold=0.9)
     assert t.update(np.array([0.1, 0.95, 1.0], np.float32)).subtask_done is False

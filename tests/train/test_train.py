@@ -52,6 +52,19 @@ def test_resume_continues_from_the_same_step_with_the_same_loss(expert_dataset, 
         assert a["total"] == pytest.approx(b["total"], rel=1e-4)
 
 
+def test_held_out_validation_keeps_the_best_and_heads_run_every_nth_step(expert_dataset, tmp_path):
+    tr = Trainer(_config(expert_dataset, tmp_path / "v", steps=4, val_episodes=1, val_every=2, val_windows=16, heads_every=2))
+    assert len(tr.train_rows) + len(tr.val_rows) == len(tr.arrays) and tr.val_rows.min() > tr.train_rows.max()
+    hist = tr.fit()
+    assert ["local" in h for h in hist] == [False, True, False, True]  # the expensive heads on every 2nd step
+    assert all("global" in h for h in hist)
+    kept = json.loads((tmp_path / "v" / "best" / "validation.json").read_text())
+    assert kept["step"] in (2, 4) and -1 <= kept["reach_cos"] <= 1 and 0 <= kept["gripper_acc"] <= 1 and kept["progress_mae"] >= 0
+    assert (tmp_path / "v" / "best" / "model.safetensors").is_file()
+    with pytest.raises(ValueError, match="val_episodes"):
+        Trainer(_config(expert_dataset, tmp_path / "w", val_episodes=2))
+
+
 def test_ddp_two_gloo_processes(expert_dataset, tmp_path):
     cfg = tmp_path / "ddp.json"
     cfg.write_text(json.dumps({"data": str(expert_dataset), "out": str(tmp_path / "ddp"), "model": micro_model_for_images(128),

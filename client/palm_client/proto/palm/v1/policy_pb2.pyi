@@ -71,7 +71,7 @@ class GetMetadataRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "state_min", "state_max")
+    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -92,8 +92,10 @@ class Metadata(_message.Message):
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_INSTRUCTION_CHARS_FIELD_NUMBER: _ClassVar[int]
     MIN_SUBTASK_STEPS_FIELD_NUMBER: _ClassVar[int]
+    HISTORY_STRIDE_FIELD_NUMBER: _ClassVar[int]
     STATE_MIN_FIELD_NUMBER: _ClassVar[int]
     STATE_MAX_FIELD_NUMBER: _ClassVar[int]
+    PROGRESS_CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     server_version: str
     model_name: str
@@ -114,9 +116,11 @@ class Metadata(_message.Message):
     max_message_bytes: int
     max_instruction_chars: int
     min_subtask_steps: int
+    history_stride: int
     state_min: _containers.RepeatedScalarFieldContainer[float]
     state_max: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ...) -> None: ...
+    progress_confirm_acts: int
+    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("instruction", "subtasks", "episode_id", "seed", "num_subtasks")

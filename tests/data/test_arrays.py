@@ -1,0 +1,47 @@
+"""The fast path (`TrainingArrays`) gives the windows `WindowSampler` gives, for every rule."""
+
+import numpy as np
+import pytest
+
+from palm.data import EpisodeDataset, WindowSampler, write_dataset
+from palm.data.arrays import TARGETS, TrainingArrays
+
+
+@pytest.fixture
+def ds(tmp_path, episode_factory):
+    write_dataset(tmp_path / "data", [episode_factory(T=10), episode_factory(T=6, labels=False), episode_factory(T=23)])
+    return EpisodeDataset(tmp_path / "data")
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+@pytest.mark.parametrize("mode", ["subtask", "task"])
+def test_batches_equal_the_samplers_windows(ds, tmp_path, stride, mode):
+    arrays = TrainingArrays(ds, tmp_path / "cache", map_size=8, max_points=4, progress=False)
+    sampler = WindowSampler(ds, history=7, chunk=3, stride=stride, map_size=8, max_points=4, load_images=False, instruction_mode=mode)
+    index = np.array([0, 4, 9, 10, 15, 16, 30, 38, 2])  # starts, ends, pads, an unlabelled episode, repeats in any order
+    got = arrays.batch(index, history=7, stride=stride, chunk=3, instruction_mode=mode)
+    for row, i in enumerate(index):
+        want = sampler[int(i)]
+        for k in ("state", "valid", "actions", "progress", "stage", "frame_index", "future_index"):
+            np.testing.assert_array_equal(got[k][row], want[k], err_msg=k)
+        assert got["episode"][row] == want["episode"] and got["has_labels"][row] == want["has_labels"]
+        assert tuple(arrays.texts[j] for j in got["text_id"][row]) == want["step_instructions"]
+        for k in TARGETS:  # the newest step's targets (float16 storage)
+            assert got[k].shape[1] == 1
+            np.testing.assert_allclose(got[k][row, 0].astype(np.float32), want[k][-1].astype(np.float32), atol=1e-3, err_msg=k)
+
+
+def test_built_once_and_reopened(ds, tmp_path):
+    a = TrainingArrays(ds, tmp_path / "cache", map_size=8, max_points=4, progress=False)
+    stamp = (a.dir / "state.npy").stat().st_mtime_ns
+    b = TrainingArrays(ds, tmp_path / "cache", map_size=8, max_points=4, progress=False)
+    assert (b.dir / "state.npy").stat().st_mtime_ns == stamp and len(b) == 39
+    c = TrainingArrays(ds, tmp_path / "cache", map_size=4, max_points=4, progress=False)
+    assert c.dir != a.dir  # other sizes: other arrays
+
+
+def test_parallel_build_equals_serial(ds, tmp_path):
+    one = TrainingArrays(ds, tmp_path / "one", map_size=8, max_points=4, workers=1, progress=False)
+    two = TrainingArrays(ds, tmp_path / "two", map_size=8, max_points=4, workers=2, progress=False)
+    for k in TARGETS:
+        np.testing.assert_array_equal(np.asarray(one.a[k]), np.asarray(two.a[k]), err_msg=k)
