@@ -1,19 +1,27 @@
-# The recipe of the shipped checkpoint (palm/assets/checkpoints/fruit-tiny).
-data: data/fruit200
+# The recipe of the shipped checkpoint (palm/assets/checkpoints/fruit-tiny); README "The shipped checkpoint".
+# The frozen tiny encoder is the MAE-pretrained one shipped beside the checkpoint (palm-train mae, 800 steps):
+# more MAE steps did not improve a layout probe of its tokens (0.814 vs 0.81).
+data: data/fruit1000
 out: runs/fruit-tiny
+cache_dir: runs/cache           # frozen features + flat training arrays, shared with the ablation run
+vision_weights: palm/assets/checkpoints/fruit-tiny/vision_encoder.safetensors
 preset: tiny
 stage: finetune
 instruction_mode: subtask
-steps: 1200
-batch_size: 32
+steps: 3000
+batch_size: 64
 lr: 1.0e-3
 weight_decay: 1.0e-4
-warmup_steps: 100
+warmup_steps: 200
 grad_clip: 1.0
-bf16: true
+bf16: false                     # fp32 is faster than bf16 for the masked backbone on this CPU
 cache_features: true
-workers: 1
-save_every: 200
+workers: 2
+heads_every: 4                  # Local and Dynamic heads on every 4th step
+val_episodes: 40                # the dataset's last 40 episodes: held-out open-loop figures
+val_every: 250
+val_windows: 512
+save_every: 250
 seed: 0
 mae:
   steps: 800

@@ -22,7 +22,7 @@ for url in sys.argv[1:]:
     client = PolicyClient.connect(url, encoding="jpeg")
     assert client.health() == "SERVING"
     ep = client.reset("put the pineapple on the white plate", seed=1)
-    ex = ChunkExecutor(ep, replan="step", ensemble=True)
+    ex = ChunkExecutor(ep)
     for _ in range(4):
         ex.step({"base": np.zeros((64, 64, 3), np.uint8), "wrist": np.zeros((64, 64, 3), np.uint8)}, np.zeros(7))
     ep.end()

@@ -162,7 +162,7 @@ def test_watchdog_stops_the_arm_when_the_server_is_lost(tmp_path, palm_serve_fac
 
 def test_episode_ends_when_the_server_says_done(tmp_path, palm_serve_factory):
     """phi = 0: the first Act completes the only subtask; the driver plays that chunk out and ends."""
-    with palm_serve_factory("--progress-threshold", "0") as (_, urls):
+    with palm_serve_factory("--progress-threshold", "0", "--min-subtask-steps", "1", "--progress-confirm-acts", "1") as (_, urls):
         driver, api, client = make_driver(urls["grpc"], tmp_path)
         report = driver.run(INSTRUCTION, max_steps=50)
         client.close()
