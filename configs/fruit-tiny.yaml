@@ -8,13 +8,13 @@ vision_weights: palm/assets/checkpoints/fruit-tiny/vision_encoder.safetensors
 preset: tiny
 stage: finetune
 instruction_mode: subtask
-steps: 3000
+steps: 1500
 batch_size: 64
 lr: 1.0e-3
 weight_decay: 1.0e-4
-warmup_steps: 200
+warmup_steps: 100
 grad_clip: 1.0
-bf16: false                     # fp32 is faster than bf16 for the masked backbone on this CPU
+bf16: true                      # bf16 autocast: 2.8 s vs 3.3 s per 64 windows here (1 thread, heads every 4th step)
 cache_features: true
 workers: 2
 heads_every: 4                  # Local and Dynamic heads on every 4th step
