@@ -54,6 +54,7 @@ def _fill_episodes(root: str, directory: str, sampler_kwargs: dict, episodes: li
         for k in TARGETS:
             assert targets[k].shape[1:] == shapes[k], (k, targets[k].shape)
             stores[k][lo : lo + f.num_steps] = targets[k].astype(TARGET_DTYPES[k])
+        sampler.ds.release(e)
     for v in stores.values():
         v.flush()
     sampler.ds.close()
@@ -107,6 +108,7 @@ class TrainingArrays:
             cols["subtask_text"].append(np.array([texts.setdefault(f.subtask_instruction(t), len(texts)) for t in range(f.num_steps)], np.int64))
             task_text.append(texts.setdefault(f.instruction, len(texts)))
             has_labels.append(bool(f.has_labels))
+            self.ds.release(e)
         for k, v in cols.items():
             np.save(self.dir / f"{k}.npy", np.concatenate(v))
         shapes = _target_shapes(len(self.cameras), self.map_size, self.max_points)

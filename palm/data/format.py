@@ -368,6 +368,13 @@ class EpisodeDataset:
             f.close()
         self._open.clear()
 
+    def release(self, i: int) -> None:
+        """Close episode i's file (a pass over every episode must not hold them all open: each
+        open file keeps HDF5 chunk caches, gigabytes over a thousand episodes)."""
+        f = self._open.pop(i, None)
+        if f is not None:
+            f.close()
+
     def __getstate__(self) -> dict[str, Any]:  # pickling for spawn workers: drop open handles
         d = dict(self.__dict__)
         d["_open"] = {}

@@ -106,6 +106,7 @@ class FeatureCache:
                     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                         feats = model.vision_features(torch.from_numpy(imgs))
                     store[self.offsets[e] + steps] = feats.float().numpy().astype(np.float16)
+                ds.release(e)
             store.flush()
             del store
             os.replace(tmp, path)
@@ -215,6 +216,8 @@ class Trainer:
             for k in FINETUNE_TARGETS:
                 if with_heads or k not in EXPENSIVE_TARGETS:
                     b[k] = torch.from_numpy(np.asarray(raw[k]))
+            if self.features is not None:  # the frame at t+n of the newest step: the Global head's object-feature target
+                b["future_vision_feats"] = self.features.lookup(raw["episode"], raw["future_index"][:, -1:])  # (b, 1, C, 1+P, Dv)
         return {k: v.to(self.device) for k, v in b.items()}
 
     def _window_images(self, episode: np.ndarray, frame_index: np.ndarray) -> np.ndarray:
