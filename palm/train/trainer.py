@@ -14,6 +14,9 @@ import hashlib
 import json
 import math
 import os
+import shutil
+import subprocess
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -307,6 +310,24 @@ class Trainer:
         (best / "validation.json").write_text(json.dumps({"step": self.step, "score": score, **figures}, indent=1))
         return True
 
+    def closed_loop(self) -> float:
+        """Avg. Len. of the checkpoint just saved on a few fixed seeds (palm-eval in its own process)."""
+        out = self.out / "closed-loop" / f"step-{self.step:06d}"
+        cmd = [sys.executable, "-m", "palm.eval.cli", "--ckpt", str(self.ckpt_dir), "--episodes", str(self.cfg.closed_loop_episodes),
+               "--seed", str(self.cfg.closed_loop_seed), "--out", str(out), "--quiet", "--plots", "0"]
+        if self.cfg.instruction_mode == "task" or not self.mcfg.predict_progress:
+            cmd.append("--no-progress")
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        summary = json.loads((out / "results.json").read_text())
+        avg_len = float(next(iter(summary["conditions"].values()))["avg_len"])
+        best = self.out / "best-closed-loop"
+        kept = best / "closed_loop.json"
+        if not kept.is_file() or avg_len > json.loads(kept.read_text())["avg_len"]:
+            shutil.copytree(self.ckpt_dir, best, dirs_exist_ok=True, ignore=shutil.ignore_patterns(STATE_FILE))
+            kept.write_text(json.dumps({"step": self.step, "avg_len": avg_len, "episodes": self.cfg.closed_loop_episodes,
+                                        "seed": self.cfg.closed_loop_seed}, indent=1))
+        return avg_len
+
     # the loop -----------------------------------------------------------------------------------
     def fit(self) -> list[dict[str, float]]:
         cfg = self.cfg
@@ -345,6 +366,13 @@ class Trainer:
                     for k, v in figures.items():
                         writer.add_scalar(f"val/{k}", v, self.step)
                 tqdm.write(f"step {self.step} held-out " + " ".join(f"{k}={v:.3f}" for k, v in figures.items()) + ("  (best: saved to out/best)" if best else ""))
+            if self.rank == 0 and cfg.closed_loop_every and self.step % cfg.closed_loop_every == 0:
+                if self.step % cfg.save_every != 0 and self.step != cfg.steps:
+                    self.save()
+                avg_len = self.closed_loop()
+                if writer:
+                    writer.add_scalar("closed_loop/avg_len", avg_len, self.step)
+                tqdm.write(f"step {self.step} closed loop: Avg. Len. {avg_len:.2f} on {cfg.closed_loop_episodes} fixed seeds")
         bar.close()
         if writer:
             writer.close()

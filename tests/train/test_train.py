@@ -65,6 +65,16 @@ def test_held_out_validation_keeps_the_best_and_heads_run_every_nth_step(expert_
         Trainer(_config(expert_dataset, tmp_path / "w", val_episodes=2))
 
 
+def test_closed_loop_evaluation_keeps_the_best_checkpoint(expert_dataset, tmp_path):
+    tr = Trainer(_config(expert_dataset, tmp_path / "c", steps=2, save_every=2, closed_loop_every=2, closed_loop_episodes=1))
+    tr.fit()
+    kept = json.loads((tmp_path / "c" / "best-closed-loop" / "closed_loop.json").read_text())
+    assert kept["step"] == 2 and 0 <= kept["avg_len"] <= 6 and kept["episodes"] == 1
+    assert (tmp_path / "c" / "closed-loop" / "step-000002" / "results.json").is_file()
+    assert (tmp_path / "c" / "best-closed-loop" / "model.safetensors").is_file()
+    assert not (tmp_path / "c" / "best-closed-loop" / "train_state.pt").exists()
+
+
 def test_ddp_two_gloo_processes(expert_dataset, tmp_path):
     cfg = tmp_path / "ddp.json"
     cfg.write_text(json.dumps({"data": str(expert_dataset), "out": str(tmp_path / "ddp"), "model": micro_model_for_images(128),
