@@ -8,7 +8,7 @@ vision_weights: palm/assets/checkpoints/fruit-tiny/vision_encoder.safetensors
 preset: tiny
 stage: finetune
 instruction_mode: subtask
-steps: 1500
+steps: 1200
 batch_size: 64
 lr: 1.0e-3
 weight_decay: 1.0e-4
@@ -19,9 +19,11 @@ cache_features: true
 workers: 2
 heads_every: 4                  # Local and Dynamic heads on every 4th step
 val_episodes: 40                # the dataset's last 40 episodes: held-out open-loop figures
-val_every: 250
+val_every: 200
 val_windows: 512
-save_every: 250
+closed_loop_every: 400            # palm-eval on 3 fixed seeds (100000-100002); best Avg. Len. in out/best-closed-loop
+closed_loop_episodes: 3
+save_every: 200
 seed: 0
 mae:
   steps: 800
