@@ -20,6 +20,8 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +35,29 @@ TARGET_DTYPES = {"global_mask": np.float16, "local_heatmap": np.float16, "dynami
                  "spatial_points": np.float32, "spatial_valid": np.bool_, "future_frame": np.uint8}
 STEP_ARRAYS = ("state", "action", "stage", "progress", "subtask_text")
 DONE_FILE = "arrays.json"
+
+
+def build_once(done: Path, build: Callable[[], None], poll_s: float = 2.0) -> None:
+    """Run `build` unless `done` exists. One process builds (it holds `done`.lock, with its pid);
+    another that finds the lock waits for `done`, or takes over when the builder is gone."""
+    lock = done.with_name(done.name + ".lock")
+    while not done.exists():
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                os.kill(int(lock.read_text() or 0), 0)  # the builder still runs: wait for it
+            except (ProcessLookupError, ValueError, FileNotFoundError):
+                lock.unlink(missing_ok=True)  # a builder that died: take over
+            time.sleep(poll_s)
+            continue
+        try:
+            os.write(fd, str(os.getpid()).encode())
+            if not done.exists():
+                build()
+        finally:
+            os.close(fd)
+            lock.unlink(missing_ok=True)
 
 
 def _target_shapes(cameras: int, map_size: int, max_points: int) -> dict[str, tuple[int, ...]]:
@@ -80,8 +105,8 @@ class TrainingArrays:
         key = hashlib.sha256(json.dumps([str(self.ds.root.resolve()), len(self.ds), self.cameras, self.map_size,
                                          self.max_points]).encode()).hexdigest()[:16]
         self.dir = Path(directory) / f"arrays-{key}"
-        if not (self.dir / DONE_FILE).is_file():
-            self._build(workers, progress)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        build_once(self.dir / DONE_FILE, lambda: self._build(workers, progress))
         meta = json.loads((self.dir / DONE_FILE).read_text())
         self.texts: list[str] = meta["texts"]
         self.task_text = np.asarray(meta["task_text"], np.int64)  # (E,) id of each episode's task instruction
@@ -94,7 +119,6 @@ class TrainingArrays:
 
     # ------------------------------------------------------------------------------------------
     def _build(self, workers: int, progress: bool) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
         n = len(self)
         texts: dict[str, int] = {}
         cols: dict[str, list[np.ndarray]] = {k: [] for k in STEP_ARRAYS}

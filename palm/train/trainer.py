@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from palm.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from palm.config import PALMConfig, preset
-from palm.data.arrays import TrainingArrays
+from palm.data.arrays import TrainingArrays, build_once
 from palm.data.format import EpisodeDataset
 from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
@@ -98,24 +98,28 @@ class FeatureCache:
         self.offsets = np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64)
         c, n, d = len(cameras), model.cfg.vision.num_patches + 1, model.cfg.vision.width
         path = directory / f"features-{key}.npy"
-        if rank == 0 and not path.exists():
-            tmp = path.with_suffix(".partial.npy")
-            store = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(int(self.offsets[-1]), c, n, d))
-            for e in tqdm(range(len(ds)), desc="caching frozen features", unit="episode"):
-                f = ds.episode(e)
-                for start in range(0, f.num_steps, 64):
-                    steps = np.arange(start, min(start + 64, f.num_steps))
-                    imgs = np.stack([f.images(cam, steps) for cam in cameras], axis=1)  # (s, C, H, W, 3)
-                    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                        feats = model.vision_features(torch.from_numpy(imgs))
-                    store[self.offsets[e] + steps] = feats.float().numpy().astype(np.float16)
-                ds.release(e)
-            store.flush()
-            del store
-            os.replace(tmp, path)
+        if rank == 0:  # once, by one process, even when two runs share the cache
+            build_once(path, lambda: self._build(model, ds, cameras, path, (c, n, d), bf16))
         if dist.is_initialized():
             dist.barrier()
         self.store = np.load(path, mmap_mode="r")
+
+    def _build(self, model: PALM, ds: EpisodeDataset, cameras: list[str], path: Path, shape: tuple[int, int, int], bf16: bool) -> None:
+        c, n, d = shape
+        tmp = path.with_suffix(".partial.npy")
+        store = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(int(self.offsets[-1]), c, n, d))
+        for e in tqdm(range(len(ds)), desc="caching frozen features", unit="episode"):
+            f = ds.episode(e)
+            for start in range(0, f.num_steps, 64):
+                steps = np.arange(start, min(start + 64, f.num_steps))
+                imgs = np.stack([f.images(cam, steps) for cam in cameras], axis=1)  # (s, C, H, W, 3)
+                with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    feats = model.vision_features(torch.from_numpy(imgs))
+                store[self.offsets[e] + steps] = feats.float().numpy().astype(np.float16)
+            ds.release(e)
+        store.flush()
+        del store
+        os.replace(tmp, path)
 
     def lookup(self, episode: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
         """episode (b,), frame_index (b, T) -> features (b, T, C, 1 + P, Dv) float32."""

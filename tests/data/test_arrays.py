@@ -45,3 +45,13 @@ def test_parallel_build_equals_serial(ds, tmp_path):
     two = TrainingArrays(ds, tmp_path / "two", map_size=8, max_points=4, workers=2, progress=False)
     for k in TARGETS:
         np.testing.assert_array_equal(np.asarray(one.a[k]), np.asarray(two.a[k]), err_msg=k)
+
+
+def test_build_once_builds_in_one_process_and_takes_over_a_dead_builders_lock(tmp_path):
+    from palm.data.arrays import build_once
+
+    done, calls = tmp_path / "x.npy", []
+    (tmp_path / "x.npy.lock").write_text("999999999")  # a builder that no longer exists
+    build_once(done, lambda: (calls.append(1), done.write_text("ok")), poll_s=0.01)
+    build_once(done, lambda: calls.append(2), poll_s=0.01)  # already built: nothing to do
+    assert calls == [1] and done.read_text() == "ok" and not (tmp_path / "x.npy.lock").exists()
