@@ -81,10 +81,9 @@ class EpisodeState:
 
     seed: int
     instruction: str
-    text_emb: torch.Tensor  # (Dt,) the current instruction's embedding (cached per instruction)
     frames: deque  # per step: frame tokens (Nf, D) when cached, raw images (C, H, W, 3) uint8 when not
     states: deque  # per step: state (7,) float32 tensor
-    texts: deque  # per step: the instruction embedding (Dt,) active when the observation arrived
+    step_instructions: deque  # per step: the instruction that was active when the observation arrived
     step_index: int = 0
 
 
@@ -161,13 +160,14 @@ class PALMPolicy:
     # episodes -------------------------------------------------------------------------------
     def new_episode(self, instruction: str, seed: int = 0) -> EpisodeState:
         h = self.cfg.history
-        return EpisodeState(seed=int(seed), instruction=instruction, text_emb=self.text_encoder.embed(instruction),
-                            frames=deque(maxlen=h), states=deque(maxlen=h), texts=deque(maxlen=h))
+        self.text_encoder.embed(instruction)  # encoded once here (cached), not in the model worker's step
+        return EpisodeState(seed=int(seed), instruction=instruction,
+                            frames=deque(maxlen=h), states=deque(maxlen=h), step_instructions=deque(maxlen=h))
 
     def set_instruction(self, ep: EpisodeState, instruction: str) -> None:
         """Switch the instruction (a new subtask); the frame history is kept."""
         ep.instruction = instruction
-        ep.text_emb = self.text_encoder.embed(instruction)
+        self.text_encoder.embed(instruction)
 
     # moving an episode to another server of the same checkpoint ----------------------------------
     def frame_shape(self) -> tuple[int, ...]:
@@ -186,7 +186,8 @@ class PALMPolicy:
         frames = frames.cpu().numpy() if not self.use_cache else frames.float().cpu().numpy()
         states = torch.stack(list(ep.states)).numpy() if ep.states else np.zeros((0, self.spec.state_dim), np.float32)
         return {"seed": ep.seed, "instruction": ep.instruction, "step_index": ep.step_index,
-                "frames": frames, "frames_dtype": kind, "states": states.astype(np.float32)}
+                "frames": frames, "frames_dtype": kind, "states": states.astype(np.float32),
+                "step_instructions": list(ep.step_instructions)}
 
     def import_state(self, exported: dict) -> EpisodeState:
         """An `export_state` dict -> a live EpisodeState; a wrong shape or dtype is a ValueError naming it."""
@@ -205,27 +206,30 @@ class PALMPolicy:
                              f"got {tuple(states.shape)} {states.dtype.name}")
         if self.use_cache and not np.isfinite(frames).all():
             raise ValueError("frames: expected finite values")
+        texts = list(exported.get("step_instructions") or [exported["instruction"]] * n)  # older exports: one for all
+        if len(texts) != n or not all(isinstance(t, str) and t for t in texts):
+            raise ValueError(f"step_instructions: expected {n} non-empty instructions (one per frame), got {len(texts)}")
         ep = self.new_episode(str(exported["instruction"]), int(exported["seed"]))
         ep.step_index = int(exported["step_index"])
         dtype = getattr(torch, exported["frames_dtype"])
-        for f, s in zip(frames, states):
+        for f, s, t in zip(frames, states, texts):
             ep.frames.append(torch.from_numpy(f.copy()).to(self.device, dtype))
             ep.states.append(torch.from_numpy(s.copy()))
+            ep.step_instructions.append(t)
         return ep
 
     @staticmethod
     def mark(ep: EpisodeState) -> tuple:
         """Where the episode stands (its history and step count; cheap: references, no copies of tensors)."""
-        return list(ep.frames), list(ep.states), ep.step_index
+        return list(ep.frames), list(ep.states), list(ep.step_instructions), ep.step_index
 
     @staticmethod
     def rewind(ep: EpisodeState, mark: tuple) -> None:
         """Undo the steps since `mark` (the server drops a step whose output was not finite)."""
-        frames, states, ep.step_index = mark
-        ep.frames.clear()
-        ep.frames.extend(frames)
-        ep.states.clear()
-        ep.states.extend(states)
+        frames, states, texts, ep.step_index = mark
+        for history, items in ((ep.frames, frames), (ep.states, states), (ep.step_instructions, texts)):
+            history.clear()
+            history.extend(items)
 
     def step(self, ep: EpisodeState, images: dict[str, np.ndarray], state: np.ndarray) -> StepResult:
         return self.step_batch([ep], [images], [state])[0]
@@ -269,9 +273,10 @@ class PALMPolicy:
         new_images = self._stack_images(images)  # (B, C, H, W, 3) uint8
         for ep, s in zip(eps, states):
             ep.states.append(torch.as_tensor(np.asarray(s, np.float32)))
-            ep.texts.append(ep.text_emb)
+            ep.step_instructions.append(ep.instruction)
         state = torch.stack([torch.stack(self._window(ep.states, h)) for ep in eps]).to(self.device)  # (B, T, 7)
-        text = torch.stack([torch.stack(self._window(ep.texts, h)) for ep in eps]).to(self.device)  # (B, T, Dt)
+        embed = self.text_encoder.embed  # cached per instruction
+        text = torch.stack([torch.stack([embed(t) for t in self._window(ep.step_instructions, h)]) for ep in eps]).to(self.device)  # (B, T, Dt)
         with self._autocast():
             text_tok = m.text_token(text)  # (B, T, D)
             state_tok = m.state_token(state)  # (B, T, D)

@@ -75,7 +75,7 @@ def _snapshot(core: PolicyCore, ep: Episode) -> dict[str, Any]:
            "replica_id": core.replica_id, "seed": int(ep.seed), "instruction": ep.instruction,
            "policy_instruction": state["instruction"], "step_index": int(state["step_index"]),
            "frames": codec.encode_tensor(state["frames"]), "frames_dtype": state["frames_dtype"],
-           "states": codec.encode_tensor(state["states"]), "tracker": tracker,
+           "states": codec.encode_tensor(state["states"]), "step_instructions": state["step_instructions"], "tracker": tracker,
            "last_seq": int(ep.last_seq), "steps": int(ep.steps)}
     if ep.last_response is not None:
         out["last_response"] = ep.last_response
@@ -103,7 +103,9 @@ def import_episode(core: PolicyCore, request: dict) -> Future:
         state = {"seed": int(request.get("seed", 0)), "instruction": policy_instruction,
                  "step_index": int(request.get("step_index", 0)), "frames_dtype": request.get("frames_dtype", ""),
                  "frames": codec.decode_tensor(request.get("frames") or {}, "frames"),
-                 "states": codec.decode_tensor(request.get("states") or {}, "states")}
+                 "states": codec.decode_tensor(request.get("states") or {}, "states"),
+                 "step_instructions": [core._check_text(t, f"step_instructions[{i}]")
+                                       for i, t in enumerate(list(request.get("step_instructions") or [])[: core.spec.history + 1])]}
         if not episode_id:
             raise InvalidArgument("episode_id: required (the id the episode had where it was exported)")
         episode_id = core.store.reserve(episode_id)
