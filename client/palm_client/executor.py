@@ -49,8 +49,8 @@ class ChunkExecutor:
         self.control_hz = float(control_hz or meta.get("control_hz") or 10.0)
         self.stride = int(meta.get("history_stride") or meta.get("chunk") or 1)  # ticks per Act with replan="chunk"
         if replan == "step" and self.stride > 1:
-            raise ValueError(f"replan: 'step' Acts every tick, but this model was trained on observations {self.stride} ticks "
-                             "apart (Metadata.history_stride): use replan='chunk'")
+            raise ValueError(f"replan: 'step' Acts every tick, but this model was trained on observations "
+                             f"{self.stride} ticks apart (Metadata.history_stride): use replan='chunk'")
         self.tick = 0
         self.acts = 0
         self.last = None  # the newest ActResult

@@ -31,8 +31,14 @@ from palm.data.format import EpisodeDataset
 from palm.data.sampler import InstructionMode, WindowSampler
 
 TARGETS = ("global_mask", "local_heatmap", "dynamic_mask", "spatial_points", "spatial_valid", "future_frame")
-TARGET_DTYPES = {"global_mask": np.float16, "local_heatmap": np.float16, "dynamic_mask": np.float16,
-                 "spatial_points": np.float32, "spatial_valid": np.bool_, "future_frame": np.uint8}
+TARGET_DTYPES = {
+    "global_mask": np.float16,
+    "local_heatmap": np.float16,
+    "dynamic_mask": np.float16,
+    "spatial_points": np.float32,
+    "spatial_valid": np.bool_,
+    "future_frame": np.uint8,
+}
 STEP_ARRAYS = ("state", "action", "stage", "progress", "subtask_text")
 DONE_FILE = "arrays.json"
 
@@ -62,11 +68,19 @@ def build_once(done: Path, build: Callable[[], None], poll_s: float = 2.0) -> No
 
 def _target_shapes(cameras: int, map_size: int, max_points: int) -> dict[str, tuple[int, ...]]:
     C, S, P = cameras, map_size, max_points
-    return {"global_mask": (C, S, S), "local_heatmap": (C, S, S), "dynamic_mask": (C, S, S),
-            "spatial_points": (C, P, 2), "spatial_valid": (C, P), "future_frame": (C, S, S, 3)}
+    return {
+        "global_mask": (C, S, S),
+        "local_heatmap": (C, S, S),
+        "dynamic_mask": (C, S, S),
+        "spatial_points": (C, P, 2),
+        "spatial_valid": (C, P),
+        "future_frame": (C, S, S, 3),
+    }
 
 
-def _fill_episodes(root: str, directory: str, sampler_kwargs: dict, episodes: list[int], offsets: list[int], n_rows: int) -> None:
+def _fill_episodes(
+    root: str, directory: str, sampler_kwargs: dict, episodes: list[int], offsets: list[int], n_rows: int
+) -> None:
     """Worker: the per-frame targets of `episodes`, written into the shared memmaps (disjoint rows)."""
     sampler = WindowSampler(EpisodeDataset(root), load_images=False, **sampler_kwargs)
     shapes = _target_shapes(len(sampler.cameras), sampler.map_size, sampler.max_points)
@@ -74,7 +88,9 @@ def _fill_episodes(root: str, directory: str, sampler_kwargs: dict, episodes: li
     for e in episodes:
         f = sampler.ds.episode(e)
         frames = np.arange(f.num_steps)
-        targets = sampler._targets(f, frames, {c: f.images(c, frames) for c in sampler.cameras})  # per frame j: labels of j
+        targets = sampler._targets(
+            f, frames, {c: f.images(c, frames) for c in sampler.cameras}
+        )  # per frame j: labels of j
         lo = offsets[e]
         for k in TARGETS:
             assert targets[k].shape[1:] == shapes[k], (k, targets[k].shape)
@@ -95,15 +111,26 @@ class TrainingArrays:
         workers: processes that build the target arrays the first time.
     """
 
-    def __init__(self, dataset: "EpisodeDataset | str | os.PathLike[str]", directory: "str | os.PathLike[str]",
-                 cameras: list[str] | None = None, map_size: int = 32, max_points: int = 8, workers: int = 1, progress: bool = True):
+    def __init__(
+        self,
+        dataset: "EpisodeDataset | str | os.PathLike[str]",
+        directory: "str | os.PathLike[str]",
+        cameras: list[str] | None = None,
+        map_size: int = 32,
+        max_points: int = 8,
+        workers: int = 1,
+        progress: bool = True,
+    ):
         self.ds = dataset if isinstance(dataset, EpisodeDataset) else EpisodeDataset(dataset)
         self.cameras = list(cameras) if cameras is not None else self.ds.cameras
         self.map_size, self.max_points = int(map_size), int(max_points)
         self.lengths = self.ds.lengths
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
-        key = hashlib.sha256(json.dumps([str(self.ds.root.resolve()), len(self.ds), self.cameras, self.map_size,
-                                         self.max_points]).encode()).hexdigest()[:16]
+        key = hashlib.sha256(
+            json.dumps(
+                [str(self.ds.root.resolve()), len(self.ds), self.cameras, self.map_size, self.max_points]
+            ).encode()
+        ).hexdigest()[:16]
         self.dir = Path(directory) / f"arrays-{key}"
         self.dir.mkdir(parents=True, exist_ok=True)
         build_once(self.dir / DONE_FILE, lambda: self._build(workers, progress))
@@ -129,7 +156,9 @@ class TrainingArrays:
             cols["action"].append(f.action.astype(np.float32))
             cols["stage"].append(f.stage.astype(np.int64))
             cols["progress"].append(f.progress.astype(np.float32))
-            cols["subtask_text"].append(np.array([texts.setdefault(f.subtask_instruction(t), len(texts)) for t in range(f.num_steps)], np.int64))
+            cols["subtask_text"].append(
+                np.array([texts.setdefault(f.subtask_instruction(t), len(texts)) for t in range(f.num_steps)], np.int64)
+            )
             task_text.append(texts.setdefault(f.instruction, len(texts)))
             has_labels.append(bool(f.has_labels))
             self.ds.release(e)
@@ -137,13 +166,18 @@ class TrainingArrays:
             np.save(self.dir / f"{k}.npy", np.concatenate(v))
         shapes = _target_shapes(len(self.cameras), self.map_size, self.max_points)
         for k in TARGETS:  # zeros: an episode without labels keeps zero targets, as the sampler's
-            np.lib.format.open_memmap(self.dir / f"{k}.partial.npy", mode="w+", dtype=TARGET_DTYPES[k], shape=(n, *shapes[k])).flush()
+            np.lib.format.open_memmap(
+                self.dir / f"{k}.partial.npy", mode="w+", dtype=TARGET_DTYPES[k], shape=(n, *shapes[k])
+            ).flush()
         kwargs = {"cameras": self.cameras, "map_size": self.map_size, "max_points": self.max_points}
         order = np.argsort(-self.lengths)  # longest first: balanced workers
-        parts = [[int(e) for e in order[w::max(1, workers)]] for w in range(max(1, workers))]
+        parts = [[int(e) for e in order[w :: max(1, workers)]] for w in range(max(1, workers))]
         args = [(str(self.ds.root), str(self.dir), kwargs, part, self.offsets.tolist(), n) for part in parts if part]
         if progress:
-            print(f"building training arrays for {len(self.ds)} episodes ({n} steps) in {self.dir} with {len(args)} workers", flush=True)
+            print(
+                f"building training arrays: {len(self.ds)} episodes ({n} steps), {len(args)} workers, in {self.dir}",
+                flush=True,
+            )
         if len(args) == 1:
             _fill_episodes(*args[0])
         else:
@@ -152,8 +186,11 @@ class TrainingArrays:
         for k in TARGETS:
             os.replace(self.dir / f"{k}.partial.npy", self.dir / f"{k}.npy")
         inv = sorted(texts, key=texts.get)
-        (self.dir / DONE_FILE).write_text(json.dumps({"texts": inv, "task_text": task_text, "has_labels": has_labels,
-                                                      "episodes": len(self.ds), "steps": n}))
+        (self.dir / DONE_FILE).write_text(
+            json.dumps(
+                {"texts": inv, "task_text": task_text, "has_labels": has_labels, "episodes": len(self.ds), "steps": n}
+            )
+        )
 
     # ------------------------------------------------------------------------------------------
     def locate(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,8 +199,15 @@ class TrainingArrays:
         e = np.searchsorted(self.offsets, index, side="right") - 1
         return e, index - self.offsets[e]
 
-    def batch(self, index: np.ndarray, history: int, stride: int, chunk: int,
-              instruction_mode: InstructionMode = "subtask", targets: bool = True) -> dict[str, Any]:
+    def batch(
+        self,
+        index: np.ndarray,
+        history: int,
+        stride: int,
+        chunk: int,
+        instruction_mode: InstructionMode = "subtask",
+        targets: bool = True,
+    ) -> dict[str, Any]:
         """The windows ending at global steps `index` (b,), stacked: the sampler's contract, vectorized.
 
         Returns numpy arrays: state (b, H, 7), valid (b, H), actions (b, H, n, 7), progress (b, H, n),
@@ -188,10 +232,22 @@ class TrainingArrays:
         stage = A["stage"][rows]  # (b, H)
         progress = A["progress"][ahead_rows]  # (b, H, n)
         progress[~inside | (A["stage"][ahead_rows] > stage[..., None])] = 1.0
-        text_id = A["subtask_text"][rows] if instruction_mode == "subtask" else np.repeat(self.task_text[e][:, None], H, axis=1)
+        text_id = (
+            A["subtask_text"][rows]
+            if instruction_mode == "subtask"
+            else np.repeat(self.task_text[e][:, None], H, axis=1)
+        )
         out: dict[str, Any] = {
-            "state": A["state"][rows], "valid": raw >= 0, "actions": actions, "progress": progress, "stage": stage,
-            "text_id": text_id, "episode": e, "frame_index": steps, "future_index": future, "has_labels": self.has_labels[e],
+            "state": A["state"][rows],
+            "valid": raw >= 0,
+            "actions": actions,
+            "progress": progress,
+            "stage": stage,
+            "text_id": text_id,
+            "episode": e,
+            "frame_index": steps,
+            "future_index": future,
+            "has_labels": self.has_labels[e],
         }
         if targets:
             frows = np.sort(lo[:, 0] + future[:, -1])  # sorted rows: a memmap reads them in one pass

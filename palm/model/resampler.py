@@ -45,7 +45,9 @@ class PerceiverResampler(nn.Module):
         latents = self.latents.expand(x.shape[0], -1, -1)  # (b, l, d)
         if self.cond_proj is not None:
             if cond is None:
-                raise ValueError("cond: this resampler is conditioned (resampler.conditioned); pass the step's condition")
+                raise ValueError(
+                    "cond: this resampler is conditioned (resampler.conditioned); pass the step's condition"
+                )
             latents = latents + self.cond_proj(cond.to(latents.dtype))[:, None]  # (b, l, d)
         for layer in self.layers:
             latents = layer(latents, x)

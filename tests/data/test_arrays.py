@@ -17,8 +17,12 @@ def ds(tmp_path, episode_factory):
 @pytest.mark.parametrize("mode", ["subtask", "task"])
 def test_batches_equal_the_samplers_windows(ds, tmp_path, stride, mode):
     arrays = TrainingArrays(ds, tmp_path / "cache", map_size=8, max_points=4, progress=False)
-    sampler = WindowSampler(ds, history=7, chunk=3, stride=stride, map_size=8, max_points=4, load_images=False, instruction_mode=mode)
-    index = np.array([0, 4, 9, 10, 15, 16, 30, 38, 2])  # starts, ends, pads, an unlabelled episode, repeats in any order
+    sampler = WindowSampler(
+        ds, history=7, chunk=3, stride=stride, map_size=8, max_points=4, load_images=False, instruction_mode=mode
+    )
+    index = np.array(
+        [0, 4, 9, 10, 15, 16, 30, 38, 2]
+    )  # starts, ends, pads, an unlabelled episode, repeats in any order
     got = arrays.batch(index, history=7, stride=stride, chunk=3, instruction_mode=mode)
     for row, i in enumerate(index):
         want = sampler[int(i)]
@@ -28,7 +32,9 @@ def test_batches_equal_the_samplers_windows(ds, tmp_path, stride, mode):
         assert tuple(arrays.texts[j] for j in got["text_id"][row]) == want["step_instructions"]
         for k in TARGETS:  # the newest step's targets (float16 storage)
             assert got[k].shape[1] == 1
-            np.testing.assert_allclose(got[k][row, 0].astype(np.float32), want[k][-1].astype(np.float32), atol=1e-3, err_msg=k)
+            np.testing.assert_allclose(
+                got[k][row, 0].astype(np.float32), want[k][-1].astype(np.float32), atol=1e-3, err_msg=k
+            )
 
 
 def test_built_once_and_reopened(ds, tmp_path):

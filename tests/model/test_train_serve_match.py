@@ -10,10 +10,10 @@ import torch
 
 from palm.config import ResamplerConfig
 from palm.model.diffusion import ChunkDiffusion
+from palm.model.palm import PALM
 from palm.model.text import HashTextEncoder
 from palm.policy import PALMPolicy
 from palm.testing import micro_config
-from palm.model.palm import PALM
 
 
 def _recorded_episode(cfg, ticks: int, seed: int = 0):
@@ -26,7 +26,9 @@ def _recorded_episode(cfg, ticks: int, seed: int = 0):
 
 def test_served_window_equals_the_training_window_across_a_subtask_switch():
     torch.manual_seed(0)
-    cfg = micro_config(history_stride=3, resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True))
+    cfg = micro_config(
+        history_stride=3, resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True)
+    )
     model = PALM(cfg, with_heads=False).eval()
     text = HashTextEncoder(cfg.text.dim)
     policy = PALMPolicy(model, text)
