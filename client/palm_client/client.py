@@ -9,6 +9,10 @@
 The client resizes each image to the size the server advertised, encodes it (raw, JPEG or PNG),
 numbers the steps (`seq`), times out, and retries a timed-out step with the same `seq` (the server
 answers a repeated seq from its store, so a retry never steps the model twice).
+
+Many replicas (README "Scaling out"): a URL that lists several ("grpc://h1:p1,h2:p2") or a
+`failover="recover"` gives a `palm_client.pool.ReplicaPool` with this same API. Every call of an
+episode names its replica (`x-palm-replica`), so one Envoy front can route it.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ class ActResult:
     rtt_ms: float = 0.0
     seq: int = 0
     episode_id: str = ""
+    recovered: bool = False      # answered on another replica after the episode's own was lost (pool)
 
     @classmethod
     def from_wire(cls, r: dict, rtt_ms: float) -> "ActResult":
@@ -63,6 +68,7 @@ class Episode:
         self.seed: int = int(reply["seed"])
         self.subtask_count: int = int(reply["subtask_count"])
         self.subtask_instruction: str = reply["subtask_instruction"]
+        self.replica_id: str = reply.get("replica_id", "")  # where the episode lives; its calls say so
         self.seq = 0
         self.last: ActResult | None = None
 
@@ -72,14 +78,17 @@ class Episode:
                    "observation": self.client.encode_observation(images, state)}
         if deadline_ms is not None:
             request["deadline_ms"] = int(deadline_ms)
-        result = self.client._act(request)
+        return self._send(request)
+
+    def _send(self, request: dict) -> ActResult:
+        result = self.client._act(request, route=self.replica_id)
         self.seq += 1
         self.last = result
         return result
 
     def end(self) -> int:
         """Free the server's state for this episode; returns the steps it served."""
-        return int(self.client._call("EndEpisode", {"episode_id": self.episode_id})["steps"])
+        return int(self.client._call("EndEpisode", {"episode_id": self.episode_id}, route=self.replica_id)["steps"])
 
     def __enter__(self) -> "Episode":
         return self
@@ -89,6 +98,16 @@ class Episode:
             self.end()
         except errors.PolicyError:
             pass
+
+
+def reset_params(instruction: str, subtasks: list[str] | None = None, seed: int | None = None,
+                 episode_id: str | None = None, num_subtasks: int | None = None) -> dict:
+    """The ResetRequest of `PolicyClient.reset`'s arguments (unset ones left out)."""
+    params: dict = {"instruction": instruction, "subtasks": list(subtasks or [])}
+    for key, value in (("seed", seed), ("episode_id", episode_id), ("num_subtasks", num_subtasks)):
+        if value is not None:
+            params[key] = value
+    return params
 
 
 class PolicyClient:
@@ -124,8 +143,15 @@ class PolicyClient:
         self.retried = 0  # steps re-sent after a timeout, over this client's life
 
     @classmethod
-    def connect(cls, url: str, wait_s: float = 0.0, **kwargs) -> "PolicyClient":
-        """Connect and fetch the metadata, retrying for up to `wait_s` while the server starts."""
+    def connect(cls, url: str, wait_s: float = 0.0, failover: str | None = None, **kwargs):
+        """Connect and fetch the metadata, retrying for up to `wait_s` while the server starts.
+
+        A URL of several replicas ("grpc://h1:p1,h2:p2", or one host name with several addresses),
+        or `failover` ("raise" or "recover"), gives a `ReplicaPool` (palm_client.pool) instead."""
+        from palm_client.pool import ReplicaPool, split_url  # the pool is built on this class
+
+        if failover is not None or len(split_url(url)) > 1:
+            return ReplicaPool.connect(url, wait_s, failover=failover or "raise", **kwargs)
         client = cls(url, **kwargs)
         end = time.monotonic() + wait_s
         while True:
@@ -154,14 +180,15 @@ class PolicyClient:
             raise errors.ProtocolError(f"encoding: the server accepts {m.get('image_encodings')}, not {self.encoding}")
 
     # ------------------------------------------------------------ calls
-    def _call(self, method: str, params: dict, timeout_s: float | None = None) -> dict:
-        return self.transport.call(method, params, self.timeout_s if timeout_s is None else timeout_s)
+    def _call(self, method: str, params: dict, timeout_s: float | None = None, route: str | None = None) -> dict:
+        """`route`: the replica that holds the episode (the `x-palm-replica` header a front routes on)."""
+        return self.transport.call(method, params, self.timeout_s if timeout_s is None else timeout_s, route=route)
 
-    def _act(self, request: dict) -> ActResult:
+    def _act(self, request: dict, route: str | None = None) -> ActResult:
         for attempt in range(self.retries + 1):
             t0 = time.perf_counter()
             try:
-                reply = self._call("Act", request)
+                reply = self._call("Act", request, route=route)
             except _RETRYABLE as err:
                 if attempt == self.retries:
                     raise
@@ -187,11 +214,7 @@ class PolicyClient:
               episode_id: str | None = None, num_subtasks: int | None = None) -> Episode:
         """Open an episode. `subtasks`: one instruction per subtask, switched as progress crosses the
         threshold; `num_subtasks`: how many subtasks one instruction covers (the server's default is 1)."""
-        params: dict = {"instruction": instruction, "subtasks": list(subtasks or [])}
-        for key, value in (("seed", seed), ("episode_id", episode_id), ("num_subtasks", num_subtasks)):
-            if value is not None:
-                params[key] = value
-        return Episode(self, self._call("Reset", params))
+        return Episode(self, self._call("Reset", reset_params(instruction, subtasks, seed, episode_id, num_subtasks)))
 
     def health(self) -> str:
         """"SERVING" once the server has warmed up, "NOT_SERVING" before (and while stopping)."""

@@ -77,6 +77,12 @@ class Unauthenticated(PolicyError):
     code = "UNAUTHENTICATED"
 
 
+class PermissionDenied(PolicyError):
+    """The caller may not do this: importing an episode exported by another credential."""
+
+    code = "PERMISSION_DENIED"
+
+
 class DeadlineExceeded(PolicyError):
     """The request's deadline passed before the model could serve it (or the client timed out)."""
 
@@ -102,7 +108,7 @@ class ProtocolError(PolicyError):
 
 
 _BY_CODE = {cls.code: cls for cls in (InvalidArgument, NotFound, FailedPrecondition, ResourceExhausted,
-                                       Unauthenticated, DeadlineExceeded, Unavailable, Internal)}
+                                       Unauthenticated, PermissionDenied, DeadlineExceeded, Unavailable, Internal)}
 
 
 def from_code(code: str, message: str) -> PolicyError:

@@ -100,6 +100,10 @@ def add_connection_args(parser: argparse.ArgumentParser) -> None:
                    "(.key file or z85 text)")
     g.add_argument("--curve-client-key", metavar="FILE", help="ZeroMQ over CURVE: this client's .key_secret file "
                    "(default: a throwaway key pair)")
+    many = parser.add_argument_group("many replicas (README \"Scaling out\")")
+    many.add_argument("--failover", choices=["raise", "recover"], default=None,
+                      help="when an episode's replica is lost: raise (the default: stop) or recover (re-open it on "
+                           "another replica of a --server list grpc://H1:P1,H2:P2, or through an Envoy front)")
 
 
 def security_from_args(args: argparse.Namespace) -> ClientSecurity:
@@ -136,4 +140,6 @@ def connect_from_args(args: argparse.Namespace, url: str, wait_s: float = 0.0, f
     a bad or silent server is one line naming `flag`)."""
     from palm_client.usage import connect
 
+    if getattr(args, "failover", None):
+        kwargs.setdefault("failover", args.failover)
     return connect(url, wait_s, flag=flag, prog=prog, security=security_from_args(args), **kwargs)

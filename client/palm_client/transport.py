@@ -28,7 +28,9 @@ from palm_client.proto.palm.v1 import policy_pb2_grpc as pb_grpc
 from palm_client.security import ClientSecurity
 
 _REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
-             "EndEpisode": pb.EndEpisodeRequest}
+             "EndEpisode": pb.EndEpisodeRequest, "GetLoad": pb.GetLoadRequest,
+             "ExportEpisode": pb.ExportEpisodeRequest, "ImportEpisode": pb.EpisodeExport}
+REPLICA_HEADER = "x-palm-replica"  # names the replica that holds an episode: Envoy routes on it
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
 _HEALTH_STATUS = {0: "UNKNOWN", 1: "SERVING", 2: "NOT_SERVING", 3: "SERVICE_UNKNOWN"}
 
@@ -57,11 +59,13 @@ class GrpcClientTransport:
         self.metadata = (("authorization", f"Bearer {security.token}"),) if security.token else None
         self._lock = threading.Lock()
 
-    def call(self, method: str, params: dict, timeout_s: float | None) -> dict:
+    def call(self, method: str, params: dict, timeout_s: float | None, route: str | None = None) -> dict:
+        """`route`: the replica that holds the episode, sent as `x-palm-replica` (a front routes on it)."""
         request = wire.from_dict(params, _REQUESTS[method])
+        metadata = self.metadata if not route else (*(self.metadata or ()), (REPLICA_HEADER, route))
         with self._lock:
             try:
-                reply = getattr(self.stub, method)(request, timeout=timeout_s, metadata=self.metadata)
+                reply = getattr(self.stub, method)(request, timeout=timeout_s, metadata=metadata)
             except grpc.RpcError as exc:
                 code = exc.code()
                 raise errors.from_code(code.name if code else "UNKNOWN", exc.details() or str(code)) from None
@@ -145,7 +149,8 @@ class ZmqClientTransport:
             if request_id is None or reply.get("request_id") in (request_id, None):
                 return reply
 
-    def call(self, method: str, params: dict, timeout_s: float | None) -> dict:
+    def call(self, method: str, params: dict, timeout_s: float | None, route: str | None = None) -> dict:
+        """`route` is for an L7 front; ZeroMQ has none (its clients use the pool), so it is not sent."""
         request_id = next(self._ids)
         message = {"method": method, "request_id": request_id, "params": params}
         if self.security.token and method != "Health":

@@ -139,6 +139,9 @@ class PolicyCore:
             raise Unavailable(f"draining: replica {self.replica_id!r} opens no new episodes; open it on another "
                               "replica")
 
+    def get_load(self, request: dict | None = None) -> Future:
+        return _done(self.load())
+
     def load(self) -> dict[str, Any]:
         """What a router or the client pool needs to place a new episode; cheap (no model work)."""
         return {"replica_id": self.replica_id, "open_episodes": len(self.store),
@@ -161,6 +164,7 @@ class PolicyCore:
             "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(c.min_subtask_steps),
             "state_min": [float(v) for v in self.state_min], "state_max": [float(v) for v in self.state_max],
             "history_stride": int(s.history_stride), "progress_confirm_acts": int(c.progress_confirm_acts),
+            "replica_id": self.replica_id,
         }
 
     def get_metadata(self, request: dict | None = None) -> Future:
@@ -216,7 +220,8 @@ class PolicyCore:
             log.info("event=reset episode=%s credential=%s seed=%d subtasks=%d instruction=%s", episode_id,
                      credential, seed, count, shown(first))
             out.set_result({"episode_id": episode_id, "seed": seed, "subtask_count": count,
-                            "subtask_instruction": first, "metadata": self.metadata})
+                            "subtask_instruction": first, "metadata": self.metadata,
+                            "replica_id": self.replica_id})
 
         try:
             self.batcher.call(lambda: self.policy.new_episode(first, seed)).add_done_callback(opened)

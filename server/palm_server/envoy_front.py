@@ -48,7 +48,7 @@ class Replica:
     port: int
 
     @classmethod
-    def parse(cls, spec: str) -> "Replica":
+    def parse(cls, spec: str) -> Replica:
         """"NAME=HOST:PORT" (NAME: the replica's --replica-id)."""
         name, sep, address = spec.partition("=")
         host, _, port = address.rpartition(":")

@@ -21,6 +21,7 @@ from grpc_reflection.v1alpha import reflection
 from palm_client import wire
 from palm_client.errors import DeadlineExceeded, Internal, InvalidArgument, PolicyError
 from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_server import handover
 from palm_server.auth import Authenticator
 from palm_server.config import ServerConfig
 from palm_server.core import PolicyCore
@@ -29,7 +30,11 @@ SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 # Health name a router checks before placing a new episode here: NOT_SERVING while draining
 PLACEMENT_HEALTH_NAME = "palm.v1.Placement"
 _METHODS = {"GetMetadata": (pb.GetMetadataRequest, pb.Metadata), "Reset": (pb.ResetRequest, pb.ResetResponse),
-            "Act": (pb.ActRequest, pb.ActResponse), "EndEpisode": (pb.EndEpisodeRequest, pb.EndEpisodeResponse)}
+            "Act": (pb.ActRequest, pb.ActResponse), "EndEpisode": (pb.EndEpisodeRequest, pb.EndEpisodeResponse),
+            "GetLoad": (pb.GetLoadRequest, pb.LoadReport),
+            "ExportEpisode": (pb.ExportEpisodeRequest, pb.EpisodeExport),
+            "ImportEpisode": (pb.EpisodeExport, pb.ImportEpisodeResponse)}
+REPLICA_HEADER = "x-palm-replica"  # on every reply: the replica that answered (Envoy routes on it)
 
 
 def _metadata_value(context, key: str) -> str | None:
@@ -68,6 +73,8 @@ class _Servicer:
             return self.core.reset(request, credential)
         if method == "EndEpisode":
             return self.core.end_episode(request, credential)
+        if method in handover.METHODS:
+            return handover.serve(self.core, method, request, credential)
         return self.core.get_metadata(request)
 
     def _serve(self, method: str, raw: bytes, context, request_cls, response_cls):
@@ -75,6 +82,7 @@ class _Servicer:
         received = time.perf_counter()
         self.core.metrics.requests.labels(method, "grpc").inc()
         remaining = context.time_remaining()
+        context.send_initial_metadata(((REPLICA_HEADER, self.core.replica_id),))
         try:
             try:
                 request = request_cls.FromString(raw)

@@ -11,6 +11,10 @@ answered seq; an Act in flight is FAILED_PRECONDITION (export after its answer).
 episode ends here (a move); without it the episode stays open (a snapshot to recover from).
 Import refuses another checkpoint and an id already open here (FAILED_PRECONDITION) and any field
 out of shape or range (INVALID_ARGUMENT, naming it), and a draining replica (UNAVAILABLE).
+
+Ownership travels: only the episode's owner (the credential that opened it) can export it, the
+export names that owner, and only the same credential may import it (PERMISSION_DENIED otherwise),
+so an export can neither hand an episode to another caller nor charge one to another's quota.
 """
 
 from __future__ import annotations
@@ -21,28 +25,45 @@ from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
-
 from palm_client import codec
-from palm_client.errors import FailedPrecondition, Internal, InvalidArgument, PolicyError
+from palm_client.errors import (
+    FailedPrecondition,
+    Internal,
+    InvalidArgument,
+    PermissionDenied,
+    PolicyError,
+)
+
 from palm_server.core import PolicyCore, _failed
-from palm_server.episodes import Episode, SubtaskTracker
+from palm_server.episodes import ANONYMOUS, Episode, SubtaskTracker
 
 log = logging.getLogger("palm_server")
 _TRACKER_FIELDS = [f.name for f in dataclasses.fields(SubtaskTracker)]
+METHODS = ("GetLoad", "ExportEpisode", "ImportEpisode")  # the calls of one replica of many
+
+
+def serve(core: PolicyCore, method: str, request: dict, credential: str = ANONYMOUS) -> Future:
+    """One of METHODS, for a transport: the load report, an export or an import."""
+    if method == "GetLoad":
+        return core.get_load(request)
+    if method == "ExportEpisode":
+        return export_episode(core, request, credential)
+    return import_episode(core, request, credential)
 
 
 # ---------------------------------------------------------------- export
 
-def export_episode(core: PolicyCore, request: dict) -> Future:
+def export_episode(core: PolicyCore, request: dict, credential: str = ANONYMOUS) -> Future:
     episode_id, close = request.get("episode_id", ""), bool(request.get("close", False))
     try:
-        ep = core.store.get(episode_id)
+        core._check_serving()
+        ep = core.store.get(episode_id, credential)
         with core.store.lock:
             if ep.inflight is not None:
-                raise FailedPrecondition(f"episode_id: {episode_id!r} has Act seq={ep.inflight_seq} in flight; "
+                raise FailedPrecondition(f"episode_id: {episode_id[:80]!r} has Act seq={ep.inflight_seq} in flight; "
                                          "export it after that answer")
             if close:
-                core.store.remove(episode_id, "was moved to another replica (ExportEpisode with close)")
+                core.store.remove(episode_id, "was moved to another replica (ExportEpisode with close)", credential)
     except PolicyError as err:
         return _failed(err)
     out: Future = Future()
@@ -72,7 +93,7 @@ def _snapshot(core: PolicyCore, ep: Episode) -> dict[str, Any]:
     tracker = {name: getattr(ep.tracker, name) for name in _TRACKER_FIELDS}
     tracker["instructions"] = list(tracker["instructions"])
     out = {"episode_id": ep.episode_id, "checkpoint_hash": core.spec.checkpoint_hash,
-           "replica_id": core.replica_id, "seed": int(ep.seed), "instruction": ep.instruction,
+           "replica_id": core.replica_id, "owner": ep.owner, "seed": int(ep.seed), "instruction": ep.instruction,
            "policy_instruction": state["instruction"], "step_index": int(state["step_index"]),
            "frames": codec.encode_tensor(state["frames"]), "frames_dtype": state["frames_dtype"],
            "states": codec.encode_tensor(state["states"]), "step_instructions": state["step_instructions"], "tracker": tracker,
@@ -84,9 +105,14 @@ def _snapshot(core: PolicyCore, ep: Episode) -> dict[str, Any]:
 
 # ---------------------------------------------------------------- import
 
-def import_episode(core: PolicyCore, request: dict) -> Future:
+def import_episode(core: PolicyCore, request: dict, credential: str = ANONYMOUS) -> Future:
     try:
+        core._check_serving()
         core._refuse_if_draining()
+        owner = request.get("owner") or ANONYMOUS
+        if owner != credential:
+            raise PermissionDenied("owner: the export belongs to another credential; import it with the token "
+                                   "that opened the episode")
         theirs, ours = request.get("checkpoint_hash", ""), core.spec.checkpoint_hash
         if theirs != ours:
             raise FailedPrecondition(f"checkpoint_hash: the export is of checkpoint {theirs[:80]!r}, this replica "
@@ -108,7 +134,7 @@ def import_episode(core: PolicyCore, request: dict) -> Future:
                                        for i, t in enumerate(list(request.get("step_instructions") or [])[: core.spec.history + 1])]}
         if not episode_id:
             raise InvalidArgument("episode_id: required (the id the episode had where it was exported)")
-        episode_id = core.store.reserve(episode_id)
+        episode_id = core.store.reserve(episode_id, credential)
     except PolicyError as err:
         return _failed(err)
     out: Future = Future()
@@ -122,14 +148,15 @@ def import_episode(core: PolicyCore, request: dict) -> Future:
     def opened(f: Future) -> None:
         exc = f.exception()
         if exc is not None:
-            core.store.release(episode_id)
+            core.store.release(episode_id, credential)
             out.set_exception(exc if isinstance(exc, PolicyError) else Internal(f"import failed: {exc!r}"))
             return
         ep = Episode(episode_id, f.result(), tracker, instruction, state["seed"], last_used=core.store.clock(),
-                     last_seq=last_seq, last_response=last_response, steps=int(request.get("steps", 0)))
+                     last_seq=last_seq, last_response=last_response, steps=int(request.get("steps", 0)),
+                     owner=credential)
         core.store.add(ep)
         core.metrics.active_episodes.set(len(core.store))
-        log.info("event=import episode=%s from=%s last_seq=%d", episode_id, request.get("replica_id", "?")[:64],
+        log.info("event=import episode=%s from=%s last_seq=%d", episode_id, str(request.get("replica_id", "?"))[:64],
                  last_seq)
         out.set_result({"episode_id": episode_id, "replica_id": core.replica_id, "last_seq": last_seq,
                         "steps": ep.steps})
@@ -137,7 +164,7 @@ def import_episode(core: PolicyCore, request: dict) -> Future:
     try:
         core.batcher.call(build).add_done_callback(opened)
     except PolicyError as err:
-        core.store.release(episode_id)
+        core.store.release(episode_id, credential)
         return _failed(err)
     return out
 
@@ -158,9 +185,12 @@ def _check_tracker(core: PolicyCore, t: dict) -> SubtaskTracker:
     threshold, min_steps = float(t.get("threshold", -1)), int(t.get("min_steps", 0))
     if not 0 <= threshold <= 1 or min_steps < 1:
         raise InvalidArgument(f"tracker.threshold: expected 0..1 and min_steps >= 1, got {threshold} and {min_steps}")
+    confirm, above = int(t.get("confirm_acts", 1)), int(t.get("acts_above", 0))
+    if confirm < 1 or above < 0:
+        raise InvalidArgument(f"tracker.confirm_acts: expected >= 1 and acts_above >= 0, got {confirm} and {above}")
     fields = {k: v for k, v in t.items() if k in _TRACKER_FIELDS}
     fields.update(count=count, instructions=instructions, index=index, steps_in_subtask=dwell,
-                  threshold=threshold, min_steps=min_steps)
+                  threshold=threshold, min_steps=min_steps, confirm_acts=confirm, acts_above=above)
     return SubtaskTracker(**fields)
 
 

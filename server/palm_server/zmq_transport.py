@@ -35,13 +35,15 @@ from palm_client import wire
 from palm_client.errors import (Internal, InvalidArgument, PolicyError, ResourceExhausted, Unauthenticated,
                                 clipped, shown)
 from palm_client.proto.palm.v1 import policy_pb2 as pb
+from palm_server import handover
 from palm_server.auth import Authenticator
 from palm_server.core import PolicyCore
 
 log = logging.getLogger("palm_server")
 
 REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act": pb.ActRequest,
-            "EndEpisode": pb.EndEpisodeRequest, "Health": pb.GetMetadataRequest}
+            "EndEpisode": pb.EndEpisodeRequest, "Health": pb.GetMetadataRequest, "GetLoad": pb.GetLoadRequest,
+            "ExportEpisode": pb.ExportEpisodeRequest, "ImportEpisode": pb.EpisodeExport}
 _TOP_KEYS = {"method", "request_id", "params", "token"}
 MAX_FRAMES = 4                 # identity, an optional REQ delimiter, payload (and one spare)
 MAX_ENVELOPE_FRAME_BYTES = 256
@@ -241,6 +243,8 @@ class ZmqTransport:
             return self.core.reset(params, credential)
         if method == "EndEpisode":
             return self.core.end_episode(params, credential)
+        if method in handover.METHODS:
+            return handover.serve(self.core, method, params, credential)
         if method == "Health":
             fut: Future = Future()
             fut.set_result({"status": "SERVING" if self.serving and self.core.ready else "NOT_SERVING"})

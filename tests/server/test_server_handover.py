@@ -8,9 +8,13 @@ import copy
 
 import numpy as np
 import pytest
-
 from palm_client import codec
-from palm_client.errors import FailedPrecondition, InvalidArgument, NotFound, Unavailable
+from palm_client.errors import (
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    Unavailable,
+)
 from palm_server.config import ServerConfig
 from palm_server.core import PolicyCore
 from palm_server.handover import export_episode, import_episode
@@ -139,3 +143,52 @@ def test_draining_refuses_new_episodes_and_serves_the_open_ones(cores, make_obs)
     b.drain()
     with pytest.raises(Unavailable, match="UNAVAILABLE: draining"):
         import_episode(b, snap).result(5)
+
+
+# ---------------------------------------------------------------- on the wire (gRPC and ZeroMQ)
+
+def test_every_tracker_field_travels_in_the_proto():
+    import dataclasses
+
+    from palm_client.proto.palm.v1 import policy_pb2 as pb
+    from palm_server.episodes import SubtaskTracker
+
+    assert {f.name for f in dataclasses.fields(SubtaskTracker)} == set(pb.SubtaskTrackerState.DESCRIPTOR.fields_by_name)
+
+
+@pytest.mark.parametrize("scheme", ["grpc", "zmq"])
+def test_export_import_over_the_wire_keeps_the_future_and_the_owner(policy, policy_b, make_obs, scheme, tmp_path):
+    from palm_client import PolicyClient, errors
+    from palm_server.testing import running_server
+
+    tokens = tmp_path / "tokens"
+    tokens.write_text("token-a\ntoken-b\n")
+    common = dict(auth_token_file=str(tokens), ws_port=0, **CONFIG)
+    with running_server(policy, replica_id="a", **common) as a, running_server(policy_b, replica_id="b", **common) as b:
+        ca, cb = (PolicyClient.connect(s.urls[scheme], token="token-a") for s in (a, b))
+        intruder = PolicyClient.connect(b.urls[scheme], token="token-b")
+        assert ca.metadata["replica_id"] == "a"
+        obs = [make_obs(300 + i) for i in range(6)]
+        ref = ca.reset("sort the fruit", subtasks=SUBTASKS, seed=3)
+        want = [ref.act(*o).actions.tobytes() for o in obs]
+        ep = ca.reset("sort the fruit", subtasks=SUBTASKS, seed=3)
+        assert ep.replica_id == "a" and ep.episode_id.startswith("a.")
+        got = [ep.act(*o).actions.tobytes() for o in obs[:3]]
+        exported = ca._call("ExportEpisode", {"episode_id": ep.episode_id, "close": True})
+        assert exported["owner"].startswith("token-") and exported["last_seq"] == 2
+        with pytest.raises(errors.PermissionDenied):
+            intruder._call("ImportEpisode", exported)
+        with pytest.raises(errors.FailedPrecondition, match="checkpoint_hash"):
+            cb._call("ImportEpisode", {**exported, "checkpoint_hash": "another"})
+        moved = cb._call("ImportEpisode", exported)
+        assert moved["replica_id"] == "b" and moved["last_seq"] == 2
+        ep.client, ep.replica_id = cb, moved["replica_id"]
+        got += [ep.act(*o).actions.tobytes() for o in obs[3:]]
+        assert got == want
+        with pytest.raises(errors.NotFound):  # the other credential cannot see it either
+            intruder._call("ExportEpisode", {"episode_id": ep.episode_id})
+        load = cb._call("GetLoad", {})
+        assert load == {"replica_id": "b", "open_episodes": 1, "max_episodes": 64, "queue_depth": 0,
+                        "draining": False, "serving": True}
+        for c in (ca, cb, intruder):
+            c.close()

@@ -17,12 +17,12 @@ from palm_client import PolicyClient, codec, wire
 from palm_client.bench import report, runs
 from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
-from palm_client.bench.procs import start_echo, start_server
+from palm_client.bench.procs import start_echo, start_front, start_server
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.security import add_connection_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
-MODES = ("inproc", "grpc", "zmq", "openpi")
+MODES = ("inproc", "grpc", "zmq", "openpi", "pool", "front")
 
 DESCRIPTION = """\
 Measure PALM policy latency and throughput in every serving mode in ONE run, so the modes compare
@@ -34,6 +34,14 @@ as ratios on a noisy machine:
   zmq      the same over ZeroMQ (DEALER -> ROUTER, msgpack)
   openpi   the real openpi-client package (its own venv: scripts/setup_openpi_env.sh) against
            palm-serve's openpi-compatible websocket (--ws-port), the same observation
+  pool     gRPC through the palm_client pool over every replica (--replicas N, or a --server
+           list grpc://H1:P1,H2:P2): episodes placed by power of two choices, then pinned
+  front    gRPC through one Envoy in front of every replica (palm-envoy; --front URL for yours)
+
+With --replicas N (N >= 2) palm-bench starts N palm-serve replicas and Envoy in front of them;
+grpc and zmq then talk to the first replica directly, so "front" minus "grpc" at one episode is
+what Envoy adds, "pool" minus "grpc" what the pool adds, and "pool" against "grpc" at the
+highest concurrency is the throughput of N replicas against one.
 
 Unless --server is given, palm-bench starts its own palm-serve (a subprocess, free loopback ports,
 every transport on, log level warning) and stops it at the end. Each episode is a closed loop: it
@@ -76,6 +84,8 @@ examples:
   palm-bench --preset tiny --steps 50 --concurrency 1,2,4,8
   palm-bench --preset paper --dtype bf16 --inproc-variants bf16,fp32-uncached --steps 20
   palm-bench --server grpc://10.0.0.5:50051 --server zmq://10.0.0.5:5555 --modes grpc,zmq
+  palm-bench --replicas 2 --modes grpc,pool,front --concurrency 1,8 --steps 30
+  palm-bench --server grpc://h1:50051 --server grpc://h1:50051,h2:50051 --front grpc://h0:8080 --modes grpc,pool,front
   palm-bench --preset tiny --steps 20 --json out/bench.json --plot out/bench.png
 """
 
@@ -121,8 +131,11 @@ def build_parser() -> argparse.ArgumentParser:
                            "cached); 'uncached' re-encodes all 7 frames every step (the baseline of the cache)")
     srv = p.add_argument_group("server")
     srv.add_argument("--server", action="append", default=[], metavar="URL",
-                     help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable); "
-                          "modes without a URL are skipped")
+                     help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable), "
+                          "a replica list grpc://H1:P1,H2:P2 (the pool mode); modes without a URL are skipped")
+    srv.add_argument("--replicas", type=int, default=1, metavar="N",
+                     help="our palm-serve replicas (default: 1); N >= 2 adds the pool and front modes")
+    srv.add_argument("--front", metavar="URL", help="a running Envoy front (palm-envoy) for the front mode")
     add_connection_args(p)
     srv.add_argument("--max-batch", type=int, default=8, help="our palm-serve's --max-batch (default: 8)")
     srv.add_argument("--max-wait-ms", type=float, default=2.0, help="our palm-serve's --max-wait-ms (default: 2)")
@@ -197,10 +210,14 @@ def bench(argv: list[str] | None = None) -> int:
         "encoding": args.encoding, "steps": args.steps, "warmup": args.warmup, "concurrency": args.concurrency,
         "modes": args.modes, "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms},
         "runs": [], "echo": {}, "notes": notes}
-    urls = {u.split("://")[0]: u for u in args.server}
-    bad = [u for u in urls if u not in ("grpc", "zmq", "ws")]
+    urls = {("pool" if "," in u else u.split("://")[0]): u for u in args.server}
+    if args.front:
+        urls["front"] = args.front
+    bad = [u for u in urls if u not in ("grpc", "zmq", "ws", "pool", "front")]
     if bad:
         raise UsageError("--server", f"expected grpc://, zmq:// or ws:// URLs, got {args.server}")
+    if args.replicas < 1:
+        raise UsageError("--replicas", f"expected 1 or more, got {args.replicas}")
     children = []
     try:
         inproc, flops_by = None, {}
@@ -224,11 +241,10 @@ def bench(argv: list[str] | None = None) -> int:
                     result["meta"]["gpu"] = inproc["gpu"]
             flops_by = {"served": served}
             result["runs"] += inproc["runs"]  # every inproc run first, in its own process
-        if not args.server and set(args.modes) & {"grpc", "zmq", "openpi"}:
-            report.progress(f"starting palm-serve ({args.preset if not args.ckpt else args.ckpt}, {args.dtype}, "
-                            f"{threads} threads)")
-            child, urls = start_server_logged(args, threads, result)
-            children.append(child)
+        if not args.server and set(args.modes) & {"grpc", "zmq", "openpi", "pool", "front"}:
+            report.progress(f"starting {args.replicas} palm-serve ({args.preset if not args.ckpt else args.ckpt}, "
+                            f"{args.dtype}, {threads} threads)")
+            urls.update(start_replicas(args, threads, result, children))
         security = security_from_args(args) if args.server else None  # our own server is plain loopback
         sizes = _advertised(urls, inproc, security)
         result["meta"]["cameras"] = sizes
@@ -240,7 +256,7 @@ def bench(argv: list[str] | None = None) -> int:
         for n in args.concurrency:
             for mode in args.modes:
                 flops = flops_by.get("served", {})
-                if mode in ("grpc", "zmq") and mode in urls:
+                if mode in ("grpc", "zmq", "pool", "front") and mode in urls:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_client(urls[mode], mode, n, args.steps, args.warmup, args.encoding,
                                                           size, cams, security=security, **flops))
@@ -274,11 +290,28 @@ def bench(argv: list[str] | None = None) -> int:
     return 0
 
 
-def start_server_logged(args, threads: int, result: dict):
-    child, urls = start_server(args, threads)
-    result["meta"]["server_startup_s"] = float(urls.pop("_startup_s"))
+def start_replicas(args, threads: int, result: dict, children: list) -> dict[str, str]:
+    """Our palm-serve replicas (and, with two or more, Envoy in front of them); the URLs by mode:
+    grpc, zmq and ws of the first replica, pool over all of them, front."""
+    grpc_urls: dict[str, str] = {}
+    urls: dict[str, str] = {}
+    for i in range(args.replicas):
+        child, mine = start_server(args, threads, replica_id=f"r{i}" if args.replicas > 1 else None)
+        children.append(child)
+        result["meta"].setdefault("server_startup_s", float(mine.pop("_startup_s")))
+        grpc_urls[f"r{i}"] = mine["grpc"]
+        urls = urls or mine
+    if args.replicas > 1:
+        urls["pool"] = "grpc://" + ",".join(u.split("://", 1)[1] for u in grpc_urls.values())
+        if "front" in args.modes:
+            try:
+                child, urls["front"] = start_front(grpc_urls)
+                children.append(child)
+            except FileNotFoundError as exc:
+                result["notes"].append(f"front: skipped, {exc}")
     result["meta"]["server_urls"] = dict(urls)
-    return child, urls
+    result["meta"]["replicas"] = args.replicas
+    return urls
 
 
 def _advertised(urls: dict, inproc: dict | None, security=None) -> dict[str, int]:

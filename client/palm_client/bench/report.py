@@ -85,6 +85,32 @@ def targets(result: dict) -> list[dict]:
                 tail = lat["p99"] / lat["p50"]
                 out.append(_target(f"tiny {mode}: p99 / p50 at 8 episodes", "<= 2x", tail, tail <= 2, "x",
                                    f"p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms"))
+    return out + scale_targets(result)
+
+
+def scale_targets(result: dict) -> list[dict]:
+    """Past one machine: what Envoy and the pool add per Act, against gRPC straight to a replica at one
+    episode, as transport overhead (client latency minus the server's total: the model's own time,
+    noisy on a shared machine, cancels out); and the throughput of all replicas (pool) against one
+    (grpc) at the highest concurrency."""
+    out, direct = [], _find(result, "grpc", 1)
+    for mode, p50_max, p99_max in (("front", 1.0, 2.0), ("pool", 0.1, None)):
+        run = _find(result, mode, 1)
+        if not (run and direct):
+            continue
+        for q, limit in (("p50", p50_max), ("p99", p99_max)):
+            if limit is None:
+                continue
+            mine, base = run["overhead_ms"][q], direct["overhead_ms"][q]
+            out.append(_target(f"{mode} adds {q} (overhead), 1 episode", f"<= {limit} ms", mine - base,
+                               mine - base <= limit, "ms", f"overhead {base:.3f} -> {mine:.3f} ms"))
+    top = max((r["concurrency"] for r in result["runs"]), default=0)
+    one, many = _find(result, "grpc", top), _find(result, "pool", top)
+    if one and many and result["meta"].get("replicas", 1) > 1:
+        gain = many["throughput_acts_s"] / one["throughput_acts_s"]
+        out.append(_target(f"{result['meta']['replicas']} replicas / 1: Acts/s at {top} episodes", ">= 1.7x", gain,
+                           gain >= 1.7, "x", f"{one['throughput_acts_s']:.0f} -> {many['throughput_acts_s']:.0f} "
+                           f"Acts/s on {result['meta']['cores']} cores (the target needs a core per replica)"))
     return out
 
 

@@ -93,10 +93,10 @@ class _Loop:
         return time.perf_counter() - start
 
 
-def _request_sizes(client: PolicyClient, mode: str, request: dict) -> tuple[int, int]:
+def _request_sizes(client: PolicyClient, mode: str, request: dict, route: str = "") -> tuple[int, int]:
     """Bytes of one Act request and of its answer (a replay of the last seq: no model step)."""
-    reply = client.transport.call("Act", request, 10.0)
-    if mode == "grpc":
+    reply = client.transport.call("Act", request, 10.0, route=route)
+    if mode in ("grpc", "pool", "front"):  # the pool and the front speak gRPC
         return wire.from_dict(request, pb.ActRequest).ByteSize(), wire.from_dict(reply, pb.ActResponse).ByteSize()
     envelope = {"method": "Act", "request_id": 1, "params": request}
     return len(msgpack.packb(envelope, use_bin_type=True)), len(msgpack.packb({"request_id": 1, "result": reply},
@@ -105,8 +105,8 @@ def _request_sizes(client: PolicyClient, mode: str, request: dict) -> tuple[int,
 
 def run_client(url: str, mode: str, concurrency: int, steps: int, warmup: int, encoding: str, size: int,
                cameras: list[str], security=None, **flops) -> dict:
-    """`mode` grpc or zmq: full round trips through palm-serve with `palm_client.PolicyClient`
-    (`security`: a palm_client.security.ClientSecurity for a protected server)."""
+    """`mode` grpc or zmq (or pool, front: gRPC over many replicas): full round trips through palm-serve
+    with `palm_client.PolicyClient` (`security`: a palm_client.security.ClientSecurity for a protected server)."""
     lat: list[list[float]] = [[] for _ in range(concurrency)]
     rtt: list[list[float]] = [[] for _ in range(concurrency)]
     server: list[list[dict]] = [[] for _ in range(concurrency)]
@@ -128,7 +128,7 @@ def run_client(url: str, mode: str, concurrency: int, steps: int, warmup: int, e
                 if k == 0:
                     last = {"episode_id": ep.episode_id, "seq": ep.seq - 1,
                             "observation": client.encode_observation(obs["images"], obs["state"])}
-                    sizes["request"], sizes["response"] = _request_sizes(client, mode, last)
+                    sizes["request"], sizes["response"] = _request_sizes(ep.client, mode, last, ep.replica_id)
 
     wall = _Loop(concurrency).run(episode)
     return summarize(mode, concurrency, sum(lat, []), sum(server, []), wall, sizes["request"], sizes["response"],

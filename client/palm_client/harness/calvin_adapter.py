@@ -226,7 +226,8 @@ def evaluate_calvin(model, env, num_sequences: int = NUM_SEQUENCES, ep_len: int 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m palm_client.harness.calvin_adapter",
                                 formatter_class=argparse.RawDescriptionHelpFormatter, description=__doc__)
-    p.add_argument("--server", required=True, help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
+    p.add_argument("--server", required=True, help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT, or replicas grpc://H1:P1,H2:P2 "
+                   "(the pool, README \"Scaling out\")")
     p.add_argument("--dataset-path", required=True, help="CALVIN dataset root (its validation/ folder holds the scene config)")
     p.add_argument("--num-sequences", type=int, default=NUM_SEQUENCES, help=f"evaluation chains (default {NUM_SEQUENCES})")
     p.add_argument("--ep-len", type=int, default=EP_LEN, help=f"steps per subtask (default {EP_LEN})")

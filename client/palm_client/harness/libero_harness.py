@@ -397,7 +397,8 @@ Camera mapping: agentview_image -> the server's `base` camera, robot0_eye_in_han
 (both rotated by 180 degrees, resized to the advertised size). State: eef position, extrinsic XYZ
 Euler angles from robot0_eef_quat, last gripper command. Action: dx,dy,dz / 0.05 m, the Euler
 delta turned into LIBERO's world-frame axis-angle / 0.5 rad, gripper >= 0.5 -> +1 (close) else -1.""")
-    p.add_argument("--server", required=True, help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
+    p.add_argument("--server", required=True, help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT, or replicas grpc://H1:P1,H2:P2 "
+                   "(the pool, README \"Scaling out\")")
     add_connection_args(p)
     p.add_argument("--tasks", default="0-9", help="task indices of libero_10 (default 0-9, all ten)")
     p.add_argument("--init-states", default="0-49", help="official init-state indices per task (default 0-49)")

@@ -206,7 +206,7 @@ Exit status: 0 when the episode ended (server done or --max-steps), 4 when the w
 the arm, 3 on another error, 2 on a usage error (a bad flag or config), 130 on Ctrl-C. The arm is
 stopped (set_state(4)) and disconnected in every case.""",
     )
-    p.add_argument("--server", help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT")
+    p.add_argument("--server", help="policy server URL: grpc://HOST:PORT or zmq://HOST:PORT, or replicas H1:P1,H2:P2")
     add_connection_args(p)
     p.add_argument("--config", help="YAML config (arm, cameras, safety, log_dir); see --print-config")
     p.add_argument("--instruction", help="the task instruction sent with Reset")

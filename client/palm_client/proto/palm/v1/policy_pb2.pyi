@@ -71,7 +71,7 @@ class GetMetadataRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts")
+    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts", "replica_id")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -96,6 +96,7 @@ class Metadata(_message.Message):
     STATE_MIN_FIELD_NUMBER: _ClassVar[int]
     STATE_MAX_FIELD_NUMBER: _ClassVar[int]
     PROGRESS_CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
+    REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     server_version: str
     model_name: str
@@ -120,7 +121,8 @@ class Metadata(_message.Message):
     state_min: _containers.RepeatedScalarFieldContainer[float]
     state_max: _containers.RepeatedScalarFieldContainer[float]
     progress_confirm_acts: int
-    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ...) -> None: ...
+    replica_id: str
+    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ..., replica_id: _Optional[str] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("instruction", "subtasks", "episode_id", "seed", "num_subtasks")
@@ -137,18 +139,20 @@ class ResetRequest(_message.Message):
     def __init__(self, instruction: _Optional[str] = ..., subtasks: _Optional[_Iterable[str]] = ..., episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., num_subtasks: _Optional[int] = ...) -> None: ...
 
 class ResetResponse(_message.Message):
-    __slots__ = ("episode_id", "seed", "subtask_count", "subtask_instruction", "metadata")
+    __slots__ = ("episode_id", "seed", "subtask_count", "subtask_instruction", "metadata", "replica_id")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     SUBTASK_COUNT_FIELD_NUMBER: _ClassVar[int]
     SUBTASK_INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
+    REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
     episode_id: str
     seed: int
     subtask_count: int
     subtask_instruction: str
     metadata: Metadata
-    def __init__(self, episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., subtask_count: _Optional[int] = ..., subtask_instruction: _Optional[str] = ..., metadata: _Optional[_Union[Metadata, _Mapping]] = ...) -> None: ...
+    replica_id: str
+    def __init__(self, episode_id: _Optional[str] = ..., seed: _Optional[int] = ..., subtask_count: _Optional[int] = ..., subtask_instruction: _Optional[str] = ..., metadata: _Optional[_Union[Metadata, _Mapping]] = ..., replica_id: _Optional[str] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("episode_id", "seq", "observation", "deadline_ms")
@@ -219,3 +223,99 @@ class EndEpisodeResponse(_message.Message):
     episode_id: str
     steps: int
     def __init__(self, episode_id: _Optional[str] = ..., steps: _Optional[int] = ...) -> None: ...
+
+class GetLoadRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class LoadReport(_message.Message):
+    __slots__ = ("replica_id", "open_episodes", "max_episodes", "queue_depth", "draining", "serving")
+    REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
+    OPEN_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    MAX_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_DEPTH_FIELD_NUMBER: _ClassVar[int]
+    DRAINING_FIELD_NUMBER: _ClassVar[int]
+    SERVING_FIELD_NUMBER: _ClassVar[int]
+    replica_id: str
+    open_episodes: int
+    max_episodes: int
+    queue_depth: int
+    draining: bool
+    serving: bool
+    def __init__(self, replica_id: _Optional[str] = ..., open_episodes: _Optional[int] = ..., max_episodes: _Optional[int] = ..., queue_depth: _Optional[int] = ..., draining: _Optional[bool] = ..., serving: _Optional[bool] = ...) -> None: ...
+
+class ExportEpisodeRequest(_message.Message):
+    __slots__ = ("episode_id", "close")
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    CLOSE_FIELD_NUMBER: _ClassVar[int]
+    episode_id: str
+    close: bool
+    def __init__(self, episode_id: _Optional[str] = ..., close: _Optional[bool] = ...) -> None: ...
+
+class SubtaskTrackerState(_message.Message):
+    __slots__ = ("count", "threshold", "min_steps", "instructions", "index", "steps_in_subtask", "confirm_acts", "acts_above")
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    MIN_STEPS_FIELD_NUMBER: _ClassVar[int]
+    INSTRUCTIONS_FIELD_NUMBER: _ClassVar[int]
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    STEPS_IN_SUBTASK_FIELD_NUMBER: _ClassVar[int]
+    CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
+    ACTS_ABOVE_FIELD_NUMBER: _ClassVar[int]
+    count: int
+    threshold: float
+    min_steps: int
+    instructions: _containers.RepeatedScalarFieldContainer[str]
+    index: int
+    steps_in_subtask: int
+    confirm_acts: int
+    acts_above: int
+    def __init__(self, count: _Optional[int] = ..., threshold: _Optional[float] = ..., min_steps: _Optional[int] = ..., instructions: _Optional[_Iterable[str]] = ..., index: _Optional[int] = ..., steps_in_subtask: _Optional[int] = ..., confirm_acts: _Optional[int] = ..., acts_above: _Optional[int] = ...) -> None: ...
+
+class EpisodeExport(_message.Message):
+    __slots__ = ("episode_id", "checkpoint_hash", "replica_id", "owner", "seed", "instruction", "policy_instruction", "step_index", "frames", "frames_dtype", "states", "tracker", "last_seq", "last_response", "steps", "step_instructions")
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINT_HASH_FIELD_NUMBER: _ClassVar[int]
+    REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
+    OWNER_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
+    POLICY_INSTRUCTION_FIELD_NUMBER: _ClassVar[int]
+    STEP_INDEX_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_DTYPE_FIELD_NUMBER: _ClassVar[int]
+    STATES_FIELD_NUMBER: _ClassVar[int]
+    TRACKER_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    LAST_RESPONSE_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    STEP_INSTRUCTIONS_FIELD_NUMBER: _ClassVar[int]
+    episode_id: str
+    checkpoint_hash: str
+    replica_id: str
+    owner: str
+    seed: int
+    instruction: str
+    policy_instruction: str
+    step_index: int
+    frames: Tensor
+    frames_dtype: str
+    states: Tensor
+    tracker: SubtaskTrackerState
+    last_seq: int
+    last_response: ActResponse
+    steps: int
+    step_instructions: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, episode_id: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., replica_id: _Optional[str] = ..., owner: _Optional[str] = ..., seed: _Optional[int] = ..., instruction: _Optional[str] = ..., policy_instruction: _Optional[str] = ..., step_index: _Optional[int] = ..., frames: _Optional[_Union[Tensor, _Mapping]] = ..., frames_dtype: _Optional[str] = ..., states: _Optional[_Union[Tensor, _Mapping]] = ..., tracker: _Optional[_Union[SubtaskTrackerState, _Mapping]] = ..., last_seq: _Optional[int] = ..., last_response: _Optional[_Union[ActResponse, _Mapping]] = ..., steps: _Optional[int] = ..., step_instructions: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class ImportEpisodeResponse(_message.Message):
+    __slots__ = ("episode_id", "replica_id", "last_seq", "steps")
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    episode_id: str
+    replica_id: str
+    last_seq: int
+    steps: int
+    def __init__(self, episode_id: _Optional[str] = ..., replica_id: _Optional[str] = ..., last_seq: _Optional[int] = ..., steps: _Optional[int] = ...) -> None: ...

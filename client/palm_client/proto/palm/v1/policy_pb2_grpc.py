@@ -54,6 +54,21 @@ class PolicyServiceStub:
                 request_serializer=palm_dot_v1_dot_policy__pb2.EndEpisodeRequest.SerializeToString,
                 response_deserializer=palm_dot_v1_dot_policy__pb2.EndEpisodeResponse.FromString,
                 _registered_method=True)
+        self.GetLoad = channel.unary_unary(
+                '/palm.v1.PolicyService/GetLoad',
+                request_serializer=palm_dot_v1_dot_policy__pb2.GetLoadRequest.SerializeToString,
+                response_deserializer=palm_dot_v1_dot_policy__pb2.LoadReport.FromString,
+                _registered_method=True)
+        self.ExportEpisode = channel.unary_unary(
+                '/palm.v1.PolicyService/ExportEpisode',
+                request_serializer=palm_dot_v1_dot_policy__pb2.ExportEpisodeRequest.SerializeToString,
+                response_deserializer=palm_dot_v1_dot_policy__pb2.EpisodeExport.FromString,
+                _registered_method=True)
+        self.ImportEpisode = channel.unary_unary(
+                '/palm.v1.PolicyService/ImportEpisode',
+                request_serializer=palm_dot_v1_dot_policy__pb2.EpisodeExport.SerializeToString,
+                response_deserializer=palm_dot_v1_dot_policy__pb2.ImportEpisodeResponse.FromString,
+                _registered_method=True)
 
 
 class PolicyServiceServicer:
@@ -87,6 +102,31 @@ class PolicyServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetLoad(self, request, context):
+        """One replica of many (README "Scaling out").
+        This replica's load, for a router or the client pool placing a new episode; cheap.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ExportEpisode(self, request, context):
+        """The whole state of one of the caller's open episodes (never pickled), to move it to another
+        replica of the same checkpoint; `close` ends it here. An Act in flight: FAILED_PRECONDITION.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ImportEpisode(self, request, context):
+        """Open an exported episode here; its future is the one it had where it came from. Another
+        checkpoint or an id open here: FAILED_PRECONDITION; another caller's export: PERMISSION_DENIED;
+        a draining replica: UNAVAILABLE.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_PolicyServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -109,6 +149,21 @@ def add_PolicyServiceServicer_to_server(servicer, server):
                     servicer.EndEpisode,
                     request_deserializer=palm_dot_v1_dot_policy__pb2.EndEpisodeRequest.FromString,
                     response_serializer=palm_dot_v1_dot_policy__pb2.EndEpisodeResponse.SerializeToString,
+            ),
+            'GetLoad': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetLoad,
+                    request_deserializer=palm_dot_v1_dot_policy__pb2.GetLoadRequest.FromString,
+                    response_serializer=palm_dot_v1_dot_policy__pb2.LoadReport.SerializeToString,
+            ),
+            'ExportEpisode': grpc.unary_unary_rpc_method_handler(
+                    servicer.ExportEpisode,
+                    request_deserializer=palm_dot_v1_dot_policy__pb2.ExportEpisodeRequest.FromString,
+                    response_serializer=palm_dot_v1_dot_policy__pb2.EpisodeExport.SerializeToString,
+            ),
+            'ImportEpisode': grpc.unary_unary_rpc_method_handler(
+                    servicer.ImportEpisode,
+                    request_deserializer=palm_dot_v1_dot_policy__pb2.EpisodeExport.FromString,
+                    response_serializer=palm_dot_v1_dot_policy__pb2.ImportEpisodeResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -219,6 +274,87 @@ class PolicyService:
             '/palm.v1.PolicyService/EndEpisode',
             palm_dot_v1_dot_policy__pb2.EndEpisodeRequest.SerializeToString,
             palm_dot_v1_dot_policy__pb2.EndEpisodeResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetLoad(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/palm.v1.PolicyService/GetLoad',
+            palm_dot_v1_dot_policy__pb2.GetLoadRequest.SerializeToString,
+            palm_dot_v1_dot_policy__pb2.LoadReport.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ExportEpisode(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/palm.v1.PolicyService/ExportEpisode',
+            palm_dot_v1_dot_policy__pb2.ExportEpisodeRequest.SerializeToString,
+            palm_dot_v1_dot_policy__pb2.EpisodeExport.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ImportEpisode(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/palm.v1.PolicyService/ImportEpisode',
+            palm_dot_v1_dot_policy__pb2.EpisodeExport.SerializeToString,
+            palm_dot_v1_dot_policy__pb2.ImportEpisodeResponse.FromString,
             options,
             channel_credentials,
             insecure,
