@@ -89,7 +89,7 @@ class ReplicaPool:
         if security is not None and given:
             raise ValueError(f"security: pass it or {sorted(given)}, not both")
         # one ClientSecurity for every replica (the same token, CA and keys)
-        client_kwargs["security"] = security or ClientSecurity(**given)
+        self.security = client_kwargs["security"] = security or ClientSecurity(**given)
         self.client_kwargs = client_kwargs
         self.snapshot_every = snapshot_every
         self.metadata: dict = {}
@@ -100,7 +100,11 @@ class ReplicaPool:
     def connect(cls, url: str, wait_s: float = 0.0, **kwargs) -> ReplicaPool:
         """Connect to every replica that answers (at least one, waiting up to `wait_s`); all must serve
         the same checkpoint, so an episode can move between them."""
-        pool = cls(split_url(url), **kwargs)
+        urls = split_url(url)
+        pool = cls(urls, **kwargs)
+        if len(urls) > 1 and "," not in url and pool.security.tls_ca and not pool.security.tls_server_name:
+            # one name resolved to many addresses: each replica's certificate holds that name
+            pool.security.tls_server_name = url.split("://", 1)[1].rpartition(":")[0]
         end = time.monotonic() + wait_s
         while True:
             for m in pool.members:

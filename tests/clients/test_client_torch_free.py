@@ -85,7 +85,7 @@ def test_generated_stubs_import_as_palm_client_proto():
 
     assert policy_pb2.DESCRIPTOR.package == "palm.v1"
     assert set(policy_pb2.DESCRIPTOR.services_by_name["PolicyService"].methods_by_name) == {
-        "GetMetadata", "Reset", "Act", "EndEpisode"}
+        "GetMetadata", "Reset", "Act", "EndEpisode", "GetLoad", "ExportEpisode", "ImportEpisode"}
 
 
 def test_no_client_module_imports_palm_torch_or_the_server_not_even_lazily():
