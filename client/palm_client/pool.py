@@ -37,12 +37,11 @@ from palm_client.security import ClientSecurity
 FAILOVER = ("raise", "recover")
 _LOST = (errors.Unavailable, errors.DeadlineExceeded, errors.NotFound)
 _REFUSED_RESET = (errors.Unavailable, errors.DeadlineExceeded, errors.ResourceExhausted)
-_SECURITY_FIELDS = ("token", "tls_ca", "tls_cert", "tls_key", "tls_server_name", "curve_server_key",
-                    "curve_client_key")
+_SECURITY_FIELDS = ("token", "tls_ca", "tls_cert", "tls_key", "tls_server_name", "curve_server_key", "curve_client_key")
 
 
 def split_url(url: str) -> list[str]:
-    """"grpc://h1:p1,h2:p2" -> ["grpc://h1:p1", "grpc://h2:p2"]; one host with several IPv4 addresses
+    """ "grpc://h1:p1,h2:p2" -> ["grpc://h1:p1", "grpc://h2:p2"]; one host with several IPv4 addresses
     -> one URL per address; anything else -> [url]."""
     scheme, sep, rest = url.partition("://")
     if not sep:
@@ -75,8 +74,14 @@ class _Member:
 class ReplicaPool:
     """The `PolicyClient` API over many replicas: `reset`, `health`, `metadata`, `close`."""
 
-    def __init__(self, urls: list[str], failover: str = "raise", snapshot_every: int | None = None,
-                 down_s: float = 2.0, **client_kwargs):
+    def __init__(
+        self,
+        urls: list[str],
+        failover: str = "raise",
+        snapshot_every: int | None = None,
+        down_s: float = 2.0,
+        **client_kwargs,
+    ):
         if failover not in FAILOVER:
             raise ValueError(f"failover: expected one of {FAILOVER}, got {failover!r}")
         if not urls:
@@ -131,8 +136,10 @@ class ReplicaPool:
         mine, theirs = self.metadata.get("checkpoint_hash"), client.metadata.get("checkpoint_hash")
         if mine and theirs != mine:
             client.close()
-            raise errors.ProtocolError(f"checkpoint_hash: {m.url} serves {theirs!r}, the pool's other replicas "
-                                       f"{mine!r}; a pool's replicas must serve one checkpoint")
+            raise errors.ProtocolError(
+                f"checkpoint_hash: {m.url} serves {theirs!r}, the pool's other replicas "
+                f"{mine!r}; a pool's replicas must serve one checkpoint"
+            )
         self.metadata = self.metadata or client.metadata
         m.client = client
         return client
@@ -175,11 +182,18 @@ class ReplicaPool:
                     scored.append((load, random.random(), m))
             if scored:
                 return min(scored, key=lambda s: s[:2])[2]
-        raise errors.Unavailable(f"placement: no replica of {self.url} takes new episodes now (all draining, "
-                                 "full or unreachable)")
+        raise errors.Unavailable(
+            f"placement: no replica of {self.url} takes new episodes now (all draining, full or unreachable)"
+        )
 
-    def reset(self, instruction: str, subtasks: list[str] | None = None, seed: int | None = None,
-              episode_id: str | None = None, num_subtasks: int | None = None) -> PooledEpisode:
+    def reset(
+        self,
+        instruction: str,
+        subtasks: list[str] | None = None,
+        seed: int | None = None,
+        episode_id: str | None = None,
+        num_subtasks: int | None = None,
+    ) -> PooledEpisode:
         """Open an episode on a replica chosen by `place`; one that refuses it gives way to another."""
         params = reset_params(instruction, subtasks, seed, episode_id, num_subtasks)
         tried: list[_Member] = []
@@ -199,7 +213,7 @@ class ReplicaPool:
         return next(m.client for m in self.members if m.client).encode_observation(images, state)
 
     def health(self) -> str:
-        """"SERVING" when any replica serves."""
+        """ "SERVING" when any replica serves."""
         states = []
         for m in self.members:
             client = self._connect(m)
@@ -264,8 +278,10 @@ class PooledEpisode(Episode):
             try:
                 member = self.pool.place(tried)
             except errors.Unavailable:
-                raise errors.Unavailable(f"failover: episode {self.episode_id!r} lost its replica ({err.message}) "
-                                         "and no other replica can take it") from err
+                raise errors.Unavailable(
+                    f"failover: episode {self.episode_id!r} lost its replica ({err.message}) "
+                    "and no other replica can take it"
+                ) from err
             client = member.client
             try:
                 if exact:
@@ -273,7 +289,7 @@ class PooledEpisode(Episode):
                     replay = since
                 else:
                     moved = client._call("Reset", self.reset_request)
-                    replay = list(self.recent)[1 - self.recent.maxlen:] if len(self.recent) else []
+                    replay = list(self.recent)[1 - self.recent.maxlen :] if len(self.recent) else []
                 self.episode_id, self.replica_id = moved["episode_id"], moved.get("replica_id", "")
                 for old in replay:
                     client._act({**old, "episode_id": self.episode_id}, route=self.replica_id)

@@ -60,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG, description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     src = p.add_argument_group("policy (one of)")
-    src.add_argument("--server", metavar="URL", help="a running server: grpc://HOST:PORT or zmq://HOST:PORT, or H1:P1,H2:P2")
+    src.add_argument(
+        "--server", metavar="URL", help="a running server: grpc://HOST:PORT or zmq://HOST:PORT, or H1:P1,H2:P2"
+    )
     src.add_argument(
         "--timeout",
         type=at_least(0.0, float),

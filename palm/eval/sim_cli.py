@@ -44,7 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
         "Default: server when --server is given, else expert.",
     )
     p.add_argument(
-        "--server", default=None, metavar="URL", help="policy server address, grpc://HOST:PORT or zmq://HOST:PORT (or a list H1:P1,H2:P2)"
+        "--server",
+        default=None,
+        metavar="URL",
+        help="policy server address, grpc://HOST:PORT or zmq://HOST:PORT (or a list)",
     )
     add_connection_args(p)
     p.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run (default 1)")

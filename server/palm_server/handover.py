@@ -25,6 +25,7 @@ from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
+
 from palm_client import codec
 from palm_client.errors import (
     FailedPrecondition,
@@ -33,7 +34,6 @@ from palm_client.errors import (
     PermissionDenied,
     PolicyError,
 )
-
 from palm_server.core import PolicyCore, _failed
 from palm_server.episodes import ANONYMOUS, Episode, SubtaskTracker
 

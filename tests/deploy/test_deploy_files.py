@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+
 from palm_server import envoy_front
 
 ROOT = Path(__file__).resolve().parents[2]

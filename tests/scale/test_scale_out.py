@@ -16,13 +16,23 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+
 from palm_client import PolicyClient, errors
 from palm_client.serve_process import ServeProcess
 
 EPISODES = 40
 WORKERS = 8  # concurrent episodes (one client each: a client serializes its calls)
-REPLICA_ARGS = ["--preset", "tiny", "--random-init", "--max-batch", "8", "--episode-ttl-s", "120",
-                "--log-level", "warning"]
+REPLICA_ARGS = [
+    "--preset",
+    "tiny",
+    "--random-init",
+    "--max-batch",
+    "8",
+    "--episode-ttl-s",
+    "120",
+    "--log-level",
+    "warning",
+]
 INSTRUCTION = "put the pineapple on the white plate"
 
 
@@ -35,8 +45,10 @@ class Replicas:
 
     def start(self, name: str) -> ServeProcess:
         grpc_port, zmq_port = self.ports.get(name, (-1, -1))
-        srv = ServeProcess([*REPLICA_ARGS, "--replica-id", name, "--grpc-port", str(grpc_port),
-                            "--zmq-port", str(zmq_port)], env={"OMP_NUM_THREADS": "1"}).start()
+        srv = ServeProcess(
+            [*REPLICA_ARGS, "--replica-id", name, "--grpc-port", str(grpc_port), "--zmq-port", str(zmq_port)],
+            env={"OMP_NUM_THREADS": "1"},
+        ).start()
         self.ports[name] = (int(srv.urls["grpc"].rsplit(":", 1)[1]), int(srv.urls["zmq"].rsplit(":", 1)[1]))
         self.procs[name] = srv
         return srv
@@ -74,8 +86,21 @@ def front(replicas):
 
     listen, admin = free_port(), free_port()
     specs = [f"{n}=127.0.0.1:{replicas.ports[n][0]}" for n in ("a", "b")]
-    proc = ChildProcess([sys.executable, "-m", "palm_server.envoy_front", *specs, "--listen", f"127.0.0.1:{listen}",
-                         "--admin-port", str(admin), "--run"], "palm-envoy: front", start_timeout_s=60).start()
+    proc = ChildProcess(
+        [
+            sys.executable,
+            "-m",
+            "palm_server.envoy_front",
+            *specs,
+            "--listen",
+            f"127.0.0.1:{listen}",
+            "--admin-port",
+            str(admin),
+            "--run",
+        ],
+        "palm-envoy: front",
+        start_timeout_s=60,
+    ).start()
     yield f"grpc://127.0.0.1:{listen}"
     proc.close()
 
@@ -88,6 +113,7 @@ def _obs(meta: dict, k: int):
 
 def _each(fn, items):
     """fn(item) for every item on WORKERS threads; the results in order (an exception is a result)."""
+
     def safe(item):
         try:
             return fn(item)
@@ -126,6 +152,7 @@ def _open(clients: Clients, n: int, acts: int):
         for i in range(acts):
             ep.act(*_obs(client.metadata, 100 * k + i))
         return ep
+
     return _each(one, range(n))
 
 
@@ -134,6 +161,7 @@ def _go_on(episodes, acts: int, start: int):
         k, ep = item
         results = [ep.act(*_obs(ep.client.metadata, 100 * k + start + i)) for i in range(acts)]
         return results
+
     return _each(more, list(enumerate(episodes)))
 
 
@@ -200,9 +228,16 @@ def test_kill_9_touches_only_the_dead_replicas_episodes(replicas, front):
     reference = Clients(replicas.url("grpc", ["a"]))
     everyone = (raising, raising_zmq, recovering, replaying, via_envoy, reference)
     try:
-        groups = {name: [e for e in _open(c, 12, 2) if not isinstance(e, Exception)]
-                  for name, c in (("raise", raising), ("raise-zmq", raising_zmq), ("recover", recovering),
-                                  ("replay", replaying), ("envoy", via_envoy))}
+        groups = {
+            name: [e for e in _open(c, 12, 2) if not isinstance(e, Exception)]
+            for name, c in (
+                ("raise", raising),
+                ("raise-zmq", raising_zmq),
+                ("recover", recovering),
+                ("replay", replaying),
+                ("envoy", via_envoy),
+            )
+        }
         assert all(len(g) == 12 for g in groups.values()), {k: len(g) for k, g in groups.items()}
         for name, g in groups.items():
             assert {_replica(ep) for ep in g} == {"a", "b"}, (name, [_replica(ep) for ep in g])

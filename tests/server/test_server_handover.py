@@ -8,6 +8,7 @@ import copy
 
 import numpy as np
 import pytest
+
 from palm_client import codec
 from palm_client.errors import (
     FailedPrecondition,

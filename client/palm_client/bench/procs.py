@@ -54,8 +54,21 @@ def start_front(replicas: dict[str, str]) -> tuple[ChildProcess, str]:
     returns it and the front's URL. Raises FileNotFoundError when no Envoy binary is installed."""
     listen, admin = free_port(), free_port()
     specs = [f"{name}={url.split('://', 1)[1]}" for name, url in replicas.items()]
-    child = ChildProcess([sys.executable, "-m", "palm_server.envoy_front", *specs, "--listen", f"127.0.0.1:{listen}",
-                          "--admin-port", str(admin), "--run"], "palm-envoy: front", start_timeout_s=60)
+    child = ChildProcess(
+        [
+            sys.executable,
+            "-m",
+            "palm_server.envoy_front",
+            *specs,
+            "--listen",
+            f"127.0.0.1:{listen}",
+            "--admin-port",
+            str(admin),
+            "--run",
+        ],
+        "palm-envoy: front",
+        start_timeout_s=60,
+    )
     try:
         child.start()
     except RuntimeError as exc:
