@@ -14,6 +14,10 @@ action per control tick:
   With replan="chunk" chunks do not overlap, so ensembling changes nothing.
 
 The gripper entry is ensembled like the rest; the robot side thresholds it at 0.5 (contracts.md).
+
+Where it is, after each `step`: `offset` is the returned action's position in the newest chunk
+(0 on the tick that Acted) and `progress` the server's predicted progress of that step, so a
+harness logs or overlays them without re-deriving the chunk arithmetic.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+
+from palm_client.contract import CONTROL_HZ
 
 
 @dataclass
@@ -46,7 +52,7 @@ class ChunkExecutor:
         self.ensemble = ensemble
         self.ensemble_decay = ensemble_decay
         meta = getattr(getattr(episode, "client", None), "metadata", {}) or {}
-        self.control_hz = float(control_hz or meta.get("control_hz") or 10.0)
+        self.control_hz = float(control_hz or meta.get("control_hz") or CONTROL_HZ)
         self.stride = int(meta.get("history_stride") or meta.get("chunk") or 1)  # ticks per Act with replan="chunk"
         if replan == "step" and self.stride > 1:
             raise ValueError(f"replan: 'step' Acts every tick, but this model was trained on observations "
@@ -54,6 +60,7 @@ class ChunkExecutor:
         self.tick = 0
         self.acts = 0
         self.last = None  # the newest ActResult
+        self.offset = 0  # the last returned action's position in the newest chunk (0: this tick Acted)
         self._chunks: deque[tuple[int, np.ndarray]] = deque()  # (first tick, actions (n, d))
 
     def _current(self) -> tuple[int, np.ndarray] | None:
@@ -78,8 +85,17 @@ class ChunkExecutor:
         else:
             start, a = self._chunks[-1]
             action = a[self.tick - start]
+        self.offset = self.tick - self._chunks[-1][0]
         self.tick += 1
         return np.asarray(action, dtype=np.float32)
+
+    @property
+    def progress(self) -> float | None:
+        """The server's predicted progress of the step the last `step` returned (None before any)."""
+        if self.last is None:
+            return None
+        p = np.asarray(self.last.progress).reshape(-1)
+        return float(p[min(self.offset, len(p) - 1)])
 
     def run(self, observe: Callable[[], tuple[dict, np.ndarray]], apply: Callable[[np.ndarray], None],
             max_ticks: int, realtime: bool = True, stop_when_done: bool = True) -> RunSummary:

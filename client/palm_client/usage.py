@@ -35,6 +35,9 @@ class UsageError(Exception):
         self.flag = flag
         self.message = message
 
+    def __reduce__(self):  # crosses process pools (palm-eval's workers) intact
+        return (type(self), (self.flag, self.message))
+
 
 def flag_of(field: str) -> str:
     """The command-line flag of a config field: max_batch -> --max-batch."""

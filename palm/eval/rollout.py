@@ -19,6 +19,7 @@ import numpy as np
 from palm.eval.metrics import EpisodeLog
 from palm.sim.perturb import Perturbation, apply_perturbation, perturbation_schedule
 from palm_client.contract import GRIPPER_INDEX, gripper_closed
+from palm_client.usage import UsageError
 
 
 @dataclass
@@ -69,11 +70,14 @@ def run_episode(
 
         subtasks = variant.subtask_instructions if opts.progress else None
         episode = client.reset(variant.instruction, subtasks=subtasks, seed=seed)
-        executor = ChunkExecutor(episode, replan=opts.replan, ensemble=opts.ensemble)
+        try:
+            executor = ChunkExecutor(episode, replan=opts.replan, ensemble=opts.ensemble)
+        except ValueError as exc:  # e.g. replan "step" with a model trained on strided history
+            episode.end()
+            raise UsageError("--replan", str(exc).removeprefix("replan: ")) from None
     tcp, grip, held, sub, pred, srv = [], [], [], [], [], []
     events: list[dict[str, Any]] = []
     server_done: int | None = None
-    acts, k = 0, 0
     try:
         for t in range(opts.max_steps):
             for j, (step, kind) in enumerate(schedule):
@@ -91,10 +95,8 @@ def run_episode(
                 action = expert.act()
             else:
                 action = executor.step(obs["images"], obs["state"])
-                k = 0 if executor.acts != acts else k + 1  # position of this tick in its chunk
-                acts = executor.acts
                 r = executor.last
-                progress, subtask_pred = float(r.progress[min(k, len(r.progress) - 1)]), int(r.subtask_index)
+                progress, subtask_pred = executor.progress, int(r.subtask_index)
                 if r.episode_done and server_done is None:
                     server_done = t
             pred.append(np.nan if progress is None else progress)

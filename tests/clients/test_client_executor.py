@@ -127,3 +127,29 @@ def test_bad_arguments_are_named():
         ChunkExecutor(None, replan="sometimes")
     with pytest.raises(ValueError, match="ensemble_decay"):
         ChunkExecutor(None, ensemble_decay=-1)
+
+
+def test_the_executor_says_where_it_is_in_the_chunk():
+    """offset: the returned action's place in the newest chunk; progress: the server's for that step."""
+    from types import SimpleNamespace
+
+    from palm_client import ChunkExecutor
+
+    class Episode:
+        client = SimpleNamespace(metadata={"chunk": 3, "history_stride": 3, "control_hz": 10.0})
+
+        def __init__(self):
+            self.acts = 0
+
+        def act(self, images, state):
+            self.acts += 1
+            return SimpleNamespace(actions=np.zeros((3, 7)), progress=np.array([0.1, 0.2, 0.3]) + self.acts,
+                                   episode_done=False)
+
+    ex = ChunkExecutor(Episode())
+    assert ex.progress is None
+    seen = []
+    for _ in range(6):
+        ex.step({}, np.zeros(7))
+        seen.append((ex.offset, round(ex.progress, 3)))
+    assert seen == [(0, 1.1), (1, 1.2), (2, 1.3), (0, 2.1), (1, 2.2), (2, 2.3)]

@@ -59,3 +59,10 @@ def test_palm_sim_reports_an_unreachable_server_in_one_line(capsys):
 def test_palm_sim_needs_a_server_for_the_server_policy(capsys):
     assert sim_cli.main(["--policy", "server"]) == 2
     assert capsys.readouterr().err.startswith("palm-sim: --server: --policy server needs")
+
+
+def test_replan_step_on_a_strided_model_is_one_line(server, capsys):
+    """The tiny preset sees observations 3 ticks apart: re-asking every tick is refused, naming --replan."""
+    rc = sim_cli.main(["--server", server.url, "--replan", "step", "--max-steps", "3", "--timeout", "60"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("palm-sim: --replan: 'step' Acts every tick"), err

@@ -87,7 +87,6 @@ class XArmDriver:
             ep = self.client.reset(instruction, subtasks=subtasks, seed=seed)
             watchdog.start()
             executor = ChunkExecutor(ep, replan="chunk", control_hz=self.control_hz)
-            k = 0  # index of this step's action within the current chunk
             next_tick = time.monotonic()
             while report.steps < max_steps:
                 if watchdog.tripped.is_set():
@@ -104,9 +103,8 @@ class XArmDriver:
                     report.outcome, report.reason = "watchdog", watchdog.reason
                     break
                 res = executor.last
-                k = 0 if acting else k + 1
                 report.acts = executor.acts
-                progress = float(np.asarray(res.progress)[min(k, len(res.progress) - 1)])
+                progress = executor.progress
                 pose = state[:6].astype(np.float64)
                 cmd = self.filter.apply(pose, action)
                 for c in cmd.clamps:
