@@ -139,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--encoding",
         type=lower_choice(("raw", "jpeg", "png")),
         default="raw",
+        metavar="{raw,jpeg,png}",
         help="image encoding on the wire: raw, jpeg or png (default raw)",
     )
     out = p.add_argument_group("output")

@@ -102,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--encoding",
         type=lower_choice(("raw", "jpeg", "png")),
         default="raw",
+        metavar="{raw,jpeg,png}",
         help="image encoding on the wire: raw, jpeg or png (default raw)",
     )
     p.add_argument(

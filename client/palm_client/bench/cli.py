@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     load = p.add_argument_group("load")
     load.add_argument("--modes", type=_modes, default=list(MODES), metavar="LIST",
                       help=f"modes to run (default: {','.join(MODES)})")
-    load.add_argument("--encoding", type=lower_choice(("raw", "jpeg")), default="raw",
+    load.add_argument("--encoding", type=lower_choice(("raw", "jpeg")), default="raw", metavar="{raw,jpeg}",
                       help="camera image encoding on the wire: raw or jpeg, any case (default: raw; openpi always "
                            "sends raw arrays)")
     load.add_argument("--concurrency", type=_int_list, default=[1], metavar="N[,N...]",
