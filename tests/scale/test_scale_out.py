@@ -225,8 +225,9 @@ def test_kill_9_touches_only_the_dead_replicas_episodes(replicas, front):
     recovering = Clients(replicas.url("grpc"), timeout_s=5.0, retries=1, failover="recover", snapshot_every=2)
     replaying = Clients(replicas.url("zmq"), timeout_s=3.0, retries=1, failover="recover", snapshot_every=0)
     via_envoy = Clients(front, timeout_s=5.0, retries=1)
+    envoy_recovering = Clients(front, timeout_s=5.0, retries=1, failover="recover", snapshot_every=2)
     reference = Clients(replicas.url("grpc", ["a"]))
-    everyone = (raising, raising_zmq, recovering, replaying, via_envoy, reference)
+    everyone = (raising, raising_zmq, recovering, replaying, via_envoy, envoy_recovering, reference)
     try:
         groups = {
             name: [e for e in _open(c, 12, 2) if not isinstance(e, Exception)]
@@ -236,6 +237,7 @@ def test_kill_9_touches_only_the_dead_replicas_episodes(replicas, front):
                 ("recover", recovering),
                 ("replay", replaying),
                 ("envoy", via_envoy),
+                ("envoy-recover", envoy_recovering),
             )
         }
         assert all(len(g) == 12 for g in groups.values()), {k: len(g) for k, g in groups.items()}
@@ -265,14 +267,18 @@ def test_kill_9_touches_only_the_dead_replicas_episodes(replicas, front):
         got = outcome[k]
         assert [w.actions.tobytes() for w in want[2:]] == [g.actions.tobytes() for g in got]
 
-        # without a snapshot: a Reset elsewhere with the same seed and a replay of the kept observations
-        homes = [_replica(ep) for ep in groups["replay"]]
-        outcome = _go_on(groups["replay"], 2, 2)
-        assert all(not isinstance(r, Exception) for r in outcome), [r for r in outcome if isinstance(r, Exception)][:1]
-        for home, ep, (first, second) in zip(homes, groups["replay"], outcome):
-            assert first.recovered == (home == "b") and not second.recovered
-            assert ep.replica_id == "a"
-        assert sum(ep.end() for ep in groups["replay"]) > 0
+        # without a snapshot: a Reset elsewhere with the same seed and a replay of the kept observations;
+        # and through one Envoy address: the front places the import (or Reset) on a live replica
+        for name in ("replay", "envoy-recover"):
+            homes = [_replica(ep) for ep in groups[name]]
+            outcome = _go_on(groups[name], 2, 2)
+            assert all(not isinstance(r, Exception) for r in outcome), [r for r in outcome if isinstance(r, Exception)][
+                :1
+            ]
+            for home, ep, (first, second) in zip(homes, groups[name], outcome):
+                assert first.recovered == (home == "b") and not second.recovered, name
+                assert ep.replica_id == "a", name
+            assert sum(ep.end() for ep in groups[name]) > 0
     finally:
         for c in everyone:
             c.close()
