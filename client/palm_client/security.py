@@ -46,10 +46,11 @@ class ClientSecurity:
             raise ValueError("token: expected one non-empty line")
 
     def check_for(self, scheme: str) -> None:
-        """A TLS option on a ZeroMQ URL (or CURVE on gRPC) is a mistake: say so instead of ignoring it."""
-        if scheme == "zmq" and self.tls_ca:
+        """Only TLS options for a ZeroMQ URL (or only CURVE for gRPC) is a mistake that would leave the
+        connection unencrypted: say so. Both kinds together (one security for a pool of both) is fine."""
+        if scheme == "zmq" and self.tls_ca and not self.curve_server_key:
             raise ValueError("tls_ca: ZeroMQ is encrypted with CURVE (curve_server_key), not TLS")
-        if scheme == "grpc" and self.curve_server_key:
+        if scheme == "grpc" and self.curve_server_key and not self.tls_ca:
             raise ValueError("curve_server_key: gRPC is encrypted with TLS (tls_ca), not CURVE")
 
     def grpc_credentials(self):

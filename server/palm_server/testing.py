@@ -92,3 +92,10 @@ def make_test_credentials(directory, tokens: tuple[str, ...] = ("token-a", "toke
             "curve_server_secret": str(curve / "server.key_secret"), "curve_server_public": str(curve / "server.key"),
             "curve_client_secret": str(curve / "client.key_secret"), "curve_clients_dir": str(clients),
             "token_file": str(out / "tokens")}
+
+
+if __name__ == "__main__":  # python -m palm_server.testing DIR: throwaway credentials, their paths as JSON
+    import json
+    import sys
+
+    print(json.dumps(make_test_credentials(sys.argv[1])))

@@ -84,6 +84,19 @@ def test_inproc_variants_share_one_model(run_bench):
     assert runs["inproc"]["flops_per_act"] == runs["inproc-fp32"]["flops_per_act"] == res["model"]["flops_per_act"]
 
 
+def test_security_cost_beside_the_plain_transports(run_bench):
+    """grpc-tls / zmq-curve: the same Acts against a second palm-serve with tokens, TLS and CURVE."""
+    res = run_bench("--preset", "tiny", "--modes", "grpc,grpc-tls,zmq,zmq-curve", "--steps", "4", "--warmup", "1",
+                    "--threads", "1", "--no-echo")
+    runs = {r["mode"]: r for r in res["runs"]}
+    assert set(runs) == {"grpc", "grpc-tls", "zmq", "zmq-curve"}
+    for r in runs.values():
+        check_run(r, 4)
+    assert runs["grpc-tls"]["bytes"] == runs["grpc"]["bytes"]
+    costs = [t for t in res["targets"] if t["name"].startswith("cost of tokens")]
+    assert len(costs) == 2 and all(math.isfinite(t["measured"]) for t in costs)
+
+
 def test_against_a_running_server_jpeg(run_bench, policy):
     """--server: no server of its own, no torch needed on the bench side (no inproc, no FLOPs)."""
     from palm_server.testing import running_server

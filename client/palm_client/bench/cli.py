@@ -17,12 +17,14 @@ from palm_client import PolicyClient, codec, wire
 from palm_client.bench import report, runs
 from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
-from palm_client.bench.procs import start_echo, start_front, start_server
+from palm_client.bench.procs import start_echo, start_front, start_secure_server, start_server
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.security import add_connection_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
 
 MODES = ("inproc", "grpc", "zmq", "openpi", "pool", "front")
+# opt-in: the same round trips against a second palm-serve with tokens + TLS (gRPC) / tokens + CURVE (ZeroMQ)
+SECURE_MODES = {"grpc-tls": "grpc", "zmq-curve": "zmq"}
 
 DESCRIPTION = """\
 Measure PALM policy latency and throughput in every serving mode in ONE run, so the modes compare
@@ -102,9 +104,10 @@ def _int_list(text: str) -> list[int]:
 
 def _modes(text: str) -> list[str]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in modes if m not in MODES]
+    bad = [m for m in modes if m not in MODES and m not in SECURE_MODES]
     if bad or not modes:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join(MODES)}, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join([*MODES, *SECURE_MODES])}, "
+                                         f"got {text!r}")
     return modes
 
 
@@ -245,6 +248,13 @@ def bench(argv: list[str] | None = None) -> int:
             report.progress(f"starting {args.replicas} palm-serve ({args.preset if not args.ckpt else args.ckpt}, "
                             f"{args.dtype}, {threads} threads)")
             urls.update(start_replicas(args, threads, result, children))
+        secure_urls, secure = {}, None
+        if not args.server and set(args.modes) & set(SECURE_MODES):
+            report.progress("starting a second palm-serve with tokens, TLS and CURVE")
+            import tempfile
+
+            child, secure_urls, secure = start_secure_server(args, threads, tempfile.mkdtemp(prefix="palm-bench-"))
+            children.append(child)
         security = security_from_args(args) if args.server else None  # our own server is plain loopback
         sizes = _advertised(urls, inproc, security)
         result["meta"]["cameras"] = sizes
@@ -260,6 +270,11 @@ def bench(argv: list[str] | None = None) -> int:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_client(urls[mode], mode, n, args.steps, args.warmup, args.encoding,
                                                           size, cams, security=security, **flops))
+                elif mode in SECURE_MODES and SECURE_MODES[mode] in secure_urls:
+                    report.progress(f"{mode} x{n}")
+                    result["runs"].append(runs.run_client(secure_urls[SECURE_MODES[mode]], mode, n, args.steps,
+                                                          args.warmup, args.encoding, size, cams, security=secure,
+                                                          **flops))
                 elif mode == "openpi" and openpi_py and "ws" in urls:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_openpi(openpi_py, urls["ws"], n, args.steps, args.warmup, size, cams,

@@ -46,6 +46,12 @@ def targets(result: dict) -> list[dict]:
         if over[mode] is not None:
             out.append(_target(f"{mode} transport overhead p50, 1 episode", f"<= {limit} ms", over[mode],
                                over[mode] <= limit, "ms", payload))
+    for secure, plain in (("grpc-tls", "grpc"), ("zmq-curve", "zmq")):
+        s = (_find(result, secure, 1) or {}).get("overhead_ms", {}).get("p50")
+        if s is not None and over[plain] is not None:
+            extra = s - over[plain]
+            out.append(_target(f"cost of tokens + {secure.split('-')[1].upper()} per Act p50 ({secure} - {plain} "
+                               "overhead), 1 episode", "<= 0.3 ms", extra, extra <= 0.3, "ms", payload))
     if over["zmq"] is not None and over["openpi"] is not None:
         ratio = over["zmq"] / over["openpi"] if over["openpi"] > 0 else math.inf
         out.append(_target("zmq overhead / openpi overhead, 1 episode", "<= 0.5", ratio, ratio <= 0.5, "x",

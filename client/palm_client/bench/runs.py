@@ -96,7 +96,7 @@ class _Loop:
 def _request_sizes(client: PolicyClient, mode: str, request: dict, route: str = "") -> tuple[int, int]:
     """Bytes of one Act request and of its answer (a replay of the last seq: no model step)."""
     reply = client.transport.call("Act", request, 10.0, route=route)
-    if mode in ("grpc", "pool", "front"):  # the pool and the front speak gRPC
+    if mode.startswith("grpc") or mode in ("pool", "front"):  # the pool and the front speak gRPC
         return wire.from_dict(request, pb.ActRequest).ByteSize(), wire.from_dict(reply, pb.ActResponse).ByteSize()
     envelope = {"method": "Act", "request_id": 1, "params": request}
     return len(msgpack.packb(envelope, use_bin_type=True)), len(msgpack.packb({"request_id": 1, "result": reply},
