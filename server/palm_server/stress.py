@@ -204,6 +204,7 @@ class Driver:
             if not isinstance(reply, dict):
                 if reply in ("NOT_FOUND", "UNAVAILABLE", "LOST"):
                     if reply != "NOT_FOUND":
+                        time.sleep(0.2)  # a restarting server: do not spin on its refusals
                         self.life.up.wait(60)
                     return client if reply != "LOST" else self.client()
                 continue  # RESOURCE_EXHAUSTED, FAILED_PRECONDITION: try the next step

@@ -179,5 +179,6 @@ def test_fuzz_both_decoders(served):
     raw.close(0)
     channel.close()
     after = rss_mb(srv.pid)
+    print(f"fuzz: {4 * FUZZ_CASES} cases, server memory {before:.1f} -> {after:.1f} MB ({after - before:+.1f} MB)")
     assert after - before < FUZZ_RSS_MB, f"server memory grew {after - before:.1f} MB over the fuzz run"
     assert grpc_c.health() == "SERVING"

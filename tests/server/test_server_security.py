@@ -214,3 +214,33 @@ def test_non_loopback_needs_protection_or_insecure(pki):
     assert not ServerConfig(host="10.1.2.3", auth_token_file=pki["token_file"], tls_cert=pki["server_cert"],
                             tls_key=pki["server_key"], curve_secret_key=pki["curve_server_secret"]).exposure_gaps()
     assert ServerConfig().loopback and ServerConfig(host="::1").loopback
+
+
+def test_palm_serve_sighup_revokes_a_token(tmp_path, make_obs):
+    """The real command: SIGHUP re-reads --auth-token-file; the removed token is refused, the other works."""
+    import signal
+    import time
+
+    from palm_client.serve_process import ServeProcess
+
+    tokens = tmp_path / "tokens"
+    tokens.write_text(f"{TOKEN_A}\n{TOKEN_B}\n")
+    with ServeProcess(["--preset", "tiny", "--random-init", "--auth-token-file", str(tokens), "--zmq-port", "0"],
+                      env={"OMP_NUM_THREADS": "1"}) as srv:
+        a = PolicyClient.connect(srv.url, token=TOKEN_A)
+        b = PolicyClient.connect(srv.url, token=TOKEN_B)
+        ep_b = b.reset("robot b")
+        tokens.write_text(f"{TOKEN_A}\n")
+        srv.proc.send_signal(signal.SIGHUP)
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                ep_b.act(*make_obs(0))
+            except errors.Unauthenticated:
+                break
+            assert time.monotonic() < deadline, "the token was not revoked by SIGHUP"
+            time.sleep(0.2)
+        _step(a.reset("robot a"), make_obs)
+        assert "SIGHUP" in srv.output()
+        a.close()
+        b.close()
