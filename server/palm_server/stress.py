@@ -162,7 +162,9 @@ class Driver:
             return err.code
         self.tally.ok((time.monotonic() - t0) * 1000)
         if reply.get("episode_id") != ep.episode_id or reply.get("seq") != seq:
-            self.tally.add("misrouted", note=f"sent {ep.episode_id}/{seq}, got {reply.get('episode_id')}/{reply.get('seq')}")
+            self.tally.add(
+                "misrouted", note=f"sent {ep.episode_id}/{seq}, got {reply.get('episode_id')}/{reply.get('seq')}"
+            )
             return "MISROUTED"
         actions = np.frombuffer(reply["actions"]["data"], np.float32)
         progress = np.frombuffer(reply["progress"]["data"], np.float32)
@@ -175,8 +177,10 @@ class Driver:
         o = self.opts
         self.episodes += 1
         try:
-            ep = client.reset(f"stress task {self.k}.{self.episodes}: put fruit {self.rng.random():.6f} away",
-                              seed=self.k * 1000 + self.episodes)
+            ep = client.reset(
+                f"stress task {self.k}.{self.episodes}: put fruit {self.rng.random():.6f} away",
+                seed=self.k * 1000 + self.episodes,
+            )
         except errors.PolicyError as err:
             self.tally.code(err.code)
             if err.code == "INTERNAL":
@@ -236,11 +240,16 @@ class Driver:
 def _png_bomb(side: int = 4000) -> bytes:
     def chunk(kind, data):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
     z = zlib.compressobj(9)
     row = b"\x00" * (1 + 3 * side)
     idat = b"".join(z.compress(row) for _ in range(side)) + z.flush()
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", idat)
+        + chunk(b"IEND", b"")
+    )
 
 
 def garbage(life: ServerLife, tally: Tally, opts, stop: threading.Event) -> None:
@@ -258,8 +267,9 @@ def garbage(life: ServerLife, tally: Tally, opts, stop: threading.Event) -> None
         try:
             if kind == "protobuf":
                 ch = grpc.insecure_channel(life.urls["grpc"].removeprefix("grpc://"))
-                call = ch.unary_unary("/palm.v1.PolicyService/Act", request_serializer=lambda b: b,
-                                      response_deserializer=lambda b: b)
+                call = ch.unary_unary(
+                    "/palm.v1.PolicyService/Act", request_serializer=lambda b: b, response_deserializer=lambda b: b
+                )
                 try:
                     call(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))), timeout=opts.timeout_s)
                     code = "OK"
@@ -279,7 +289,11 @@ def garbage(life: ServerLife, tally: Tally, opts, stop: threading.Event) -> None
 
                     code = msgpack.unpackb(s.recv_multipart()[-1], raw=False).get("error", {}).get("code", "OK")
                 else:
-                    code = "LOST" if not life.overlaps_restart(time.monotonic() - opts.timeout_s, time.monotonic()) else "RESTART"
+                    code = (
+                        "LOST"
+                        if not life.overlaps_restart(time.monotonic() - opts.timeout_s, time.monotonic())
+                        else "RESTART"
+                    )
                 s.close(0)
             else:
                 transport = rng.choice(["grpc", "zmq"])
@@ -291,7 +305,11 @@ def garbage(life: ServerLife, tally: Tally, opts, stop: threading.Event) -> None
                     else:
                         ep = c.reset("garbage episode")
                         images, state = observation(c.cameras, 0, 0)
-                        req = {"episode_id": ep.episode_id, "seq": 0, "observation": c.encode_observation(images, state)}
+                        req = {
+                            "episode_id": ep.episode_id,
+                            "seq": 0,
+                            "observation": c.encode_observation(images, state),
+                        }
                         if kind == "bomb":
                             req["observation"]["images"][0].update(encoding="PNG", data=bomb)
                         else:
@@ -346,8 +364,13 @@ def reset_burst(life: ServerLife, n: int, timeout_s: float) -> dict:
             t.join()
         marks[phase] = life.rss_mb()
     before, after = marks["warm"], marks["run"]
-    return {"episodes": n, "wall_s": round(time.monotonic() - t0, 1), "rss_before_mb": before, "rss_after_mb": after,
-            "growth_pct": 100 * (after - before) / before}
+    return {
+        "episodes": n,
+        "wall_s": round(time.monotonic() - t0, 1),
+        "rss_before_mb": before,
+        "rss_after_mb": after,
+        "growth_pct": 100 * (after - before) / before,
+    }
 
 
 # ------------------------------------------------------------------ the run
@@ -367,8 +390,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--churn-every-s", type=float, default=2.0, help="open one idle episode this often")
     p.add_argument("--timeout-s", type=float, default=20.0, help="client timeout of every call (default: 20)")
     p.add_argument("--sample-s", type=float, default=10.0, help="sample the server's memory this often")
-    p.add_argument("--resets", type=int, default=0, help="first, this many Reset/EndEpisode pairs, each with a "
-                   "unique instruction, and the server's memory before and after (the embedding cache is bounded)")
+    p.add_argument(
+        "--resets",
+        type=int,
+        default=0,
+        help="first, this many Reset/EndEpisode pairs, each with a "
+        "unique instruction, and the server's memory before and after (the embedding cache is bounded)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--log-dir", default=None, help="server logs here (default: a temporary directory)")
@@ -381,17 +409,33 @@ def run(opts) -> dict:
     log_dir = Path(opts.log_dir or tempfile.mkdtemp(prefix="palm-stress-"))
     log_dir.mkdir(parents=True, exist_ok=True)
     max_episodes = opts.max_episodes or opts.episodes + 4
-    life = ServerLife(["--preset", "tiny", "--random-init", "--max-episodes", str(max_episodes),
-                       "--episode-ttl-s", str(opts.ttl_s), "--log-level", "warning"], log_dir / "server")
+    life = ServerLife(
+        [
+            "--preset",
+            "tiny",
+            "--random-init",
+            "--max-episodes",
+            str(max_episodes),
+            "--episode-ttl-s",
+            str(opts.ttl_s),
+            "--log-level",
+            "warning",
+        ],
+        log_dir / "server",
+    )
     tally = Tally()
     stop = threading.Event()
     life.start()
     resets = reset_burst(life, opts.resets, opts.timeout_s) if opts.resets else None
     memory = [{"t_s": 0.0, "requests": 0, "rss_mb": life.rss_mb(), "server_life": life.lives}]
-    threads = [threading.Thread(target=Driver(k, "grpc" if k % 2 == 0 else "zmq", life, tally, opts, stop).run,
-                                daemon=True) for k in range(opts.episodes)]
-    threads += [threading.Thread(target=garbage, args=(life, tally, opts, stop), daemon=True),
-                threading.Thread(target=churn, args=(life, tally, opts, stop), daemon=True)]
+    threads = [
+        threading.Thread(target=Driver(k, "grpc" if k % 2 == 0 else "zmq", life, tally, opts, stop).run, daemon=True)
+        for k in range(opts.episodes)
+    ]
+    threads += [
+        threading.Thread(target=garbage, args=(life, tally, opts, stop), daemon=True),
+        threading.Thread(target=churn, args=(life, tally, opts, stop), daemon=True),
+    ]
     t0 = time.monotonic()
     for t in threads:
         t.start()
@@ -401,15 +445,27 @@ def run(opts) -> dict:
         time.sleep(0.2)
         now = time.monotonic()
         if now >= next_sample:
-            memory.append({"t_s": round(now - t0, 1), "requests": tally.counts["requests"], "rss_mb": life.rss_mb(),
-                           "server_life": life.lives})
+            memory.append(
+                {
+                    "t_s": round(now - t0, 1),
+                    "requests": tally.counts["requests"],
+                    "rss_mb": life.rss_mb(),
+                    "server_life": life.lives,
+                }
+            )
             next_sample = now + opts.sample_s
         if now >= next_restart:
             life.restart()
             tally.add("server_restarts")
             next_restart = time.monotonic() + opts.restart_every_s
-    memory.append({"t_s": round(time.monotonic() - t0, 1), "requests": tally.counts["requests"],
-                   "rss_mb": life.rss_mb(), "server_life": life.lives})
+    memory.append(
+        {
+            "t_s": round(time.monotonic() - t0, 1),
+            "requests": tally.counts["requests"],
+            "rss_mb": life.rss_mb(),
+            "server_life": life.lives,
+        }
+    )
     stop.set()
     life.up.set()
     for t in threads:
@@ -419,32 +475,49 @@ def run(opts) -> dict:
     lat = np.asarray(tally.latency_ms) if tally.latency_ms else np.zeros(1)
     c = tally.counts
     return {
-        "wall_s": round(wall, 1), "requests": c["requests"], "lost": c["lost"], "misrouted": c["misrouted"],
-        "wrong": c["wrong"], "internal": c["internal"], "garbage_unclean": c["garbage_unclean"],
+        "wall_s": round(wall, 1),
+        "requests": c["requests"],
+        "lost": c["lost"],
+        "misrouted": c["misrouted"],
+        "wrong": c["wrong"],
+        "internal": c["internal"],
+        "garbage_unclean": c["garbage_unclean"],
         "unanswered_across_restart": c["unanswered_across_restart"],
-        "codes": dict(tally.codes), "act_p50_ms": round(float(np.percentile(lat, 50)), 2),
-        "act_p99_ms": round(float(np.percentile(lat, 99)), 2), "server_restarts": c["server_restarts"],
-        "clients_killed": c["clients_killed"], "idle_episodes_opened": c["idle_episodes_opened"],
-        "garbage": {k.removeprefix("garbage_"): v for k, v in c.items() if k.startswith("garbage_") and k != "garbage_unclean"},
-        "memory": memory, "resets": resets, "notes": tally.notes, "server_logs": str(log_dir),
+        "codes": dict(tally.codes),
+        "act_p50_ms": round(float(np.percentile(lat, 50)), 2),
+        "act_p99_ms": round(float(np.percentile(lat, 99)), 2),
+        "server_restarts": c["server_restarts"],
+        "clients_killed": c["clients_killed"],
+        "idle_episodes_opened": c["idle_episodes_opened"],
+        "garbage": {
+            k.removeprefix("garbage_"): v for k, v in c.items() if k.startswith("garbage_") and k != "garbage_unclean"
+        },
+        "memory": memory,
+        "resets": resets,
+        "notes": tally.notes,
+        "server_logs": str(log_dir),
     }
 
 
 def report(r: dict) -> str:
-    lines = [f"{PROG}: {r['requests']} requests in {r['wall_s']} s, {r['server_restarts']} server restarts, "
-             f"{r['clients_killed']} clients killed, {r['idle_episodes_opened']} idle episodes opened",
-             f"  lost {r['lost']}  misrouted {r['misrouted']}  wrong {r['wrong']}  INTERNAL {r['internal']}  "
-             f"unclean garbage answers {r['garbage_unclean']}  (all must be 0)",
-             f"  unanswered while a restart was under way: {r['unanswered_across_restart']}",
-             "  answers by code: " + ", ".join(f"{k} {v}" for k, v in sorted(r["codes"].items(), key=lambda kv: -kv[1])),
-             f"  Act latency p50 {r['act_p50_ms']} ms, p99 {r['act_p99_ms']} ms",
-             "  garbage sent: " + ", ".join(f"{k} {v}" for k, v in sorted(r["garbage"].items())),
-             "  server memory (MB): " + ", ".join(f"{m['rss_mb']:.0f}@{m['requests']} (life {m['server_life']})"
-                                                   for m in r["memory"])]
+    lines = [
+        f"{PROG}: {r['requests']} requests in {r['wall_s']} s, {r['server_restarts']} server restarts, "
+        f"{r['clients_killed']} clients killed, {r['idle_episodes_opened']} idle episodes opened",
+        f"  lost {r['lost']}  misrouted {r['misrouted']}  wrong {r['wrong']}  INTERNAL {r['internal']}  "
+        f"unclean garbage answers {r['garbage_unclean']}  (all must be 0)",
+        f"  unanswered while a restart was under way: {r['unanswered_across_restart']}",
+        "  answers by code: " + ", ".join(f"{k} {v}" for k, v in sorted(r["codes"].items(), key=lambda kv: -kv[1])),
+        f"  Act latency p50 {r['act_p50_ms']} ms, p99 {r['act_p99_ms']} ms",
+        "  garbage sent: " + ", ".join(f"{k} {v}" for k, v in sorted(r["garbage"].items())),
+        "  server memory (MB): "
+        + ", ".join(f"{m['rss_mb']:.0f}@{m['requests']} (life {m['server_life']})" for m in r["memory"]),
+    ]
     if r.get("resets"):
         b = r["resets"]
-        lines.append(f"  {b['episodes']} Reset/EndEpisode with unique instructions in {b['wall_s']} s: server memory "
-                     f"{b['rss_before_mb']:.0f} -> {b['rss_after_mb']:.0f} MB ({b['growth_pct']:+.1f}%)")
+        lines.append(
+            f"  {b['episodes']} Reset/EndEpisode with unique instructions in {b['wall_s']} s: server memory "
+            f"{b['rss_before_mb']:.0f} -> {b['rss_after_mb']:.0f} MB ({b['growth_pct']:+.1f}%)"
+        )
     lines += [f"  note: {n}" for n in r["notes"]]
     return "\n".join(lines)
 

@@ -8,10 +8,30 @@ import sys
 
 def test_palm_stress_small(tmp_path):
     out = tmp_path / "stress.json"
-    r = subprocess.run([sys.executable, "-m", "palm_server.stress", "--duration-s", "25", "--episodes", "4",
-                        "--restart-every-s", "10", "--kill-p", "0.05", "--garbage-every-s", "0.3",
-                        "--json", str(out), "--log-dir", str(tmp_path / "logs")],
-                       capture_output=True, text=True, timeout=240)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "palm_server.stress",
+            "--duration-s",
+            "25",
+            "--episodes",
+            "4",
+            "--restart-every-s",
+            "10",
+            "--kill-p",
+            "0.05",
+            "--garbage-every-s",
+            "0.3",
+            "--json",
+            str(out),
+            "--log-dir",
+            str(tmp_path / "logs"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     res = json.loads(out.read_text())
     assert res["lost"] == res["misrouted"] == res["wrong"] == res["internal"] == res["garbage_unclean"] == 0

@@ -49,21 +49,53 @@ def start_server(args, threads: int, replica_id: str | None = None) -> tuple[Ser
 def start_secure_server(args, threads: int, directory) -> tuple[ServeProcess, dict[str, str], ClientSecurity]:
     """A second palm-serve with tokens, TLS (gRPC) and CURVE (ZeroMQ), from throwaway loopback
     credentials (python -m palm_server.testing DIR), for the cost of security beside the plain server."""
-    out = subprocess.run([sys.executable, "-m", "palm_server.testing", str(directory)], capture_output=True,
-                         text=True, timeout=120, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "palm_server.testing", str(directory)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     creds = json.loads(out.stdout.strip().splitlines()[-1])
-    serve = ["--ws-port", "0", "--dtype", args.dtype, "--device", args.device, "--max-batch", str(args.max_batch),
-             "--max-wait-ms", str(args.max_wait_ms), "--log-level", "warning",
-             "--auth-token-file", creds["token_file"], "--tls-cert", creds["server_cert"],
-             "--tls-key", creds["server_key"], "--curve-secret-key", creds["curve_server_secret"],
-             "--curve-clients-dir", creds["curve_clients_dir"]]
+    serve = [
+        "--ws-port",
+        "0",
+        "--dtype",
+        args.dtype,
+        "--device",
+        args.device,
+        "--max-batch",
+        str(args.max_batch),
+        "--max-wait-ms",
+        str(args.max_wait_ms),
+        "--log-level",
+        "warning",
+        "--auth-token-file",
+        creds["token_file"],
+        "--tls-cert",
+        creds["server_cert"],
+        "--tls-key",
+        creds["server_key"],
+        "--curve-secret-key",
+        creds["curve_server_secret"],
+        "--curve-clients-dir",
+        creds["curve_clients_dir"],
+    ]
     serve += ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset, "--random-init"]
-    env = {"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1",
-           "TRANSFORMERS_OFFLINE": "1"}
+    env = {
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "HF_HUB_OFFLINE": "1",
+        "TRANSFORMERS_OFFLINE": "1",
+    }
     child = ServeProcess(serve, start_timeout_s=600, env=env).start()
     token = open(creds["token_file"]).readline().strip()
-    security = ClientSecurity(token=token, tls_ca=creds["ca"], curve_server_key=creds["curve_server_public"],
-                              curve_client_key=creds["curve_client_secret"])
+    security = ClientSecurity(
+        token=token,
+        tls_ca=creds["ca"],
+        curve_server_key=creds["curve_server_public"],
+        curve_client_key=creds["curve_client_secret"],
+    )
     return child, dict(child.urls), security
 
 
