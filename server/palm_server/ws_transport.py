@@ -104,7 +104,6 @@ class WsTransport:
         self.max_connections = config.max_ws_connections
         self._open = 0
         self._lock = threading.Lock()
-        self._credentials: dict[int, str] = {}  # id(connection) -> credential, set by the handshake
         self.server = serve(self._handle, host, port, max_size=max_message_bytes, compression=None,
                             ssl=server_ssl_context(config), process_request=self._admit)
         self.port = self.server.socket.getsockname()[1]
@@ -129,14 +128,13 @@ class WsTransport:
         except PolicyError as err:
             self.core.record_error("ws.connect", err)
             return conn.respond(401, f"{err.code}: {err.message}\n")
-        with self._lock:
-            self._credentials[id(conn)] = credential
+        conn.palm_credential = credential  # read by _handle; dies with the connection
         return None
 
     def _handle(self, conn) -> None:
         with self._lock:
             self._open += 1
-            credential = self._credentials.pop(id(conn), ANONYMOUS)
+            credential = getattr(conn, "palm_credential", ANONYMOUS)
         episode = {"id": None, "prompt": None, "seq": 0, "credential": credential}
         try:
             conn.send(packb(self.core.metadata))
