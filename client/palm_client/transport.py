@@ -160,6 +160,9 @@ class ZmqClientTransport:
             try:
                 self.sock.send(payload, zmq.NOBLOCK)
             except zmq.Again:
+                # no peer to queue for: with CURVE that is often a refused handshake, which the monitor says
+                if self._monitor is not None and self._monitor.poll(min(1000, int(1000 * (timeout_s or 1)))):
+                    self._check_handshake()
                 raise errors.Unavailable(f"{self.endpoint}: the send queue is full (server unreachable?)") from None
             reply = self._recv(request_id, timeout_s)
         if "error" in reply:
