@@ -1,5 +1,5 @@
 # Envoy in front of palm-serve replicas, written by palm-envoy: regenerate it, do not edit
-#   palm-envoy palm-0=palm-0.palm:50051 palm-1=palm-1.palm:50051 --listen 0.0.0.0:8080 --tls-cert /etc/palm-envoy/tls/tls.crt --tls-key /etc/palm-envoy/tls/tls.key -o docker/k8s/envoy-config.yaml
+#   palm-envoy palm-0=palm-0.palm:50051 palm-1=palm-1.palm:50051 --listen 0.0.0.0:8080 --tls-cert /etc/palm-envoy/tls/tls.crt --tls-key /etc/palm-envoy/tls/tls.key --upstream-ca /etc/palm-envoy/upstream/ca.crt -o docker/k8s/envoy-config.yaml
 admin:
   address:
     socket_address:
@@ -116,6 +116,16 @@ static_resources:
         '@type': type.googleapis.com/envoy.extensions.upstreams.http.v3.HttpProtocolOptions
         explicit_http_config:
           http2_protocol_options: {}
+    transport_socket: &id004
+      name: envoy.transport_sockets.tls
+      typed_config:
+        '@type': type.googleapis.com/envoy.extensions.transport_sockets.tls.v3.UpstreamTlsContext
+        common_tls_context:
+          alpn_protocols:
+          - h2
+          validation_context:
+            trusted_ca:
+              filename: /etc/palm-envoy/upstream/ca.crt
   - name: palm-0
     type: STRICT_DNS
     load_assignment:
@@ -129,6 +139,7 @@ static_resources:
                 port_value: 50051
     connect_timeout: 1s
     typed_extension_protocol_options: *id003
+    transport_socket: *id004
   - name: palm-1
     type: STRICT_DNS
     load_assignment:
@@ -142,6 +153,7 @@ static_resources:
                 port_value: 50051
     connect_timeout: 1s
     typed_extension_protocol_options: *id003
+    transport_socket: *id004
 overload_manager:
   resource_monitors:
   - name: envoy.resource_monitors.global_downstream_max_connections

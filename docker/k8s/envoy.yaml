@@ -32,11 +32,14 @@ spec:
           volumeMounts:
             - {name: config, mountPath: /etc/palm-envoy/config, readOnly: true}
             - {name: tls, mountPath: /etc/palm-envoy/tls, readOnly: true}
+            - {name: upstream, mountPath: /etc/palm-envoy/upstream, readOnly: true}
       volumes:
         - name: config
           configMap: {name: palm-envoy}
         - name: tls
           secret: {secretName: palm-front-tls}
+        - name: upstream  # the CA of the replicas' certificates (Envoy speaks TLS to them)
+          secret: {secretName: palm-serve-secrets, items: [{key: ca.crt, path: ca.crt}]}
 ---
 apiVersion: v1
 kind: Service

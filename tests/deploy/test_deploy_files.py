@@ -144,7 +144,7 @@ def test_kubernetes_manifests_match_the_official_schemas():
 def test_the_schema_check_can_fail():
     kubernetes_validate = pytest.importorskip("kubernetes_validate", reason="pip install kubernetes-validate")
     sts = next(d for d in _k8s_docs() if d["kind"] == "StatefulSet")
-    sts["spec"]["template"]["spec"]["containers"][0]["readinessProbe"]["grpc"]["port"] = "fifty"
+    sts["spec"]["template"]["spec"]["containers"][0]["readinessProbe"]["periodSeconds"] = "twenty"
     with pytest.raises(kubernetes_validate.ValidationError):
         kubernetes_validate.validate(sts, K8S_VERSION, strict=True)
 
@@ -158,7 +158,10 @@ def test_kubernetes_replicas_drain_and_are_the_envoy_clusters():
     container = pod["containers"][0]
     assert container["args"][container["args"].index("--replica-id") + 1] == "$(POD_NAME)"
     assert "kill -USR1 1" in " ".join(container["lifecycle"]["preStop"]["exec"]["command"])
-    assert container["readinessProbe"]["grpc"]["port"] == 50051
+    probe = container["readinessProbe"]["exec"]["command"]
+    assert probe[:4] == ["python", "-m", "palm_client", "grpc://127.0.0.1:50051"] and "--health" in probe
+    args = container["args"]
+    assert "--insecure" not in args and {"--auth-token-file", "--tls-cert", "--tls-key"} <= set(args)
     ttl = float(container["args"][container["args"].index("--episode-ttl-s") + 1])
     assert pod["terminationGracePeriodSeconds"] > ttl
     name = sts["metadata"]["name"]

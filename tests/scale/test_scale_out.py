@@ -282,3 +282,56 @@ def test_kill_9_touches_only_the_dead_replicas_episodes(replicas, front):
     finally:
         for c in everyone:
             c.close()
+
+
+def test_envoy_speaks_tls_and_passes_tokens_to_a_protected_replica(front, tmp_path):
+    """Beyond one machine the replicas want TLS and tokens: Envoy (--upstream-ca) talks TLS to them and
+    passes each client's token through, so ownership still holds behind the front."""
+    pytest.importorskip("cryptography", reason="pip install cryptography (to make test certificates)")
+    from palm_client.serve_process import ChildProcess, free_port
+    from palm_server.testing import make_test_credentials
+
+    cred = make_test_credentials(tmp_path)
+    args = [
+        *REPLICA_ARGS,
+        "--replica-id",
+        "s",
+        "--zmq-port",
+        "0",
+        "--auth-token-file",
+        cred["token_file"],
+        "--tls-cert",
+        cred["server_cert"],
+        "--tls-key",
+        cred["server_key"],
+    ]
+    with ServeProcess(args, env={"OMP_NUM_THREADS": "1"}) as srv:
+        listen, admin = free_port(), free_port()
+        spec = "s=" + srv.url.split("://", 1)[1]
+        cmd = [
+            sys.executable,
+            "-m",
+            "palm_server.envoy_front",
+            spec,
+            "--listen",
+            f"127.0.0.1:{listen}",
+            "--admin-port",
+            str(admin),
+            "--upstream-ca",
+            cred["ca"],
+            "--run",
+        ]
+        with ChildProcess(cmd, "palm-envoy: front", start_timeout_s=60):
+            url = f"grpc://127.0.0.1:{listen}"
+            mine, other = PolicyClient.connect(url, token="token-a"), PolicyClient.connect(url, token="token-b")
+            ep = mine.reset(INSTRUCTION)
+            assert ep.replica_id == "s" and ep.act(*_obs(mine.metadata, 0)).actions.shape == (3, 7)
+            stolen = other.reset(INSTRUCTION)  # another credential's view of the same id: not found
+            stolen.episode_id = ep.episode_id
+            with pytest.raises(errors.NotFound):
+                stolen.act(*_obs(other.metadata, 1))
+            with pytest.raises(errors.Unauthenticated):
+                PolicyClient.connect(url, token="token-x")
+            assert ep.end() == 1
+            mine.close()
+            other.close()
