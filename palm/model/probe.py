@@ -26,7 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from palm.checkpoint import load_checkpoint
+from palm.checkpoint import load_checkpoint, load_text_encoder
 from palm.data.format import EpisodeDataset
 from palm.sim import FruitTableEnv
 from palm.sim.scene import FRUITS
@@ -69,8 +69,12 @@ def first_frame_layouts(ds: EpisodeDataset, episodes: Sequence[int]) -> np.ndarr
 @torch.inference_mode()
 def first_frame_features(model, ds: EpisodeDataset, episodes: Sequence[int], batch: int = 32) -> dict[str, np.ndarray]:
     """Episode indices -> feature rows: "encoder tokens" (n, C*(1+P)*Dv) and "frame tokens"
-    (n, C*(L+1)*D) of all views, and the same of each view alone ("encoder tokens, base", ...)."""
+    (n, C*(L+1)*D) of all views, and the same of each view alone ("encoder tokens, base", ...).
+
+    A conditioned resampler (`resampler.conditioned`) reads the frame as the server does: with the
+    first step's subtask instruction and state."""
     cams = model.cfg.cameras
+    text = load_text_encoder(model.cfg) if model.cfg.resampler.conditioned else None
     parts: dict[str, list[np.ndarray]] = {}
 
     def add(name: str, per_view: torch.Tensor) -> None:  # per_view (b, C, tokens, width)
@@ -83,7 +87,13 @@ def first_frame_features(model, ds: EpisodeDataset, episodes: Sequence[int], bat
         imgs = np.stack([np.stack([ds.episode(e).images(c, [0])[0] for c in cams]) for e in episodes[lo : lo + batch]])  # (b, C, H, W, 3)
         feats = model.vision_features(torch.from_numpy(imgs))  # (b, C, 1 + P, Dv)
         add("encoder tokens", feats)
-        add("frame tokens", model.frame_tokens(feats).unflatten(1, (len(cams), -1)))  # (b, C, L+1, D)
+        cond = None
+        if text is not None:
+            eps = [ds.episode(e) for e in episodes[lo : lo + batch]]
+            text_tok = model.text_token(torch.stack([text.embed(f.subtask_instruction(0)) for f in eps]))  # (b, D)
+            state_tok = model.state_token(torch.from_numpy(np.stack([f.state[0] for f in eps]).astype(np.float32)))
+            cond = model.step_condition(text_tok, state_tok)  # (b, D)
+        add("frame tokens", model.frame_tokens(feats, cond).unflatten(1, (len(cams), -1)))  # (b, C, L+1, D)
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
