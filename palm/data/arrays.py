@@ -78,9 +78,7 @@ def _target_shapes(cameras: int, map_size: int, max_points: int) -> dict[str, tu
     }
 
 
-def _fill_episodes(
-    root: str, directory: str, sampler_kwargs: dict, episodes: list[int], offsets: list[int], n_rows: int
-) -> None:
+def _fill_episodes(root: str, directory: str, sampler_kwargs: dict, episodes: list[int], offsets: list[int]) -> None:
     """Worker: the per-frame targets of `episodes`, written into the shared memmaps (disjoint rows)."""
     sampler = WindowSampler(EpisodeDataset(root), load_images=False, **sampler_kwargs)
     shapes = _target_shapes(len(sampler.cameras), sampler.map_size, sampler.max_points)
@@ -172,7 +170,7 @@ class TrainingArrays:
         kwargs = {"cameras": self.cameras, "map_size": self.map_size, "max_points": self.max_points}
         order = np.argsort(-self.lengths)  # longest first: balanced workers
         parts = [[int(e) for e in order[w :: max(1, workers)]] for w in range(max(1, workers))]
-        args = [(str(self.ds.root), str(self.dir), kwargs, part, self.offsets.tolist(), n) for part in parts if part]
+        args = [(str(self.ds.root), str(self.dir), kwargs, part, self.offsets.tolist()) for part in parts if part]
         if progress:
             print(
                 f"building training arrays: {len(self.ds)} episodes ({n} steps), {len(args)} workers, in {self.dir}",
