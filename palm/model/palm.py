@@ -3,6 +3,7 @@
 Data flow of one window of T = history steps (shapes for one sample):
 
     images (C views, H, W, 3) --ViT (frozen)--> (C, 1 + P, Dv) --resampler + proj--> (C*(L+1), D)
+        (a conditioned resampler's latents also see the step's instruction + state tokens)
     state (7,) --pose Linear | one-hot gripper Linear | MLP--> (D,)
     instruction --text encoder (frozen, cached)--> (Dt,) --Linear--> (D,)
     per step: [text, state, view tokens] + [<Global> <Local> <Spatial> <Dynamic>] + [action-progress]
