@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
-    from palm.model.bench import matmul_gflops, step_flops
     from palm.policy import PALMPolicy
+    from palm.policy_bench import matmul_gflops, step_flops
 
     torch.set_num_threads(args.threads)
     if args.ckpt:  # fp32 weights: every variant is built on this one model

@@ -1,7 +1,7 @@
 """Time one policy step per stage, for presets x precision x cache, beside the machine's matmul limit.
 
-    python -m palm.model.bench                       # tiny and paper, fp32/bf16, cached/uncached
-    python -m palm.model.bench --preset paper --steps 5
+    python -m palm.policy_bench                       # tiny and paper, fp32/bf16, cached/uncached
+    python -m palm.policy_bench --preset paper --steps 5
 
 Every configuration runs in the same process, one after another, so the figures compare as
 ratios on a noisy machine. The matmul throughput (fp32 and bf16 GEMM) is measured in the same
