@@ -16,12 +16,10 @@ from palm_client.security import ClientSecurity
 from palm_client.serve_process import ChildProcess, ServeProcess, free_port
 
 
-def start_server(args, threads: int, replica_id: str | None = None) -> tuple[ServeProcess, dict[str, str]]:
-    """palm-serve on free loopback ports with every transport; returns it and its URLs by scheme."""
-    serve = [
-        "--ws-port",
-        "-1",
-        *(["--replica-id", replica_id] if replica_id else []),
+def _model_options(args) -> list[str]:
+    """The palm-serve options of the served model shared by every benchmark server."""
+    model = ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset, "--random-init"]
+    return [
         "--dtype",
         args.dtype,
         "--device",
@@ -32,14 +30,24 @@ def start_server(args, threads: int, replica_id: str | None = None) -> tuple[Ser
         str(args.max_wait_ms),
         "--log-level",
         "warning",
+        *model,
     ]
-    serve += ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset, "--random-init"]
-    env = {
+
+
+def _thread_env(threads: int) -> dict[str, str]:
+    """A benchmark server's environment: `threads` torch threads, no model hub."""
+    return {
         "OMP_NUM_THREADS": str(threads),
         "MKL_NUM_THREADS": str(threads),
         "HF_HUB_OFFLINE": "1",
         "TRANSFORMERS_OFFLINE": "1",
     }
+
+
+def start_server(args, threads: int, replica_id: str | None = None) -> tuple[ServeProcess, dict[str, str]]:
+    """palm-serve on free loopback ports with every transport; returns it and its URLs by scheme."""
+    serve = ["--ws-port", "-1", *(["--replica-id", replica_id] if replica_id else []), *_model_options(args)]
+    env = _thread_env(threads)
     t0 = time.monotonic()
     child = ServeProcess(serve, start_timeout_s=600, env=env).start()
     urls = {**child.urls, "_startup_s": f"{time.monotonic() - t0:.1f}"}
@@ -60,16 +68,7 @@ def start_secure_server(args, threads: int, directory) -> tuple[ServeProcess, di
     serve = [
         "--ws-port",
         "0",
-        "--dtype",
-        args.dtype,
-        "--device",
-        args.device,
-        "--max-batch",
-        str(args.max_batch),
-        "--max-wait-ms",
-        str(args.max_wait_ms),
-        "--log-level",
-        "warning",
+        *_model_options(args),
         "--auth-token-file",
         creds["token_file"],
         "--tls-cert",
@@ -81,13 +80,7 @@ def start_secure_server(args, threads: int, directory) -> tuple[ServeProcess, di
         "--curve-clients-dir",
         creds["curve_clients_dir"],
     ]
-    serve += ["--ckpt", args.ckpt] if args.ckpt else ["--preset", args.preset, "--random-init"]
-    env = {
-        "OMP_NUM_THREADS": str(threads),
-        "MKL_NUM_THREADS": str(threads),
-        "HF_HUB_OFFLINE": "1",
-        "TRANSFORMERS_OFFLINE": "1",
-    }
+    env = _thread_env(threads)
     child = ServeProcess(serve, start_timeout_s=600, env=env).start()
     token = open(creds["token_file"]).readline().strip()
     security = ClientSecurity(
