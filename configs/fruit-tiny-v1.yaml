@@ -11,7 +11,7 @@ lr: 1.0e-3
 weight_decay: 1.0e-4
 warmup_steps: 100
 grad_clip: 1.0
-bf16: true
+bf16: auto
 cache_features: true
 workers: 1
 save_every: 200

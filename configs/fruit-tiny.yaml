@@ -14,7 +14,7 @@ lr: 1.0e-3
 weight_decay: 1.0e-4
 warmup_steps: 100
 grad_clip: 1.0
-bf16: true                      # bf16 autocast: 2.8 s vs 3.3 s per 64 windows here (1 thread, heads every 4th step)
+bf16: auto                      # bf16 autocast where the CPU has it natively (AMX): 2.8 s vs 3.3 s per 64 windows there; fp32 on AVX2 CPUs
 cache_features: true
 workers: 2
 heads_every: 4                  # Local and Dynamic heads on every 4th step

@@ -47,11 +47,12 @@ def train(argv: list[str] | None = None) -> None:
 
     torch.manual_seed(cfg.seed)
     if args.command == "mae":
+        from palm.train.config import resolve_bf16
         from palm.train.mae import pretrain_mae
         from palm.train.trainer import model_config
 
         out = Path(cfg.out) / "vision_encoder.safetensors"
-        pretrain_mae(cfg.data, model_config(cfg).vision, cfg.mae, out, seed=cfg.seed, bf16=cfg.bf16)
+        pretrain_mae(cfg.data, model_config(cfg).vision, cfg.mae, out, seed=cfg.seed, bf16=resolve_bf16(cfg.bf16, cfg.device))
         print(f"wrote {out}; train the policy with vision_weights={out}")
         return
     from palm.train.trainer import Trainer

@@ -43,7 +43,7 @@ class TrainConfig(BaseModel):
     warmup_steps: int = Field(100, ge=0, description="linear warm-up before the cosine decay")
     min_lr_ratio: float = Field(0.05, ge=0, le=1, description="cosine floor as a fraction of lr")
     grad_clip: PositiveFloat = Field(1.0, description="global gradient-norm clip")
-    bf16: bool = Field(True, description="bf16 autocast (AMX CPUs, GPUs)")
+    bf16: bool | Literal["auto"] = Field("auto", description="bf16 autocast; auto: on where the device computes bf16 natively (CPUs with AMX or AVX-512 BF16, GPUs that support it), off elsewhere (on an AVX2 CPU bf16 matmuls are emulated, ~100x slower than fp32)")
     cache_features: bool = Field(True, description="encode every frame once with the frozen encoder and train on the cached features")
     cache_dir: str | None = Field(None, description="where the frozen-feature cache and the flat training arrays live (default: out); runs on the same data can share one")
     workers: int = Field(1, ge=0, description="processes that build the flat training arrays the first time (batches are gathered in the main process, one ahead)")
@@ -59,6 +59,24 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, description="seed of the model init, the data order and the noise")
     device: str = Field("cpu", description="cpu or cuda")
     mae: MAEConfig = Field(default_factory=MAEConfig)
+
+
+def native_bf16(device: str) -> bool:
+    """Whether `device` ("cpu", "cuda", "cuda:N") computes bf16 matmuls natively."""
+    import torch
+
+    if device.startswith("cuda"):
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())  # oneDNN's own check: AVX-512 BF16 or AMX
+    except (AttributeError, RuntimeError):
+        flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+        return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def resolve_bf16(setting: bool | str, device: str) -> bool:
+    """The `bf16` field as a yes/no for this device ("auto" asks `native_bf16`)."""
+    return native_bf16(device) if setting == "auto" else bool(setting)
 
 
 def set_dotted(tree: dict, key: str, value: Any) -> None:

@@ -36,7 +36,7 @@ from palm.data.format import EpisodeDataset
 from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
-from palm.train.config import TrainConfig
+from palm.train.config import TrainConfig, resolve_bf16
 
 STATE_FILE = "train_state.pt"
 BEST_DIR = "best"
@@ -137,6 +137,9 @@ class Trainer:
         if self.world > 1 and not dist.is_initialized():
             dist.init_process_group(backend="nccl" if cfg.device.startswith("cuda") else "gloo")
         self.device = torch.device(cfg.device)
+        self.bf16 = resolve_bf16(cfg.bf16, cfg.device)  # "auto": only where the device has native bf16
+        if self.rank == 0 and cfg.bf16 == "auto":
+            print(f"bf16 autocast: {'on' if self.bf16 else 'off'} ({cfg.device} {'has' if self.bf16 else 'has no'} native bf16)")
         self.out = Path(cfg.out)
         self.ckpt_dir = self.out / "ckpt"
         self.out.mkdir(parents=True, exist_ok=True)
@@ -174,7 +177,7 @@ class Trainer:
         self.features = None
         if cfg.cache_features:
             key = hashlib.sha256(json.dumps([str(Path(cfg.data).resolve()), self._vision_hash()]).encode()).hexdigest()[:16]
-            self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, key, cfg.bf16, self.rank)
+            self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, key, self.bf16, self.rank)
         kept = self.out / BEST_DIR / "validation.json"
         self.best_score = json.loads(kept.read_text())["score"] if kept.is_file() else -math.inf  # survives a resume
 
@@ -283,7 +286,7 @@ class Trainer:
         batch = self.model_batch(rows, with_heads=False)
         m, was_training = self.model, self.model.training
         m.eval()
-        with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
+        with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             feats = batch["vision_feats"] if "vision_feats" in batch else m.vision_features(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
             out = m.window(batch["text_emb"], batch["state"], feats)
             noise = torch.randn(n, m.cfg.chunk, m.y_dim, generator=torch.Generator().manual_seed(self.cfg.seed)).to(self.device)
@@ -344,7 +347,7 @@ class Trainer:
         start, seen = time.time(), 0
         self.model.train()
         for batch in self.batches():
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
                 loss, info = self.net(batch)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
