@@ -45,6 +45,9 @@ def train(argv: list[str] | None = None) -> None:
 
     import torch
 
+    from palm.allocator import keep_freed_memory
+
+    keep_freed_memory()  # a step frees and re-allocates the same large tensors: keep their pages
     torch.manual_seed(cfg.seed)
     if args.command == "mae":
         from palm.train.config import resolve_bf16
