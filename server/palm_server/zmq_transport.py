@@ -6,9 +6,11 @@ Reply:    {"request_id": 7, "result": {<ActResponse fields>}}
 
 Replies carry the request's envelope back (DEALER: one frame; REQ: an empty delimiter frame, then
 the payload), so either client socket works. The README ("ZeroMQ wire format") is the full spec.
-One I/O thread owns the socket and parses messages; a few decode threads validate and decode the
-observations (OpenCV releases the GIL) and queue them; answers reach the I/O thread through a
-wake-up pipe.
+One I/O thread owns the socket and parses messages. An Act whose images are all RAW is handed to
+the core right there (its decode is a bounds check and a view); JPEG/PNG Acts and the other calls
+go to a few decode threads (OpenCV releases the GIL). Answers reach the I/O thread through an
+inproc PUSH/PULL pair: each answering thread has its own PUSH socket, and the I/O thread polls the
+PULL beside the ROUTER, so one poll wakes it for a request or an answer.
 
 Bounds: at most MAX_FRAMES frames a message, envelope frames of at most MAX_ENVELOPE_FRAME_BYTES
 (a message beyond either is answered INVALID_ARGUMENT on the sender's identity alone, nothing
@@ -22,8 +24,6 @@ read and answered (UNAVAILABLE for new Resets and Acts), never left unanswered.
 from __future__ import annotations
 
 import logging
-import os
-import queue
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -47,6 +47,13 @@ REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act
 _TOP_KEYS = {"method", "request_id", "params", "token"}
 MAX_FRAMES = 4                 # identity, an optional REQ delimiter, payload (and one spare)
 MAX_ENVELOPE_FRAME_BYTES = 256
+WAKE = b""  # a one-frame message on the answers socket: no answer, only a wake-up
+
+
+def raw_images_only(params: dict) -> bool:
+    """Whether an Act's images are all RAW (or it has none: the core answers it an error at once)."""
+    images = (params.get("observation") or {}).get("images") or []
+    return all(isinstance(rec, dict) and rec.get("encoding", "RAW") == "RAW" for rec in images)
 
 
 class ZmqTransport:
@@ -72,8 +79,13 @@ class ZmqTransport:
         else:
             self.sock.bind(f"tcp://{host}:{port}")
             self.port = port
-        self._wake_r, self._wake_w = os.pipe()
-        self._outbox: queue.Queue = queue.Queue()
+        self._answers_addr = f"inproc://palm-zmq-answers-{id(self):x}"
+        self._answers = self.ctx.socket(zmq.PULL)
+        self._answers.setsockopt(zmq.LINGER, 0)
+        self._answers.bind(self._answers_addr)
+        self._pushers = threading.local()  # each answering thread's own PUSH socket (ZeroMQ sockets are per thread)
+        self._all_pushers: list[zmq.Socket] = []
+        self._pushers_lock = threading.Lock()
         self._pending = 0
         self._pending_lock = threading.Lock()
         self._accepting = True
@@ -120,11 +132,15 @@ class ZmqTransport:
                     break
             time.sleep(0.01)
         self._running = False
-        os.write(self._wake_w, b"x")
+        self._push([WAKE])
         self._thread.join(grace + 1)
         self._pool.shutdown(wait=False)
-        os.close(self._wake_r)
-        os.close(self._wake_w)
+        if not self._thread.is_alive():  # never started, or done: the answers socket is nobody's now
+            self._answers.close(0)
+        with self._pushers_lock:
+            pushers, self._all_pushers = self._all_pushers, []
+        for sock in pushers:
+            sock.close(0)
         if self._zap is not None:
             self.auth.on_reload.remove(self._configure_zap)
             self._zap.stop()
@@ -134,12 +150,10 @@ class ZmqTransport:
     def _loop(self) -> None:
         poller = zmq.Poller()
         poller.register(self.sock, zmq.POLLIN)
-        poller.register(self._wake_r, zmq.POLLIN)
+        poller.register(self._answers, zmq.POLLIN)
         try:
             while self._running:
                 events = dict(poller.poll(200))
-                if self._wake_r in events:
-                    os.read(self._wake_r, 4096)
                 self._flush()
                 if self.sock in events and self._accepting:
                     while True:
@@ -152,17 +166,36 @@ class ZmqTransport:
             self._flush()
         finally:
             self.sock.close(0)
+            self._answers.close(0)
 
     def _flush(self) -> None:
+        """Send every answer the PULL holds (on the I/O thread, the ROUTER's only user)."""
         while True:
             try:
-                envelope, payload = self._outbox.get_nowait()
-            except queue.Empty:
+                frames = self._answers.recv_multipart(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
                 return
+            if len(frames) < 2:  # WAKE: stop() asks the loop to look at _running
+                continue
             try:
-                self.sock.send_multipart([*envelope, payload], zmq.NOBLOCK)
+                self.sock.send_multipart(frames, zmq.NOBLOCK, copy=False)
             except zmq.ZMQError as exc:  # the peer is gone: nothing to answer
                 log.warning("event=zmq_send_failed error=%r", exc)
+
+    def _push(self, frames: list) -> None:
+        """Hand frames to the I/O thread from any thread, through that thread's own PUSH socket."""
+        sock = getattr(self._pushers, "sock", None)
+        if sock is None:
+            sock = self.ctx.socket(zmq.PUSH)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.connect(self._answers_addr)
+            self._pushers.sock = sock
+            with self._pushers_lock:
+                self._all_pushers.append(sock)
+        try:
+            sock.send_multipart(frames, copy=False)
+        except zmq.ZMQError as exc:  # the transport was closed under a late answer: nobody to send it to
+            log.warning("event=zmq_answer_dropped error=%r", exc)
 
     def _reply(self, envelope: list[bytes], request_id, result: dict | None = None,
                error: PolicyError | None = None) -> None:
@@ -171,8 +204,7 @@ class ZmqTransport:
             body["error"] = {"code": error.code, "message": error.message}
         else:
             body["result"] = result
-        self._outbox.put((envelope, msgpack.packb(body, use_bin_type=True)))
-        os.write(self._wake_w, b"x")
+        self._push([*envelope, msgpack.packb(body, use_bin_type=True)])
 
     def _handle(self, frames: list[zmq.Frame]) -> None:
         received = time.perf_counter()
@@ -224,7 +256,10 @@ class ZmqTransport:
             return
         with self._pending_lock:
             self._pending += 1
-        self._pool.submit(self._serve, envelope, request_id, method, params, received, credential)
+        if method == "Act" and raw_images_only(params):  # nothing to decode: no hand-off to a decode thread
+            self._serve(envelope, request_id, method, params, received, credential)
+        else:
+            self._pool.submit(self._serve, envelope, request_id, method, params, received, credential)
 
     def _serve(self, envelope: list[bytes], request_id, method: str, params: dict, received: float,
                credential: str | None) -> None:
