@@ -204,12 +204,14 @@ def load_text_encoder(cfg: PALMConfig) -> TextEncoder:
     return build_text_encoder(cfg.text)
 
 
-def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dtype = torch.bfloat16) -> Path:
-    """A serving-only copy of a checkpoint: no training heads, no optimizer state, smaller floats."""
-    model, meta = load_checkpoint(src, with_heads=False)
+def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dtype = torch.bfloat16,
+                       with_heads: bool = False) -> Path:
+    """A serving-only copy of a checkpoint: no optimizer state, smaller floats, and no training heads
+    unless `with_heads` (a copy to continue training from with `init_from=`)."""
+    model, meta = load_checkpoint(src, with_heads=with_heads)
     return save_checkpoint(model, dst, load_text_encoder(model.cfg), train_config=meta.get("train"), model_name=meta["model_name"],
                            vision_source=None if meta["encoders"]["vision"]["kind"] == "file" else meta["encoders"]["vision"],
-                           with_heads=False, storage_dtype=storage_dtype)
+                           with_heads=with_heads, storage_dtype=storage_dtype)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -220,9 +222,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("src", help="training checkpoint directory (e.g. runs/fruit-tiny/ckpt)")
     ap.add_argument("dst", help="output directory")
     ap.add_argument("--dtype", choices=["bf16", "fp16", "fp32"], default="bf16", help="storage dtype of the weights (default bf16)")
+    ap.add_argument("--with-heads", action="store_true", help="keep the training-only affordance heads: a copy to continue "
+                    "training from (palm-train ... init_from=DST), e.g. to carry a run to another machine")
     args = ap.parse_args(argv)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[args.dtype]
-    out = export_for_serving(args.src, args.dst, dtype)
+    out = export_for_serving(args.src, args.dst, dtype, with_heads=args.with_heads)
     size = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out} ({size:.1f} MB)")
 

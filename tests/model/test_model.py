@@ -179,3 +179,16 @@ def test_random_init_paper_without_clip_says_it_uses_the_hash_text_encoder(caplo
         pol = PALMPolicy.random_init("paper", config=small)
     assert pol.spec.model_name == "palm-paper-random-hash-text"
     assert any("event=text_encoder_swap" in r.getMessage() and "test-only" in r.getMessage() for r in caplog.records)
+
+
+def test_export_with_heads_keeps_them_for_continued_training(micro_cfg, tmp_path):
+    from palm.checkpoint import export_for_serving
+
+    torch.manual_seed(0)
+    trained = PALM(micro_cfg, with_heads=True)
+    save_checkpoint(trained, tmp_path / "train", HashTextEncoder(micro_cfg.text.dim), with_heads=True)
+    out = export_for_serving(tmp_path / "train", tmp_path / "carry", with_heads=True)
+    assert (out / "heads.safetensors").is_file()
+    carried, _ = load_checkpoint(out, with_heads=True)
+    for name, p in trained.heads.state_dict().items():  # bf16 storage: the heads come back within its rounding
+        torch.testing.assert_close(carried.heads.state_dict()[name], p, rtol=1e-2, atol=1e-3)
