@@ -32,7 +32,15 @@ class Attention(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Queries attend to a separate key/value sequence (SDPA)."""
+    """Queries attend to a separate key/value sequence.
+
+    With few queries over a long context (a resampler's latents over a frame's tokens) the keys and
+    values of every context token cost most of the work. Then the projections move to the query
+    side instead, which is the same function: q.(W_k c + b_k) = (W_k^T q).c + q.b_k, where q.b_k is
+    the same for every key and cancels in the softmax, and sum_j p_j (W_v c_j + b_v) =
+    W_v (sum_j p_j c_j) + b_v. No (b, m, 2d) key/value tensor is made; `query_side` picks the
+    cheaper order by counting multiply-adds.
+    """
 
     def __init__(self, width: int, heads: int, kv_width: int | None = None):
         super().__init__()
@@ -41,13 +49,32 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(kv_width or width, 2 * width)
         self.proj = nn.Linear(width, width)
 
+    def query_side(self, n: int, m: int) -> bool:
+        """Whether projecting the n queries into the context's space costs less than projecting the
+        m context tokens into keys and values."""
+        d, d_in = self.q.out_features, self.kv.in_features
+        return 2 * n * d * d_in + 2 * self.heads * n * m * d_in < 2 * m * d * d_in + 2 * n * m * d
+
     def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
         m = context.shape[1]
         q = self.q(x).view(b, n, self.heads, d // self.heads).transpose(1, 2)  # (b, h, n, dh)
-        kv = self.kv(context).view(b, m, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # (2, b, h, m, dh)
-        y = F.scaled_dot_product_attention(q, kv[0], kv[1])
+        if self.query_side(n, m):
+            y = self._query_side(q, context)
+        else:
+            kv = self.kv(context).view(b, m, 2, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)  # (2, b, h, m, dh)
+            y = F.scaled_dot_product_attention(q, kv[0], kv[1])
         return self.proj(y.transpose(1, 2).reshape(b, n, d))
+
+    def _query_side(self, q: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """q (b, h, n, dh), context (b, m, d_in) -> the attention output (b, h, n, dh), keys and values never made."""
+        h, dh = q.shape[1], q.shape[3]
+        w_k, w_v = self.kv.weight.view(2, h, dh, -1).to(q.dtype)  # (h, dh, d_in) each
+        b_v = self.kv.bias.view(2, h, 1, dh)[1].to(q.dtype)  # (h, 1, dh); the key bias cancels in the softmax
+        q_in = torch.einsum("bhnk,hke->bhne", q, w_k) * dh**-0.5  # (b, h, n, d_in): queries in the context's space
+        scores = torch.einsum("bhne,bme->bhnm", q_in, context.to(q.dtype))  # (b, h, n, m)
+        pooled = torch.einsum("bhnm,bme->bhne", scores.softmax(-1), context.to(q.dtype))  # (b, h, n, d_in)
+        return torch.einsum("bhne,hke->bhnk", pooled, w_v) + b_v  # (b, h, n, dh)
 
 
 class MLP(nn.Module):
