@@ -26,12 +26,17 @@ import torch
 
 from palm.checkpoint import load_checkpoint, load_text_encoder, weights_hash
 from palm.config import PALMConfig, preset
+from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
 from palm.model.palm import PALM
+from palm.model.quant import INT8_DTYPES, quantize_model
 from palm.model.text import TextEncoder
-from palm_client.contract import ACTION_NAMES, STATE_NAMES
+from palm_client.contract import ACTION_NAMES, SERVING_DTYPES, STATE_NAMES
 
 STATE_STD_LIMIT = 500.0       # a pose value further than this many training std devs from the mean is refused
 GRIPPER_STATE_RANGE = (-1.0, 2.0)  # the gripper state is thresholded at 0.5; this bounds it loosely
+# serving precisions: fp32; bf16 (autocast, bf16 weights); int8 / int8-dynamic (palm.model.quant: the
+# backbone's and the DiT's Linears with int8 weights, the rest fp32)
+DTYPES = SERVING_DTYPES
 
 
 @dataclass(frozen=True)
@@ -104,14 +109,25 @@ def bf16_matmul_weights(model: PALM) -> PALM:
 
 class PALMPolicy:
     def __init__(self, model: PALM, text_encoder: TextEncoder, device: str = "cpu", dtype: str = "fp32",
-                 use_cache: bool = True, model_name: str | None = None, checkpoint_hash: str = "random-init"):
-        if dtype not in ("fp32", "bf16"):
-            raise ValueError(f"dtype: expected 'fp32' or 'bf16', got {dtype!r}")
+                 use_cache: bool = True, model_name: str | None = None, checkpoint_hash: str = "random-init",
+                 encoder_runtime: str = "torch", encoder_cache: str | Path | None = None):
+        """`encoder_runtime`: "torch" (the model's own ViT) or "onnx" (the frozen ViT exported once to
+        `encoder_cache` and run by ONNX Runtime, fp32 on the CPU: palm.encoder_runtime)."""
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype: expected one of {list(DTYPES)}, got {str(dtype)[:40]!r}")
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device: {device!r} requested but CUDA is not available")
+        if dtype == "int8-dynamic" and not device.startswith("cpu"):
+            raise ValueError(f"dtype: int8-dynamic runs on the CPU only (fbgemm), got device {device!r}; use int8")
+        check_encoder_runtime(encoder_runtime, device)
         self.cfg: PALMConfig = model.cfg
+        # built from the fp32 encoder, before any precision change below
+        self.onnx_encoder = OnnxEncoder(model.vision, encoder_cache) if encoder_runtime == "onnx" else None
+        self.encoder_runtime = encoder_runtime
         if dtype == "bf16":
             model = bf16_matmul_weights(model)
+        elif dtype in INT8_DTYPES:
+            model = quantize_model(model, dtype)
         self.model = model.to(device).eval()
         self.text_encoder = text_encoder
         self.device = torch.device(device)
@@ -133,15 +149,19 @@ class PALMPolicy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", dtype: str = "fp32", use_cache: bool = True,
                         vision_weights: str | None = None, text_dir: str | None = None,
-                        confine: bool = False) -> "PALMPolicy":
+                        confine: bool = False, encoder_runtime: str = "torch",
+                        encoder_cache: str | Path | None = None) -> "PALMPolicy":
         """`confine` (palm-serve): files the checkpoint names must lie inside it (palm.checkpoint)."""
+        check_encoder_runtime(encoder_runtime, device)  # before the weights load: a missing package is one line
         model, meta = load_checkpoint(path, with_heads=False, vision_weights=vision_weights, text_dir=text_dir,
                                       confine=confine)
-        return cls(model, load_text_encoder(model.cfg), device, dtype, use_cache, meta["model_name"], weights_hash(path))
+        return cls(model, load_text_encoder(model.cfg), device, dtype, use_cache, meta["model_name"], weights_hash(path),
+                   encoder_runtime, encoder_cache)
 
     @classmethod
     def random_init(cls, preset_name: str, device: str = "cpu", dtype: str = "fp32", seed: int = 0, use_cache: bool = True,
-                    config: PALMConfig | None = None) -> "PALMPolicy":
+                    config: PALMConfig | None = None, encoder_runtime: str = "torch",
+                    encoder_cache: str | Path | None = None) -> "PALMPolicy":
         """Random trainable weights (and a random frozen encoder): for trying the service and benchmarks."""
         torch.manual_seed(seed)
         cfg = config or preset(preset_name)
@@ -154,8 +174,10 @@ class PALMPolicy:
                 "embedded by the test-only bag-of-words hash encoder, not CLIP", cfg.preset)
             cfg = cfg.model_copy(update={"text": cfg.text.model_copy(update={"kind": "hash"})})
             name += "-hash-text"
+        check_encoder_runtime(encoder_runtime, device)
         model = PALM(cfg, with_heads=False)
-        return cls(model, load_text_encoder(cfg), device, dtype, use_cache, name, f"random-init-seed-{seed}")
+        return cls(model, load_text_encoder(cfg), device, dtype, use_cache, name, f"random-init-seed-{seed}",
+                   encoder_runtime, encoder_cache)
 
     # episodes -------------------------------------------------------------------------------
     def new_episode(self, instruction: str, seed: int = 0) -> EpisodeState:
@@ -246,6 +268,12 @@ class PALMPolicy:
             return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
         return nullcontext()
 
+    def vision_features(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (b, C, H, W, 3) -> frozen ViT tokens (b, C, 1 + P, Dv), by the chosen encoder runtime."""
+        if self.onnx_encoder is not None:
+            return self.onnx_encoder(images).to(self.device)
+        return self.model.vision_features(images)
+
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize()
@@ -282,7 +310,7 @@ class PALMPolicy:
             state_tok = m.state_token(state)  # (B, T, D)
             cond = m.step_condition(text_tok, state_tok)  # (B, T, D)
             if self.use_cache:
-                new_tokens = m.frame_tokens(m.vision_features(new_images), cond[:, -1])  # (B, Nf, D)
+                new_tokens = m.frame_tokens(self.vision_features(new_images), cond[:, -1])  # (B, Nf, D)
                 for ep, tok in zip(eps, new_tokens):
                     ep.frames.append(tok)
                 frame_tok = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, Nf, D)
@@ -290,7 +318,7 @@ class PALMPolicy:
                 for ep, im in zip(eps, new_images):
                     ep.frames.append(im)
                 raw = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, C, H, W, 3)
-                feats = m.vision_features(raw.flatten(0, 1))  # (B*T, C, 1+P, Dv)
+                feats = self.vision_features(raw.flatten(0, 1))  # (B*T, C, 1+P, Dv)
                 frame_tok = m.frame_tokens(feats, cond.flatten(0, 1)).unflatten(0, raw.shape[:2])  # (B, T, Nf, D)
             self._sync()
             t1 = time.perf_counter()

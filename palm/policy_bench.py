@@ -39,15 +39,21 @@ def _obs(policy: PALMPolicy, rng: np.random.Generator):
     return images, rng.random(policy.spec.state_dim).astype(np.float32)
 
 
-def step_flops(policy: PALMPolicy) -> float:
+def one_step(policy: PALMPolicy):
+    """A function that runs one step of an episode whose window is already full (what a served Act does)."""
     ep = policy.new_episode("count flops", 0)
     rng = np.random.default_rng(0)
     for _ in range(policy.spec.history - 1):
         policy.step(ep, *_obs(policy, rng))
+    return lambda: policy.step(ep, *_obs(policy, rng))
+
+
+def step_flops(policy: PALMPolicy) -> float:
+    step = one_step(policy)
     policy.grad_mode = torch.enable_grad  # the FLOP counter's module hooks fail under inference_mode and no_grad
     try:
         with FlopCounterMode(display=False) as counter:
-            policy.step(ep, *_obs(policy, rng))
+            step()
     finally:
         policy.grad_mode = torch.inference_mode
     return counter.get_total_flops()

@@ -27,6 +27,13 @@ CONTROL_HZ = 10.0  # control rate of the fruit table and of the shipped policies
 MAX_BATCH = 8  # requests in one model step (palm-serve --max-batch)
 MAX_INSTRUCTION_CHARS = 512  # longest instruction (palm-serve --max-instruction-chars)
 
+# Serving options (palm-serve --dtype / --encoder-runtime; palm.policy implements them, README
+# "Serving precision and the encoder runtime" gives their cost): fp32, bf16, int8 weights in the
+# backbone and the DiT (weight-only, or fbgemm's dynamic int8 on x86 CPUs); the frozen ViT in torch
+# or in ONNX Runtime (CPU)
+SERVING_DTYPES = ("fp32", "bf16", "int8", "int8-dynamic")
+ENCODER_RUNTIMES = ("torch", "onnx")
+
 # palm-serve prints this line, then its URLs, once every transport is bound and the model is warm
 READY_PREFIX = "palm-serve: serving"
 

@@ -10,7 +10,7 @@ import threading
 
 from pydantic import ValidationError
 
-from palm_client.contract import READY_PREFIX
+from palm_client.contract import ENCODER_RUNTIMES, READY_PREFIX, SERVING_DTYPES
 from palm_client.usage import ArgumentParser, UsageError, flag_first, from_validation_error, run_cli
 from palm_server.config import ServerConfig
 
@@ -64,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "the same as --preset PRESET --random-init)")
     add(what, "seed", type=int, help="weight seed for --random-init (default: 0)")
     add(what, "device", metavar="DEV", help="torch device: cpu, cuda, cuda:1 ... (default: cpu)")
-    add(what, "dtype", choices=["fp32", "bf16"])
+    add(what, "dtype", choices=list(SERVING_DTYPES))
+    add(what, "encoder_runtime", choices=list(ENCODER_RUNTIMES))
+    add(what, "encoder_cache", metavar="DIR")
     add(what, "vision_weights", metavar="FILE")
     add(what, "text_dir", metavar="DIR")
     net = p.add_argument_group("transports")
@@ -132,14 +134,15 @@ def load_policy(cfg: ServerConfig):
     """The policy `cfg` names: a checkpoint, random weights of a preset, or the shipped checkpoint."""
     from palm.policy import PALMPolicy
 
+    runtime = {"encoder_runtime": cfg.encoder_runtime, "encoder_cache": cfg.encoder_cache}
     if cfg.ckpt:
         return PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, confine=True,
-                                          vision_weights=cfg.vision_weights, text_dir=cfg.text_dir)
+                                          vision_weights=cfg.vision_weights, text_dir=cfg.text_dir, **runtime)
     if cfg.random_init:
-        return PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed)
+        return PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed, **runtime)
     from palm.checkpoint import default_checkpoint_dir
 
-    return PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype)
+    return PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype, **runtime)
 
 
 def main(argv: list[str] | None = None) -> int:

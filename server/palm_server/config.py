@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from palm_client.contract import MAX_BATCH, MAX_INSTRUCTION_CHARS
+from palm_client.contract import ENCODER_RUNTIMES, MAX_BATCH, MAX_INSTRUCTION_CHARS, SERVING_DTYPES
 
 
 class ServerConfig(BaseModel):
@@ -23,7 +23,14 @@ class ServerConfig(BaseModel):
     random_init: bool = Field(False, description="serve random weights of `preset` (trying the service, benchmarks)")
     seed: int = Field(0, description="weight seed for random_init")
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:1 ...")
-    dtype: Literal["fp32", "bf16"] = Field("fp32", description="inference precision")
+    dtype: Literal[SERVING_DTYPES] = Field("fp32", description="inference precision: fp32, bf16, int8 (int8 weights "
+                                          "in the backbone and the DiT), int8-dynamic (fbgemm int8, x86 CPU); "
+                                          "README \"Serving precision and the encoder runtime\"")
+    encoder_runtime: Literal[ENCODER_RUNTIMES] = Field("torch", description="what runs the frozen ViT: torch, or onnx "
+                                                       "(exported once, ONNX Runtime on the CPU; needs "
+                                                       "palm-serving[onnx])")
+    encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx; "
+                                      "unset: a private folder in the temp dir")
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")
     text_dir: str | None = Field(None, description="the CLIP text model directory, for a checkpoint that records one")

@@ -18,6 +18,7 @@ from palm_client.bench import report, runs
 from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
 from palm_client.bench.procs import start_echo, start_front, start_secure_server, start_server
+from palm_client.contract import ENCODER_RUNTIMES, SERVING_DTYPES
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.security import add_connection_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
@@ -68,7 +69,10 @@ Figures (per mode and concurrency; all times in ms):
   req/resp bytes    bytes of one Act request and of its answer as serialized on that transport
   GFLOP/s  %mm      achieved model FLOP/s (FLOPs of one step, counted by torch's FLOP counter,
                     times Acts/s) and that as a share of the matmul throughput (a 1024^3 GEMM in
-                    the served dtype) measured in this run with the same thread count
+                    the served dtype; fp32's for int8) measured in this run with the same thread count
+  wMB/step          inproc: MB of weights one model step reads (each call of a layer reads its
+                    weights again: the DiT's blocks once per sampling step), the bandwidth beside
+                    the FLOPs
   echo floors       a bare echo of the same request bytes over loopback, no server logic:
                     ZeroMQ DEALER/ROUTER, gRPC unary (bytes in, bytes out), and openpi's client
                     against a websocket echo (openpi's msgpack-numpy format); "+think": the same
@@ -85,6 +89,7 @@ EPILOG = """\
 examples:
   palm-bench --preset tiny --steps 50 --concurrency 1,2,4,8
   palm-bench --preset paper --dtype bf16 --inproc-variants bf16,fp32-uncached --steps 20
+  palm-bench --preset paper --modes inproc --inproc-variants fp32,fp32-onnx,int8,int8-dynamic-onnx --steps 10
   palm-bench --server grpc://10.0.0.5:50051 --server zmq://10.0.0.5:5555 --modes grpc,zmq
   palm-bench --replicas 2 --modes grpc,pool,front --concurrency 1,8 --steps 30
   palm-bench --server grpc://h1:50051 --server grpc://h1:50051,h2:50051 --front grpc://h0:8080 --modes grpc,pool,front
@@ -113,9 +118,13 @@ def _modes(text: str) -> list[str]:
 
 def _variants(text: str) -> list[str]:
     out = [v.strip() for v in text.split(",") if v.strip()]
-    ok = {"fp32", "bf16", "fp32-uncached", "bf16-uncached"}
-    if not out or any(v not in ok for v in out):
-        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {sorted(ok)}, got {text!r}")
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of DTYPE[-uncached][-onnx], got {text!r}")
+    for v in out:
+        try:
+            runs.parse_variant(v)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
     return out
 
 
@@ -125,13 +134,18 @@ def build_parser() -> argparse.ArgumentParser:
     what = p.add_argument_group("model (served by the bench's own palm-serve, and used by inproc)")
     what.add_argument("--preset", choices=["tiny", "paper"], default="tiny", help="random weights of this preset (default: tiny)")
     what.add_argument("--ckpt", metavar="DIR", help="a checkpoint directory instead of random weights")
-    what.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32", help="served precision (default: fp32)")
+    what.add_argument("--dtype", choices=SERVING_DTYPES, default="fp32",
+                      help="served precision (default: fp32); README \"Serving precision and the encoder runtime\"")
+    what.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="torch",
+                      help="what runs the served frozen ViT: torch or onnx (ONNX Runtime, CPU; default: torch)")
     what.add_argument("--device", default="cpu", help="torch device for the server and inproc (default: cpu)")
     what.add_argument("--threads", type=int, default=None,
                       help="torch threads for the server and inproc (default: the cores this process may use)")
     what.add_argument("--inproc-variants", type=_variants, default=None, metavar="LIST",
-                      help="inproc configurations to time, e.g. bf16,fp32-uncached (default: the served dtype, "
-                           "cached); 'uncached' re-encodes all 7 frames every step (the baseline of the cache)")
+                      help="inproc configurations to time, stepped in turn (interleaved), each DTYPE[-uncached]"
+                           "[-onnx], e.g. fp32,int8,fp32-onnx,bf16-uncached (default: the served one); 'uncached' "
+                           "re-encodes all 7 frames every step (the baseline of the cache), 'onnx' runs the frozen "
+                           "ViT in ONNX Runtime")
     srv = p.add_argument_group("server")
     srv.add_argument("--server", action="append", default=[], metavar="URL",
                      help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable), "
@@ -179,6 +193,7 @@ def _run_inproc(args, threads: int, with_runs: bool) -> tuple[dict | None, str]:
     import subprocess
 
     cmd = [sys.executable, "-m", "palm.bench_inproc", "--preset", args.preset, "--dtype", args.dtype,
+           "--encoder-runtime", args.encoder_runtime,
            "--device", args.device, "--threads", str(threads), "--steps", str(args.steps), "--warmup", str(args.warmup),
            "--concurrency", ",".join(str(n) for n in args.concurrency)]
     cmd += ["--ckpt", args.ckpt] if args.ckpt else []
@@ -210,6 +225,7 @@ def bench(argv: list[str] | None = None) -> int:
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "host": platform.node(),
         "cpu": report.cpu_name(), "cores": os.cpu_count(), "load_avg_start": list(os.getloadavg()),
         "threads": threads, "device": args.device, "preset": args.preset, "ckpt": args.ckpt, "dtype": args.dtype,
+        "encoder_runtime": args.encoder_runtime,
         "encoding": args.encoding, "steps": args.steps, "warmup": args.warmup, "concurrency": args.concurrency,
         "modes": args.modes, "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms},
         "runs": [], "echo": {}, "notes": notes}
@@ -236,7 +252,7 @@ def bench(argv: list[str] | None = None) -> int:
             result["matmul_gflops"] = inproc["matmul_gflops"]
             result["model"] = {"flops_per_act": inproc["model"]["flops_per_act"], "spec": inproc["model"]["spec"]}
             served = {"flops_per_act": result["model"]["flops_per_act"],
-                      "matmul_gflops": result["matmul_gflops"][args.dtype]}
+                      "matmul_gflops": result["matmul_gflops"]["bf16" if args.dtype == "bf16" else "fp32"]}
             if args.device != "cpu":  # the matmul probe runs on the CPU: no share of it for a GPU
                 served["matmul_gflops"] = None
                 notes.append("matmul throughput is the CPU's: %mm is left out for --device " + args.device)

@@ -22,6 +22,8 @@ def _model_options(args) -> list[str]:
     return [
         "--dtype",
         args.dtype,
+        "--encoder-runtime",
+        args.encoder_runtime,
         "--device",
         args.device,
         "--max-batch",

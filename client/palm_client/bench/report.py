@@ -139,7 +139,7 @@ def print_tables(result: dict) -> None:
     t = Table(title=f"Acts ({m['preset'] if not m.get('ckpt') else m['ckpt']}, {m['dtype']}, {m['encoding']}, "
                     f"{m['steps']} steps + {m['warmup']} warmup per episode)")
     cols = ["mode", "eps", "p50", "p90", "p99", "max", "Acts/s", "queue", "decode", "encode", "backbone", "sampling",
-            "total", "batch", "ovh p50", "ovh p99", "req B", "resp B", "GFLOP/s", "%mm"]
+            "total", "batch", "ovh p50", "ovh p99", "req B", "resp B", "GFLOP/s", "%mm", "wMB/step"]
     for c in cols:
         t.add_column(c, justify="left" if c == "mode" else "right")
     for r in result["runs"]:
@@ -150,7 +150,8 @@ def print_tables(result: dict) -> None:
                     for k in ("queue", "decode", "encode", "backbone", "sampling", "total")),
                   _f(r["batch_size_mean"]), _f(r["overhead_ms"]["p50"], 3), _f(r["overhead_ms"]["p99"], 3),
                   str(r["bytes"]["request"] or "-"), str(r["bytes"]["response"] or "-"),
-                  _f(r.get("model_gflops_per_s")), _f(100 * r["matmul_fraction"], 0) + "%" if "matmul_fraction" in r else "-")
+                  _f(r.get("model_gflops_per_s")), _f(100 * r["matmul_fraction"], 0) + "%" if "matmul_fraction" in r else "-",
+                  _f(r["weight_bytes_per_act"] / 1e6) if r.get("weight_bytes_per_act") else "-")
     console.print(t)
     if result.get("echo"):
         e = Table(title="loopback echo floors (same request bytes, no server logic)")

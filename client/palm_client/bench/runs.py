@@ -20,9 +20,28 @@ from palm_client import PolicyClient
 from palm_client.bench.openpi_peer import observation
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client import wire
+from palm_client.contract import SERVING_DTYPES
 
 STAGES = ("queue", "decode", "encode", "backbone", "sampling", "total")
 PROMPT = "put the pineapple on the white plate"
+
+
+def parse_variant(name: str) -> tuple[str, bool, str]:
+    """An inproc variant DTYPE[-uncached][-onnx] -> (dtype, cached, encoder runtime), e.g.
+    "int8-dynamic-onnx" -> ("int8-dynamic", True, "onnx"); ValueError when it is not one."""
+    rest, cached, runtime = name, True, "torch"
+    if rest.endswith("-onnx"):
+        rest, runtime = rest.removesuffix("-onnx"), "onnx"
+    if rest.endswith("-uncached"):
+        rest, cached = rest.removesuffix("-uncached"), False
+    if rest not in SERVING_DTYPES:
+        raise ValueError(f"expected DTYPE[-uncached][-onnx] with DTYPE one of {', '.join(SERVING_DTYPES)}, got {name!r}")
+    return rest, cached, runtime
+
+
+def variant_name(dtype: str, encoder_runtime: str = "torch") -> str:
+    """The inproc variant of a served configuration (its dtype and encoder runtime)."""
+    return dtype + ("-onnx" if encoder_runtime == "onnx" else "")
 PEER_SCRIPT = Path(__file__).with_name("openpi_peer.py")
 
 

@@ -1,0 +1,149 @@
+"""The serving fast paths give the eager fp32 policy's outputs within a stated tolerance.
+
+On the shipped tiny checkpoint, one fixed episode (12 Acts, fixed images and states):
+- the ONNX Runtime encoder: features within 1e-4, actions within 1e-4 of the eager encoder;
+- int8 weights (weight-only) in the backbone and the DiT: actions within 0.05, mean within 0.01;
+- fbgemm's dynamic int8: actions within 0.1, mean within 0.02.
+(Measured max differences are in the README, "Serving precision and the encoder runtime"; these
+bounds leave a few times that.) No timing here: palm-bench measures speed.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from palm.checkpoint import default_checkpoint_dir
+from palm.encoder_runtime import missing_onnx_packages
+from palm.model.quant import Int8WeightOnlyLinear, quantize_model
+from palm.policy import PALMPolicy
+
+needs_onnx = pytest.mark.skipif(bool(missing_onnx_packages()), reason="palm-serving[onnx] is not installed")
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    torch.set_num_threads(1)
+    return PALMPolicy.from_checkpoint(default_checkpoint_dir())
+
+
+def episode(policy: PALMPolicy, acts: int = 12) -> np.ndarray:
+    """The actions of one fixed episode: (acts, chunk, 7)."""
+    rng = np.random.default_rng(7)
+    ep = policy.new_episode("put the grape on the white bowl", seed=5)
+    size = policy.spec.cameras[0][1]
+    out = []
+    for _ in range(acts):
+        images = {name: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for name, _, _ in policy.spec.cameras}
+        state = np.concatenate([rng.normal(0, 0.05, 6), [rng.integers(0, 2)]]).astype(np.float32)
+        out.append(policy.step(ep, images, state).actions)
+    return np.stack(out)
+
+
+@needs_onnx
+def test_onnx_encoder_matches_eager_features_and_actions(shipped, tmp_path):
+    fast = PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx", encoder_cache=tmp_path)
+    size = shipped.spec.cameras[0][1]
+    images = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (3, 2, size, size, 3), dtype=np.uint8))
+    with torch.inference_mode():
+        eager = shipped.vision_features(images)
+    onnx = fast.vision_features(images)  # batch 3 x 2 cameras: the exported batch size is not fixed
+    assert onnx.shape == eager.shape and onnx.dtype == torch.float32
+    assert (onnx - eager).abs().max().item() < 1e-4
+    np.testing.assert_allclose(episode(fast), episode(shipped), atol=1e-4, rtol=0)
+    # exported once: a second policy re-uses the cached file
+    files = list(tmp_path.glob("vit-*.onnx"))
+    assert len(files) == 1
+    again = PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx", encoder_cache=tmp_path)
+    assert again.onnx_encoder.path == files[0]
+
+
+def test_onnx_encoder_refused_when_its_packages_are_missing(shipped, monkeypatch):
+    import palm.encoder_runtime as runtime
+
+    monkeypatch.setattr(runtime, "missing_onnx_packages", lambda: ["onnxruntime"])
+    with pytest.raises(
+        ValueError, match=r"^encoder_runtime: 'onnx' needs the packages onnxruntime.*palm-serving\[onnx\]"
+    ):
+        PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx")
+    with pytest.raises(ValueError, match=r"^encoder_runtime: expected one of \['torch', 'onnx'\]"):
+        PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="tensorrt")
+
+
+def test_onnx_encoder_refused_on_a_gpu_device():
+    from palm.encoder_runtime import check_encoder_runtime
+
+    with pytest.raises(ValueError, match="CPU only"):
+        check_encoder_runtime("onnx", "cuda")
+
+
+def test_int8_weight_only_linear_is_per_channel_and_close():
+    torch.manual_seed(0)
+    lin = torch.nn.Linear(64, 32)
+    lin.weight.data[3] *= 100  # one loud channel must not cost the others their precision
+    q = Int8WeightOnlyLinear(lin)
+    assert q.qweight.dtype == torch.int8 and q.scale.shape == (32,)
+    x = torch.randn(5, 64)
+    with torch.no_grad():
+        ref, out = lin(x), q(x)
+    err = (out - ref).abs()
+    quiet = [i for i in range(32) if i != 3]
+    assert err[:, quiet].max() < 0.02 * ref[:, quiet].abs().max()
+    assert err[:, 3].max() < 0.02 * ref[:, 3].abs().max()
+
+
+@pytest.mark.parametrize("dtype, max_tol, mean_tol", [("int8", 0.05, 0.01), ("int8-dynamic", 0.1, 0.02)])
+def test_int8_actions_stay_within_the_budget(shipped, dtype, max_tol, mean_tol):
+    fast = PALMPolicy(shipped.model, shipped.text_encoder, dtype=dtype)
+    # only the backbone's and the DiT's Linears changed; the shared fp32 model is untouched
+    assert not any(isinstance(m, torch.nn.Linear) and type(m) is torch.nn.Linear for m in fast.model.dit.modules())
+    assert any(type(m) is torch.nn.Linear for m in fast.model.resampler.modules())
+    assert all(type(m) is torch.nn.Linear for m in shipped.model.dit.modules() if "Linear" in type(m).__name__)
+    diff = np.abs(episode(fast) - episode(shipped))
+    assert diff.max() < max_tol and diff.mean() < mean_tol, (diff.max(), diff.mean())
+    assert diff.max() > 0  # it is a different computation (the test could fail)
+
+
+def test_quantize_model_names_the_field_on_a_bad_dtype(shipped):
+    with pytest.raises(ValueError, match="^dtype: expected one of"):
+        quantize_model(shipped.model, "int4")
+    with pytest.raises(ValueError, match="^dtype: expected one of"):
+        PALMPolicy(shipped.model, shipped.text_encoder, dtype="fp8")
+
+
+def test_weight_bytes_per_step_fall_by_about_four_in_the_int8_parts(shipped):
+    from palm.model.quant import weight_bytes_per_act
+    from palm.policy_bench import one_step
+
+    fast = PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8")
+    fp32 = weight_bytes_per_act(one_step(shipped), shipped.model)
+    int8 = weight_bytes_per_act(one_step(fast), fast.model)
+    for part in ("backbone", "dit"):
+        assert 3.5 < fp32[part] / int8[part] < 4.0, part
+    assert fp32["vision"] == int8["vision"]
+    # the DiT's block weights are read once per sampling step: more bytes than the DiT holds
+    held = sum(p.numel() * 4 for p in shipped.model.dit.parameters())
+    assert fp32["dit"] > 5 * held
+
+
+def test_palm_serve_refuses_the_onnx_encoder_in_one_line_when_missing(monkeypatch, capsys):
+    import palm.encoder_runtime as runtime
+    from palm_server.cli import main
+
+    monkeypatch.setattr(runtime, "missing_onnx_packages", lambda: ["onnxruntime", "onnx"])
+    rc = main(["--preset", "tiny", "--random-init", "--encoder-runtime", "onnx", "--grpc-port", "0", "--zmq-port", "0"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert err.startswith("palm-serve: --encoder-runtime: 'onnx' needs the packages onnxruntime, onnx"), err
+    assert len(err.splitlines()) == 1
+
+
+def test_palm_bench_variants_are_checked_before_any_work(capsys):
+    from palm_client.bench.cli import main
+    from palm_client.bench.runs import parse_variant
+
+    assert parse_variant("int8-dynamic-uncached-onnx") == ("int8-dynamic", False, "onnx")
+    assert parse_variant("fp32") == ("fp32", True, "torch")
+    with pytest.raises(SystemExit) as stop:  # argparse's one-line usage error
+        main(["--modes", "inproc", "--inproc-variants", "fp32,int4-onnx"])
+    assert stop.value.code == 2
+    assert "DTYPE[-uncached][-onnx]" in capsys.readouterr().err
