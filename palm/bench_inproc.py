@@ -77,6 +77,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def step_weight_bytes(policy) -> dict[str, int]:
+    """Bytes of weights one step reads, by part (palm.model.quant.weight_bytes_per_act); the ONNX
+    Runtime encoder reads the fp32 ViT's weights once per step, outside torch's hooks."""
+    from palm.model.quant import weight_bytes_per_act
+    from palm.policy_bench import one_step
+
+    parts = weight_bytes_per_act(one_step(policy), policy.model)
+    if policy.onnx_encoder is not None:
+        parts["vision"] = sum(4 * p.numel() for p in policy.model.vision.parameters())
+    return parts
+
+
 def probe_key(dtype: str) -> str:
     """The matmul probe a precision is compared with: bf16's own; fp32's for the rest (int8 included)."""
     return "bf16" if dtype == "bf16" else "fp32"
@@ -86,9 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
-    from palm.model.quant import weight_bytes_per_act
     from palm.policy import PALMPolicy
-    from palm.policy_bench import matmul_gflops, one_step, step_flops
+    from palm.policy_bench import matmul_gflops, step_flops
 
     torch.set_num_threads(args.threads)
     if args.ckpt:  # fp32 weights: every variant is built on this one model
@@ -132,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "model": {
             # the model's FLOPs, on fp32 torch (the counter does not see fbgemm's or ONNX Runtime's ops)
             "flops_per_act": step_flops(base),
-            "weight_bytes_per_act": weight_bytes_per_act(one_step(served), served.model),
+            "weight_bytes_per_act": step_weight_bytes(served),
             "spec": repr(served.spec),
             "cameras": {name: h for name, h, _ in served.spec.cameras},
         },
@@ -152,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             "flops_per_act": out["model"]["flops_per_act"] if cached else step_flops(variant("fp32-uncached")),
             "matmul_gflops": mm[probe_key(dtype)] if on_cpu else None,
         }
-        weights[mode] = sum(weight_bytes_per_act(one_step(pol), pol.model).values())
+        weights[mode] = sum(step_weight_bytes(pol).values())
     for n in [] if args.no_runs else [int(c) for c in args.concurrency.split(",")]:
         print(f"inproc {','.join(names)} x{n} (interleaved)", file=sys.stderr, flush=True)
         for run in run_inproc(modes, n, args.steps, args.warmup, flops):

@@ -250,7 +250,7 @@ def bench(argv: list[str] | None = None) -> int:
                 notes.append(why)
         if inproc is not None:
             result["matmul_gflops"] = inproc["matmul_gflops"]
-            result["model"] = {"flops_per_act": inproc["model"]["flops_per_act"], "spec": inproc["model"]["spec"]}
+            result["model"] = {k: inproc["model"][k] for k in ("flops_per_act", "weight_bytes_per_act", "spec")}
             served = {"flops_per_act": result["model"]["flops_per_act"],
                       "matmul_gflops": result["matmul_gflops"]["bf16" if args.dtype == "bf16" else "fp32"]}
             if args.device != "cpu":  # the matmul probe runs on the CPU: no share of it for a GPU
