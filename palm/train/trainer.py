@@ -15,7 +15,9 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
+import threading
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -127,6 +129,42 @@ class FeatureCache:
         feats = np.empty((len(rows), *self.store.shape[1:]), np.float32)
         feats[order] = self.store[rows[order]]
         return torch.from_numpy(feats).view(*np.shape(frame_index), *self.store.shape[1:])
+
+
+class StopRequest:
+    """SIGTERM or SIGINT during `fit` asks the loop to stop after the step it is in: it saves a
+    checkpoint there and returns, so a run ended from outside (a session's end, a pre-empted job,
+    Ctrl-C) resumes from that very step. With DDP the ranks agree (any rank's request stops all)."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():  # handlers live in the main thread only
+            self._old = {s: signal.signal(s, self._on_signal) for s in self.SIGNALS}
+
+    def _on_signal(self, signum, _frame) -> None:
+        if self.signum is not None and signum == signal.SIGINT:  # a second Ctrl-C: stop now, no save
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else "request"
+
+    def agreed(self, world: int) -> bool:
+        if world == 1:
+            return self.signum is not None
+        flag = torch.tensor([0 if self.signum is None else 1])
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        if flag.item() and self.signum is None:
+            self.signum = signal.SIGTERM  # another rank was asked
+        return bool(flag.item())
+
+    def restore(self) -> None:
+        for s, handler in self._old.items():
+            signal.signal(s, handler)
 
 
 class Trainer:
@@ -346,41 +384,57 @@ class Trainer:
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"palm-train {cfg.stage}", unit="step", disable=self.rank != 0)
         start, seen = time.time(), 0
         self.model.train()
-        for batch in self.batches():
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-                loss, info = self.net(batch)
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model.trainable_parameters(), cfg.grad_clip))
-            self.opt.step()
-            self.sched.step()
-            self.step += 1
-            seen += cfg.batch_size * self.world
-            info["lr"] = self.sched.get_last_lr()[0]
-            history.append(info)
-            if writer and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
-                for k, v in info.items():
-                    writer.add_scalar(f"train/{k}", v, self.step)
-            bar.update(1)
-            bar.set_postfix({k: f"{info[k]:.3f}" for k in info if k not in ("lr", "grad_norm", "stage_acc")} | {"samples/s": f"{seen / (time.time() - start):.1f}"})
-            if self.step % cfg.save_every == 0 or self.step == cfg.steps:
-                self.save()
-            if self.rank == 0 and cfg.val_every and cfg.val_episodes and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
-                figures = self.validate()
-                best = self._keep_if_best(figures)
-                if writer:
-                    for k, v in figures.items():
-                        writer.add_scalar(f"val/{k}", v, self.step)
-                tqdm.write(f"step {self.step} held-out " + " ".join(f"{k}={v:.3f}" for k, v in figures.items()) + ("  (best: saved to out/best)" if best else ""))
-            if self.rank == 0 and cfg.closed_loop_every and self.step % cfg.closed_loop_every == 0:
-                if self.step % cfg.save_every != 0 and self.step != cfg.steps:
+        stop = StopRequest()
+        try:
+            for batch in self.batches():
+                info = self._train_step(batch, writer)
+                history.append(info)
+                seen += cfg.batch_size * self.world
+                bar.update(1)
+                bar.set_postfix({k: f"{info[k]:.3f}" for k in info if k not in ("lr", "grad_norm", "stage_acc")}
+                                | {"samples/s": f"{seen / (time.time() - start):.1f}"})
+                if stop.agreed(self.world) and self.step < cfg.steps:
                     self.save()
-                avg_len = self.closed_loop()
-                if writer:
-                    writer.add_scalar("closed_loop/avg_len", avg_len, self.step)
-                tqdm.write(f"step {self.step} closed loop: Avg. Len. {avg_len:.2f} on {cfg.closed_loop_episodes} fixed seeds")
+                    tqdm.write(f"palm-train: stopped by {stop.name} at step {self.step}; saved {self.ckpt_dir}; "
+                               "re-run the same command to resume")
+                    break
+        finally:
+            stop.restore()
         bar.close()
         if writer:
             writer.close()
         return history
+
+    def _train_step(self, batch: dict[str, torch.Tensor], writer) -> dict[str, float]:
+        """One optimizer step, then its checkpoint, validation and closed loop as scheduled; returns its figures."""
+        cfg = self.cfg
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            loss, info = self.net(batch)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        info["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(self.model.trainable_parameters(), cfg.grad_clip))
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        info["lr"] = self.sched.get_last_lr()[0]
+        if writer and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
+            for k, v in info.items():
+                writer.add_scalar(f"train/{k}", v, self.step)
+        if self.step % cfg.save_every == 0 or self.step == cfg.steps:
+            self.save()
+        if self.rank == 0 and cfg.val_every and cfg.val_episodes and (self.step % cfg.val_every == 0 or self.step == cfg.steps):
+            figures = self.validate()
+            best = self._keep_if_best(figures)
+            if writer:
+                for k, v in figures.items():
+                    writer.add_scalar(f"val/{k}", v, self.step)
+            tqdm.write(f"step {self.step} held-out " + " ".join(f"{k}={v:.3f}" for k, v in figures.items()) + ("  (best: saved to out/best)" if best else ""))
+        if self.rank == 0 and cfg.closed_loop_every and self.step % cfg.closed_loop_every == 0:
+            if self.step % cfg.save_every != 0 and self.step != cfg.steps:
+                self.save()
+            avg_len = self.closed_loop()
+            if writer:
+                writer.add_scalar("closed_loop/avg_len", avg_len, self.step)
+            tqdm.write(f"step {self.step} closed loop: Avg. Len. {avg_len:.2f} on {cfg.closed_loop_episodes} fixed seeds")
+        return info
 

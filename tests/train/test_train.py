@@ -101,3 +101,39 @@ def test_trained_checkpoint_is_served(expert_dataset, tmp_path):
         res = ep.act(images, np.zeros(7, np.float32))
         assert res.actions.shape == (3, 7) and np.isfinite(res.actions).all()
         client.close()
+
+
+def test_sigterm_saves_the_step_it_stopped_at_and_a_rerun_resumes_there(expert_dataset, tmp_path):
+    """A run ended from outside (a session's end, a pre-empted job) loses nothing: it saves where it stands."""
+    import re
+    import signal
+    import threading
+    import time
+
+    import torch
+
+    cfg = tmp_path / "long.json"
+    cfg.write_text(json.dumps({"data": str(expert_dataset), "out": str(tmp_path / "run"), "model": micro_model_for_images(128),
+                               "steps": 100000, "batch_size": 2, "warmup_steps": 1, "workers": 0, "save_every": 100000}))
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "palm.train.cli", "policy", "--config", str(cfg)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 300
+        while not any(re.search(r"\b[2-9]\d*/100000\b", line) for line in list(err)) and time.monotonic() < deadline:
+            time.sleep(0.2)  # until a few steps are done
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    reader.join(5)
+    assert proc.returncode == 0, "".join(err)[-3000:]
+    stopped = re.search(r"stopped by SIGTERM at step (\d+)", out)
+    assert stopped, out[-2000:]
+    state = torch.load(tmp_path / "run" / "ckpt" / "train_state.pt", weights_only=True)
+    assert state["step"] == int(stopped.group(1)) >= 2
+    resumed = Trainer(TrainConfig.model_validate({**json.loads(cfg.read_text()), "steps": state["step"] + 1}))
+    assert resumed.step == state["step"]
