@@ -8,8 +8,8 @@ weights ten times), so int8 weights move a quarter of the bytes of fp32 ones. Tw
   the scale is applied to the output (x @ (s * W)^T == (x @ W^T) * s). Works on every device and
   dtype. On an AVX2 CPU there is no fused int8-weight kernel in torch 2.13 (torch's
   `_weight_int8pack_mm` and torchao's `Int8WeightOnlyConfig` are 1.4-50x slower than fp32 there),
-  so the conversion costs more than the bytes it saves: this mode saves memory, not time, on such
-  a CPU.
+  so the int8 -> fp32 conversion in the call decides: measured on an AVX2 CPU (README), the paper
+  DiT's sampling got 1.5x faster, the tiny preset's nothing (its weights fit the caches anyway).
 - `int8-dynamic` (`dynamic_int8_linears`): torch's fbgemm dynamic-quantized Linear. int8 weights
   per output channel, each call quantizes its activations to int8 (one scale per tensor) and
   multiplies in int8 with int32 accumulation (AVX2 kernels). CPU only; about 2x faster than fp32
