@@ -113,7 +113,7 @@ def save_checkpoint(model: PALM, directory: str | Path, text_encoder: TextEncode
         save_file(_contiguous(model.vision.state_dict(), storage_dtype), str(out / VISION_FILE))
         vision_source = {"kind": "file", "file": VISION_FILE, "sha256": file_sha256(out / VISION_FILE)}
     if with_heads and model.heads is not None:
-        save_file(_contiguous(model.heads.state_dict()), str(out / HEADS_FILE))
+        save_file(_contiguous(model.heads.state_dict(), storage_dtype), str(out / HEADS_FILE))
     meta = {
         "format": FORMAT,
         "storage_dtype": str(storage_dtype or torch.float32).replace("torch.", ""),

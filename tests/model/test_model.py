@@ -188,7 +188,7 @@ def test_export_with_heads_keeps_them_for_continued_training(micro_cfg, tmp_path
     trained = PALM(micro_cfg, with_heads=True)
     save_checkpoint(trained, tmp_path / "train", HashTextEncoder(micro_cfg.text.dim), with_heads=True)
     out = export_for_serving(tmp_path / "train", tmp_path / "carry", with_heads=True)
-    assert (out / "heads.safetensors").is_file()
+    assert (out / "heads.safetensors").stat().st_size < 0.6 * (tmp_path / "train" / "heads.safetensors").stat().st_size
     carried, _ = load_checkpoint(out, with_heads=True)
     for name, p in trained.heads.state_dict().items():  # bf16 storage: the heads come back within its rounding
         torch.testing.assert_close(carried.heads.state_dict()[name], p, rtol=1e-2, atol=1e-3)
