@@ -115,13 +115,16 @@ class PolicyClient:
 
     Security (palm_client.security): `token` is sent with every call; `tls_ca` (with `tls_cert` and
     `tls_key` for mutual TLS) makes a gRPC URL speak TLS; `curve_server_key` (with
-    `curve_client_key`) makes a ZeroMQ URL speak CURVE. Or pass them together as `security`."""
+    `curve_client_key`) makes a ZeroMQ URL speak CURVE. Or pass them together as `security`.
+
+    `spin_us` (ZeroMQ): poll tightly for the answer from that long before its expected time
+    (palm_client.transport.ZmqClientTransport): the thread's wake-up is saved, a core is busy."""
 
     def __init__(self, url: str, timeout_s: float = 10.0, retries: int = 2, encoding: str = "raw",
                  jpeg_quality: int = 90, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, resize: str = "crop",
                  token: str | None = None, tls_ca: str | None = None, tls_cert: str | None = None,
                  tls_key: str | None = None, tls_server_name: str | None = None, curve_server_key: str | None = None,
-                 curve_client_key: str | None = None, security: ClientSecurity | None = None):
+                 curve_client_key: str | None = None, security: ClientSecurity | None = None, spin_us: int = 0):
         if encoding.upper() not in codec.IMAGE_ENCODINGS:
             raise ValueError(f"encoding: expected raw, jpeg or png, got {encoding!r}")
         given = {k: v for k, v in dict(token=token, tls_ca=tls_ca, tls_cert=tls_cert, tls_key=tls_key,
@@ -138,7 +141,7 @@ class PolicyClient:
         if resize not in codec.RESIZE_MODES:
             raise ValueError(f"resize: expected one of {', '.join(codec.RESIZE_MODES)}, got {resize!r}")
         self.resize = resize  # how a camera image of another shape meets the advertised size (codec.fit_image)
-        self.transport = connect_transport(url, max_message_bytes, self.security)
+        self.transport = connect_transport(url, max_message_bytes, self.security, spin_us)
         self.metadata: dict = {}
         self.retried = 0  # steps re-sent after a timeout, over this client's life
 

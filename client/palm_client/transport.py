@@ -32,6 +32,7 @@ _REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Ac
              "ExportEpisode": pb.ExportEpisodeRequest, "ImportEpisode": pb.EpisodeExport}
 REPLICA_HEADER = "x-palm-replica"  # names the replica that holds an episode: Envoy routes on it
 DEFAULT_MAX_MESSAGE_BYTES = 16 * 2**20
+MAX_SPIN_US = 100_000  # the longest tight poll a client may ask for (a busy core per call)
 _HEALTH_STATUS = {0: "UNKNOWN", 1: "SERVING", 2: "NOT_SERVING", 3: "SERVICE_UNKNOWN"}
 
 
@@ -92,8 +93,16 @@ class GrpcClientTransport:
 class ZmqClientTransport:
     """A DEALER socket; replies are matched by request_id, so a late answer to a timed-out call is skipped."""
 
-    def __init__(self, host: str, port: int, security: ClientSecurity | None = None):
+    def __init__(self, host: str, port: int, security: ClientSecurity | None = None, spin_us: int = 0):
+        """`spin_us` > 0: wait for an answer by polling tightly from `spin_us` before the expected answer
+        time (a running mean of this method's last round trips) until `spin_us` after it, instead of
+        sleeping in the kernel the whole time: the wake-up after a long sleep is saved, at the cost of
+        a busy core for up to 2 x `spin_us` per call. 0 (the default): always sleep."""
+        if not 0 <= spin_us <= MAX_SPIN_US:
+            raise ValueError(f"spin_us: expected 0 to {MAX_SPIN_US} microseconds, got {spin_us}")
         self.endpoint = f"tcp://{host}:{port}"
+        self.spin_s = spin_us / 1e6
+        self._expected_s: dict[str, float] = {}  # method -> running mean of its round trips
         self.security = security or ClientSecurity()
         self.ctx = zmq.Context.instance()
         self._ids = itertools.count(1)
@@ -130,8 +139,23 @@ class ZmqClientTransport:
             self.sock.send(payload)
             return self._recv(None, timeout_s)
 
-    def _recv(self, request_id, timeout_s: float | None) -> dict:
+    def _spin_until_ready(self, sent: float, expected_s: float, end: float | None) -> None:
+        """Sleep until `spin_s` before the expected answer, then poll without sleeping until `spin_s` after it."""
+        sleep_s = expected_s - self.spin_s - (time.monotonic() - sent)
+        if sleep_s > 0 and self.sock.poll(int(sleep_s * 1000)):
+            return
+        stop = sent + expected_s + self.spin_s
+        if end is not None:
+            stop = min(stop, end)
+        while time.monotonic() < stop:
+            if self.sock.poll(0):
+                return
+
+    def _recv(self, request_id, timeout_s: float | None, method: str | None = None, sent: float | None = None) -> dict:
         end = None if timeout_s is None else time.monotonic() + timeout_s
+        expected = self._expected_s.get(method) if self.spin_s and method else None
+        if expected is not None and self._monitor is None:
+            self._spin_until_ready(sent, expected, end)
         poller = zmq.Poller()
         poller.register(self.sock, zmq.POLLIN)
         if self._monitor is not None:
@@ -157,6 +181,7 @@ class ZmqClientTransport:
             message["token"] = self.security.token
         payload = msgpack.packb(message, use_bin_type=True)
         with self._lock:
+            sent = time.monotonic()
             try:
                 self.sock.send(payload, zmq.NOBLOCK)
             except zmq.Again:
@@ -164,7 +189,11 @@ class ZmqClientTransport:
                 if self._monitor is not None and self._monitor.poll(min(1000, int(1000 * (timeout_s or 1)))):
                     self._check_handshake()
                 raise errors.Unavailable(f"{self.endpoint}: the send queue is full (server unreachable?)") from None
-            reply = self._recv(request_id, timeout_s)
+            reply = self._recv(request_id, timeout_s, method, sent)
+            if self.spin_s:
+                took = time.monotonic() - sent
+                last = self._expected_s.get(method)
+                self._expected_s[method] = took if last is None else 0.8 * last + 0.2 * took
         if "error" in reply:
             err = reply["error"]
             raise errors.from_code(err.get("code", "UNKNOWN"), err.get("message", ""))
@@ -183,10 +212,13 @@ class ZmqClientTransport:
 
 
 def connect_transport(url: str, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
-                      security: ClientSecurity | None = None):
+                      security: ClientSecurity | None = None, spin_us: int = 0):
+    """`spin_us`: ZeroMQ only, see ZmqClientTransport (a gRPC URL with spin_us > 0 is a ValueError)."""
     scheme, host, port = parse_url(url)
     security = security or ClientSecurity()
     security.check_for(scheme)
     if scheme == "grpc":
+        if spin_us:
+            raise ValueError("spin_us: polling tightly for the answer is for zmq:// URLs only")
         return GrpcClientTransport(host, port, max_message_bytes, security)
-    return ZmqClientTransport(host, port, security)
+    return ZmqClientTransport(host, port, security, spin_us)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -11,6 +12,7 @@ import threading
 from pydantic import ValidationError
 
 from palm_client.contract import ENCODER_RUNTIMES, READY_PREFIX, SERVING_DTYPES
+from palm_client.cores import model_threads, usable_cores
 from palm_client.usage import ArgumentParser, UsageError, flag_first, from_validation_error, run_cli
 from palm_server.config import ServerConfig
 
@@ -69,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "encoder_cache", metavar="DIR")
     add(what, "vision_weights", metavar="FILE")
     add(what, "text_dir", metavar="DIR")
+    add(what, "threads", type=int, metavar="N")
     net = p.add_argument_group("transports")
     add(net, "host")
     add(net, "grpc_port", type=int, metavar="PORT")
@@ -130,6 +133,17 @@ def load_config(argv: list[str] | None = None) -> ServerConfig:
         raise UsageError("--config", str(exc).splitlines()[0][:300]) from None
 
 
+def torch_threads(cfg: ServerConfig) -> tuple[int, str]:
+    """The torch threads to run the model on, and where that number came from (for the start log)."""
+    if cfg.threads:
+        return cfg.threads, "--threads"
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) >= 1:
+        return int(env), "OMP_NUM_THREADS"
+    cores = usable_cores()
+    return model_threads(cores), f"{cores} usable cores"
+
+
 def load_policy(cfg: ServerConfig):
     """The policy `cfg` names: a checkpoint, random weights of a preset, or the shipped checkpoint."""
     from palm.policy import PALMPolicy
@@ -154,6 +168,12 @@ def serve(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     from palm_server.server import PolicyServer
 
+    threads, why = torch_threads(cfg)
+    if cfg.device == "cpu":
+        import torch
+
+        torch.set_num_threads(threads)
+        logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
     try:
         policy = load_policy(cfg)
     except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback

@@ -34,6 +34,9 @@ class ServerConfig(BaseModel):
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")
     text_dir: str | None = Field(None, description="the CLIP text model directory, for a checkpoint that records one")
+    threads: int | None = Field(None, ge=1, le=1024, description="torch threads of the model (default: "
+                                "OMP_NUM_THREADS if set, else the usable cores, less one for the I/O threads "
+                                "from 3 cores up)")
     # transports
     host: str = Field("127.0.0.1", description="address every transport binds")
     grpc_port: int = Field(50051, ge=-1, le=65535, description="gRPC port (0 = off, -1 = any free port)")

@@ -56,7 +56,7 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
     # a server batches concurrent episodes: 8 episodes never all run alone
     zmq8 = next(r for r in res["runs"] if r["mode"] == "zmq" and r["concurrency"] == 8)
     assert zmq8["batch_size_mean"] > 1
-    for name in ("zmq", "grpc", "zmq+think", "grpc+think"):
+    for name in ("zmq", "grpc", "zmq+think", "grpc+think", "grpc+think+hop", "grpc-aio+think+hop"):
         e = res["echo"][name]
         assert _positive(e["p50"]) and e["bytes"] > 2 * 128 * 128 * 3
     # the thinking echo is busy for the served step's p50 (grpc, the first served mode), excluded from its figures
@@ -95,6 +95,16 @@ def test_security_cost_beside_the_plain_transports(run_bench):
     assert runs["grpc-tls"]["bytes"] == runs["grpc"]["bytes"]
     costs = [t for t in res["targets"] if t["name"].startswith("cost of tokens")]
     assert len(costs) == 2 and all(math.isfinite(t["measured"]) for t in costs)
+
+
+def test_spinning_client_beside_the_sleeping_one(run_bench):
+    res = run_bench("--preset", "tiny", "--modes", "zmq,zmq-spin", "--spin-us", "300", "--steps", "4", "--warmup", "2",
+                    "--threads", "1", "--no-echo")
+    runs = {r["mode"]: r for r in res["runs"]}
+    assert set(runs) == {"zmq", "zmq-spin"}
+    for r in runs.values():
+        check_run(r, 4)
+    assert runs["zmq-spin"]["bytes"] == runs["zmq"]["bytes"]
 
 
 def test_against_a_running_server_jpeg(run_bench, policy):
@@ -152,3 +162,18 @@ def test_percentiles_are_numpy_percentiles():
     p = percentiles(x)
     assert p["p50"] == pytest.approx(50.5) and p["p99"] == pytest.approx(99.01) and p["max"] == 100 and p["mean"] == 50.5
     assert all(math.isnan(v) for v in percentiles([]).values())
+
+
+def test_grpc_aio_echo_answers_like_the_sync_one():
+    """Both gRPC echoes give back the same bytes, thinking in the handler or on the worker thread."""
+    from palm_client.bench.echo import grpc_echo
+    from palm_client.bench.procs import start_echo
+
+    echo, ports = start_echo()
+    try:
+        for port in (ports["grpc"], ports["grpc_aio"]):
+            for hop in (False, True):
+                times = grpc_echo(port, b"x" * 1000, 3, 1, think_ms=2.0, hop=hop)
+                assert len(times) == 3 and all(math.isfinite(t) for t in times)
+    finally:
+        echo.close()

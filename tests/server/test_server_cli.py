@@ -86,6 +86,7 @@ def test_palm_serve_quickstart_and_sigterm_finishes_the_act_in_flight(make_obs):
         assert srv.proc.wait(30) == 0
         log = srv.output()
         assert "event=signal signal=SIGTERM" in log and "event=stopped" in log
+        assert "event=threads torch=1 from=OMP_NUM_THREADS" in log
         assert f"event=act episode={ep.episode_id} seq=0" in log
         with pytest.raises(errors.DeadlineExceeded):
             PolicyClient(srv.urls["zmq"], timeout_s=0.3).health()

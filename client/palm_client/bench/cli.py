@@ -19,6 +19,7 @@ from palm_client.bench.echo import grpc_echo, zmq_echo
 from palm_client.bench.openpi_peer import observation
 from palm_client.bench.procs import start_echo, start_front, start_secure_server, start_server
 from palm_client.contract import ENCODER_RUNTIMES, SERVING_DTYPES
+from palm_client.cores import model_threads, usable_cores
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.security import add_connection_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
@@ -26,6 +27,8 @@ from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice
 MODES = ("inproc", "grpc", "zmq", "openpi", "pool", "front")
 # opt-in: the same round trips against a second palm-serve with tokens + TLS (gRPC) / tokens + CURVE (ZeroMQ)
 SECURE_MODES = {"grpc-tls": "grpc", "zmq-curve": "zmq"}
+# opt-in: the zmq round trips again with a client that polls tightly near the expected answer (--spin-us)
+SPIN_MODES = {"zmq-spin": "zmq"}
 
 DESCRIPTION = """\
 Measure PALM policy latency and throughput in every serving mode in ONE run, so the modes compare
@@ -40,6 +43,9 @@ as ratios on a noisy machine:
   pool     gRPC through the palm_client pool over every replica (--replicas N, or a --server
            list grpc://H1:P1,H2:P2): episodes placed by power of two choices, then pinned
   front    gRPC through one Envoy in front of every replica (palm-envoy; --front URL for yours)
+  zmq-spin (opt-in) zmq again with a client that sleeps until --spin-us before the expected answer,
+           then polls without sleeping (PolicyClient(spin_us=...)): what the client's wake-up costs
+  grpc-tls, zmq-curve (opt-in) the same against a second palm-serve with tokens, TLS and CURVE
 
 With --replicas N (N >= 2) palm-bench starts N palm-serve replicas and Envoy in front of them;
 grpc and zmq then talk to the first replica directly, so "front" minus "grpc" at one episode is
@@ -78,7 +84,9 @@ Figures (per mode and concurrency; all times in ms):
                     against a websocket echo (openpi's msgpack-numpy format); "+think": the same
                     echo busy for the served step's p50 before answering (the think time is
                     subtracted): after tens of ms idle, waking the threads up costs time a tight
-                    loop never shows, so this is the fair floor for the overhead column
+                    loop never shows, so this is the fair floor for the overhead column;
+                    "+think+hop": gRPC thinking on a worker thread, the handler waiting for it
+                    (palm-serve's shape), served by the sync server and by grpc.aio ("grpc-aio")
   targets           the latency targets (README "Performance") with the measured figure, met or not
 
 Threads: --threads sets the torch threads of the server (OMP_NUM_THREADS) and of inproc; on a
@@ -109,9 +117,10 @@ def _int_list(text: str) -> list[int]:
 
 def _modes(text: str) -> list[str]:
     modes = [m.strip() for m in text.split(",") if m.strip()]
-    bad = [m for m in modes if m not in MODES and m not in SECURE_MODES]
+    bad = [m for m in modes if m not in MODES and m not in SECURE_MODES and m not in SPIN_MODES]
     if bad or not modes:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join([*MODES, *SECURE_MODES])}, "
+        raise argparse.ArgumentTypeError(f"expected a comma-separated subset of "
+                                         f"{','.join([*MODES, *SECURE_MODES, *SPIN_MODES])}, "
                                          f"got {text!r}")
     return modes
 
@@ -140,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="what runs the served frozen ViT: torch or onnx (ONNX Runtime, CPU; default: torch)")
     what.add_argument("--device", default="cpu", help="torch device for the server and inproc (default: cpu)")
     what.add_argument("--threads", type=int, default=None,
-                      help="torch threads for the server and inproc (default: the cores this process may use)")
+                      help="torch threads for the server and inproc (default: what palm-serve takes: the usable "
+                           "cores, less one for the I/O threads from 3 cores up)")
     what.add_argument("--inproc-variants", type=_variants, default=None, metavar="LIST",
                       help="inproc configurations to time, stepped in turn (interleaved), each DTYPE[-uncached]"
                            "[-onnx], e.g. fp32,int8,fp32-onnx,bf16-uncached (default: the served one); 'uncached' "
@@ -164,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "sends raw arrays)")
     load.add_argument("--concurrency", type=_int_list, default=[1], metavar="N[,N...]",
                       help="concurrent episodes; a list sweeps, e.g. 1,2,4,8 (default: 1)")
+    load.add_argument("--spin-us", type=at_least(1), default=500, metavar="US",
+                      help="zmq-spin: poll tightly from this long before the expected answer until this long after "
+                           "it (default: 500)")
     load.add_argument("--steps", type=at_least(1), default=50, help="timed Acts per episode (default: 50)")
     load.add_argument("--warmup", type=at_least(0), default=5, help="untimed Acts per episode first (default: 5)")
     load.add_argument("--no-echo", dest="echo", action="store_false", help="skip the loopback echo floors")
@@ -218,7 +231,7 @@ def bench(argv: list[str] | None = None) -> int:
     if args.openpi_python and not Path(args.openpi_python).exists():
         raise UsageError("--openpi-python", f"expected the openpi venv's python, {args.openpi_python} does not exist "
                                             "(make it with scripts/setup_openpi_env.sh)")
-    threads = args.threads or len(os.sched_getaffinity(0))
+    threads = args.threads or model_threads(usable_cores())  # what palm-serve would take by default
     notes: list[str] = []
     result: dict = {"meta": {
         "command": "palm-bench " + shlex.join(sys.argv[1:] if argv is None else argv),
@@ -260,7 +273,7 @@ def bench(argv: list[str] | None = None) -> int:
                     result["meta"]["gpu"] = inproc["gpu"]
             flops_by = {"served": served}
             result["runs"] += inproc["runs"]  # every inproc run first, in its own process
-        if not args.server and set(args.modes) & {"grpc", "zmq", "openpi", "pool", "front"}:
+        if not args.server and set(args.modes) & {"grpc", "zmq", "openpi", "pool", "front", *SPIN_MODES}:
             report.progress(f"starting {args.replicas} palm-serve ({args.preset if not args.ckpt else args.ckpt}, "
                             f"{args.dtype}, {threads} threads)")
             urls.update(start_replicas(args, threads, result, children))
@@ -286,6 +299,11 @@ def bench(argv: list[str] | None = None) -> int:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_client(urls[mode], mode, n, args.steps, args.warmup, args.encoding,
                                                           size, cams, security=security, **flops))
+                elif mode in SPIN_MODES and SPIN_MODES[mode] in urls:
+                    report.progress(f"{mode} x{n} (spin {args.spin_us} us)")
+                    result["runs"].append(runs.run_client(urls[SPIN_MODES[mode]], mode, n, args.steps, args.warmup,
+                                                          args.encoding, size, cams, security=security,
+                                                          spin_us=args.spin_us, **flops))
                 elif mode in SECURE_MODES and SECURE_MODES[mode] in secure_urls:
                     report.progress(f"{mode} x{n}")
                     result["runs"].append(runs.run_client(secure_urls[SECURE_MODES[mode]], mode, n, args.steps,
@@ -375,6 +393,10 @@ def runs_echo(args, ports: dict[str, int], cams: list[str], size: int, openpi_py
                             "bytes": len(zmq_bytes), "think_ms": think_ms}
         out["grpc+think"] = {**runs.percentiles(grpc_echo(ports["grpc"], grpc_bytes, t_steps, 2, think_ms)),
                              "bytes": len(grpc_bytes), "think_ms": think_ms}
+        # the sync gRPC server against grpc.aio, each answering when a worker thread has thought (palm-serve's shape)
+        for name, port in (("grpc+think+hop", ports["grpc"]), ("grpc-aio+think+hop", ports["grpc_aio"])):
+            out[name] = {**runs.percentiles(grpc_echo(port, grpc_bytes, t_steps, 2, think_ms, hop=True)),
+                         "bytes": len(grpc_bytes), "think_ms": think_ms}
     if openpi_py:
         r = runs.run_openpi(openpi_py, f"ws://127.0.0.1:{ports['ws']}", 1, steps, warmup, size, cams, echo=True)
         out["openpi"] = {**r["latency_ms"], "bytes": r["bytes"]["request"]}

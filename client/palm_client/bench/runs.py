@@ -123,9 +123,10 @@ def _request_sizes(client: PolicyClient, mode: str, request: dict, route: str = 
 
 
 def run_client(url: str, mode: str, concurrency: int, steps: int, warmup: int, encoding: str, size: int,
-               cameras: list[str], security=None, **flops) -> dict:
+               cameras: list[str], security=None, spin_us: int = 0, **flops) -> dict:
     """`mode` grpc or zmq (or pool, front: gRPC over many replicas): full round trips through palm-serve
-    with `palm_client.PolicyClient` (`security`: a palm_client.security.ClientSecurity for a protected server)."""
+    with `palm_client.PolicyClient` (`security`: a palm_client.security.ClientSecurity for a protected server;
+    `spin_us`: the client polls tightly near the expected answer, ZeroMQ only)."""
     lat: list[list[float]] = [[] for _ in range(concurrency)]
     rtt: list[list[float]] = [[] for _ in range(concurrency)]
     server: list[list[dict]] = [[] for _ in range(concurrency)]
@@ -133,7 +134,7 @@ def run_client(url: str, mode: str, concurrency: int, steps: int, warmup: int, e
 
     def episode(k: int, timed) -> None:
         obs = observation(cameras, size, k, PROMPT)
-        with PolicyClient.connect(url, wait_s=10.0, encoding=encoding, security=security) as client:
+        with PolicyClient.connect(url, wait_s=10.0, encoding=encoding, security=security, spin_us=spin_us) as client:
             with client.reset(f"{PROMPT} (episode {k})", seed=k) as ep:
                 for i in range(warmup + steps):
                     if i == warmup:
