@@ -35,8 +35,22 @@ def check_run(r: dict, steps: int) -> None:
 def test_short_run_every_mode_structure(run_bench, tmp_path):
     plot = tmp_path / "bench.png"
     steps = 20
-    res = run_bench("--preset", "tiny", "--steps", str(steps), "--warmup", "2", "--concurrency", "1,8",
-                    "--modes", "inproc,grpc,zmq", "--threads", "1", "--plot", str(plot))
+    res = run_bench(
+        "--preset",
+        "tiny",
+        "--steps",
+        str(steps),
+        "--warmup",
+        "2",
+        "--concurrency",
+        "1,8",
+        "--modes",
+        "inproc,grpc,zmq",
+        "--threads",
+        "1",
+        "--plot",
+        str(plot),
+    )
     m = res["meta"]
     assert m["preset"] == "tiny" and m["threads"] == 1 and m["cameras"] == {"base": 128, "wrist": 128}
     assert len(m["load_avg_start"]) == 3 and m["server_startup_s"] > 0
@@ -64,8 +78,14 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
     assert res["echo"]["zmq+think"]["think_ms"] == grpc1["server_ms"]["total"]["p50"]
     assert res["echo"]["zmq+think"]["p50"] < res["echo"]["zmq+think"]["think_ms"]
     names = {t["name"] for t in res["targets"]}
-    assert {"zmq transport overhead p50, 1 episode", "grpc transport overhead p50, 1 episode",
-            "tiny zmq: Acts/s at 8 episodes / at 1", "tiny zmq: p99 / p50 at 8 episodes"} <= names
+    assert {
+        "zmq transport overhead p50, 1 episode",
+        "grpc transport overhead p50, 1 episode",
+        "tiny zmq: Acts/s at 8 episodes / at 1",
+        "tiny zmq: p99 / p50 at 8 episodes",
+        "zmq overhead / the zmq+think echo floor, 1 episode",
+        "grpc overhead / the grpc+think echo floor, 1 episode",
+    } <= names
     for t in res["targets"]:
         assert _positive(t["measured"]) and isinstance(t["met"], bool), t
     assert plot.stat().st_size > 10_000
@@ -73,8 +93,23 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
 
 def test_inproc_variants_share_one_model(run_bench):
     """bf16 served, fp32 and uncached fp32 beside it: each its own policy over the same weights."""
-    res = run_bench("--preset", "tiny", "--dtype", "bf16", "--modes", "inproc", "--inproc-variants",
-                    "bf16,fp32,fp32-uncached", "--steps", "2", "--warmup", "1", "--threads", "1", "--no-echo")
+    res = run_bench(
+        "--preset",
+        "tiny",
+        "--dtype",
+        "bf16",
+        "--modes",
+        "inproc",
+        "--inproc-variants",
+        "bf16,fp32,fp32-uncached",
+        "--steps",
+        "2",
+        "--warmup",
+        "1",
+        "--threads",
+        "1",
+        "--no-echo",
+    )
     runs = {r["mode"]: r for r in res["runs"]}
     assert set(runs) == {"inproc", "inproc-fp32", "inproc-fp32-uncached"}
     for r in runs.values():
@@ -86,8 +121,19 @@ def test_inproc_variants_share_one_model(run_bench):
 
 def test_security_cost_beside_the_plain_transports(run_bench):
     """grpc-tls / zmq-curve: the same Acts against a second palm-serve with tokens, TLS and CURVE."""
-    res = run_bench("--preset", "tiny", "--modes", "grpc,grpc-tls,zmq,zmq-curve", "--steps", "4", "--warmup", "1",
-                    "--threads", "1", "--no-echo")
+    res = run_bench(
+        "--preset",
+        "tiny",
+        "--modes",
+        "grpc,grpc-tls,zmq,zmq-curve",
+        "--steps",
+        "4",
+        "--warmup",
+        "1",
+        "--threads",
+        "1",
+        "--no-echo",
+    )
     runs = {r["mode"]: r for r in res["runs"]}
     assert set(runs) == {"grpc", "grpc-tls", "zmq", "zmq-curve"}
     for r in runs.values():
@@ -98,8 +144,21 @@ def test_security_cost_beside_the_plain_transports(run_bench):
 
 
 def test_spinning_client_beside_the_sleeping_one(run_bench):
-    res = run_bench("--preset", "tiny", "--modes", "zmq,zmq-spin", "--spin-us", "300", "--steps", "4", "--warmup", "2",
-                    "--threads", "1", "--no-echo")
+    res = run_bench(
+        "--preset",
+        "tiny",
+        "--modes",
+        "zmq,zmq-spin",
+        "--spin-us",
+        "300",
+        "--steps",
+        "4",
+        "--warmup",
+        "2",
+        "--threads",
+        "1",
+        "--no-echo",
+    )
     runs = {r["mode"]: r for r in res["runs"]}
     assert set(runs) == {"zmq", "zmq-spin"}
     for r in runs.values():
@@ -112,8 +171,21 @@ def test_against_a_running_server_jpeg(run_bench, policy):
     from palm_server.testing import running_server
 
     with running_server(policy) as srv:
-        res = run_bench("--server", srv.urls["zmq"], "--server", srv.urls["grpc"], "--modes", "grpc,zmq",
-                        "--encoding", "jpeg", "--steps", "5", "--warmup", "1", "--no-echo")
+        res = run_bench(
+            "--server",
+            srv.urls["zmq"],
+            "--server",
+            srv.urls["grpc"],
+            "--modes",
+            "grpc,zmq",
+            "--encoding",
+            "jpeg",
+            "--steps",
+            "5",
+            "--warmup",
+            "1",
+            "--no-echo",
+        )
     assert {r["mode"] for r in res["runs"]} == {"grpc", "zmq"}
     assert "server_startup_s" not in res["meta"] and res["meta"]["encoding"] == "jpeg"
     for r in res["runs"]:
@@ -129,13 +201,31 @@ def test_help_explains_every_figure(capsys):
         build_parser().parse_args(["--help"])
     assert exc.value.code == 0
     text = capsys.readouterr().out
-    for word in ("p50 p90 p99 max", "Acts/s", "queue decode encode backbone sampling", "batch", "overhead",
-                 "bytes", "GFLOP/s", "echo floors", "targets", "--concurrency", "--inproc-variants", "openpi"):
+    for word in (
+        "p50 p90 p99 max",
+        "Acts/s",
+        "queue decode encode backbone sampling",
+        "batch",
+        "overhead",
+        "bytes",
+        "GFLOP/s",
+        "echo floors",
+        "targets",
+        "--concurrency",
+        "--inproc-variants",
+        "openpi",
+    ):
         assert word in text, word
 
 
-@pytest.mark.parametrize("argv, field", [(["--concurrency", "0"], "--concurrency"), (["--modes", "udp"], "--modes"),
-                                         (["--inproc-variants", "fp8"], "--inproc-variants")])
+@pytest.mark.parametrize(
+    "argv, field",
+    [
+        (["--concurrency", "0"], "--concurrency"),
+        (["--modes", "udp"], "--modes"),
+        (["--inproc-variants", "fp8"], "--inproc-variants"),
+    ],
+)
 def test_bad_arguments_name_the_flag(argv, field, capsys):
     with pytest.raises(SystemExit) as exc:
         main(argv)
@@ -152,15 +242,18 @@ def test_openpi_mode_without_venv_is_skipped_with_a_note(run_bench, monkeypatch)
     import palm_client.bench.cli as cli
 
     monkeypatch.setattr(cli, "find_openpi_python", lambda explicit: None)
-    res = run_bench("--preset", "tiny", "--modes", "openpi", "--steps", "2", "--warmup", "1", "--threads", "1",
-                    "--no-echo")
+    res = run_bench(
+        "--preset", "tiny", "--modes", "openpi", "--steps", "2", "--warmup", "1", "--threads", "1", "--no-echo"
+    )
     assert res["runs"] == [] and any("openpi: skipped" in n for n in res["notes"])
 
 
 def test_percentiles_are_numpy_percentiles():
     x = np.arange(1, 101, dtype=float)
     p = percentiles(x)
-    assert p["p50"] == pytest.approx(50.5) and p["p99"] == pytest.approx(99.01) and p["max"] == 100 and p["mean"] == 50.5
+    assert (
+        p["p50"] == pytest.approx(50.5) and p["p99"] == pytest.approx(99.01) and p["max"] == 100 and p["mean"] == 50.5
+    )
     assert all(math.isnan(v) for v in percentiles([]).values())
 
 
@@ -177,3 +270,31 @@ def test_grpc_aio_echo_answers_like_the_sync_one():
                 assert len(times) == 3 and all(math.isfinite(t) for t in times)
     finally:
         echo.close()
+
+
+def test_paper_step_target_for_every_cached_variant():
+    """Hand-made figures: each cached paper variant meets or misses the 150 ms target; uncached ones are not judged."""
+    from palm_client.bench.report import targets
+
+    def run(mode, p50):
+        return {"mode": mode, "concurrency": 1, "latency_ms": {"p50": p50}}
+
+    result = {
+        "meta": {
+            "preset": "paper",
+            "device": "cpu",
+            "ckpt": None,
+            "dtype": "fp32",
+            "encoder_runtime": "torch",
+            "threads": 2,
+            "encoding": "raw",
+            "cameras": {"base": 224, "wrist": 224},
+        },
+        "runs": [run("inproc", 1300.0), run("inproc-int8-dynamic-onnx", 140.0), run("inproc-fp32-uncached", 5000.0)],
+        "echo": {},
+    }
+    got = {t["name"]: t["met"] for t in targets(result)}
+    assert got == {
+        "paper cached fp32 step p50 (inproc)": False,
+        "paper cached int8-dynamic-onnx step p50 (inproc)": True,
+    }

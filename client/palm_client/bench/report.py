@@ -8,6 +8,8 @@ import sys
 from rich.console import Console
 from rich.table import Table
 
+from palm_client.bench.runs import variant_name
+
 _err = Console(stderr=True)
 
 
@@ -56,17 +58,27 @@ def targets(result: dict) -> list[dict]:
         ratio = over["zmq"] / over["openpi"] if over["openpi"] > 0 else math.inf
         out.append(_target("zmq overhead / openpi overhead, 1 episode", "<= 0.5", ratio, ratio <= 0.5, "x",
                            f"zmq {over['zmq']:.3f} ms vs openpi {over['openpi']:.3f} ms"))
-    if meta["preset"] == "paper" and not meta.get("ckpt"):
+    echo = result.get("echo", {})
+    for mode, floor in (("zmq", "zmq+think"), ("zmq-spin", "zmq+think"), ("grpc", "grpc+think")):
+        mine, base = (_find(result, mode, 1) or {}).get("overhead_ms", {}).get("p50"), echo.get(floor, {}).get("p50")
+        if mine is not None and base:
+            out.append(_target(f"{mode} overhead / the {floor} echo floor, 1 episode", "<= 1.2x", mine / base,
+                               mine / base <= 1.2, "x", f"{mine:.3f} ms vs {base:.3f} ms"))
+    if meta["preset"] == "paper" and meta["device"] == "cpu" and not meta.get("ckpt"):
+        for run in result["runs"]:
+            if run["mode"].startswith("inproc") and run["concurrency"] == 1 and "uncached" not in run["mode"]:
+                served = variant_name(meta["dtype"], meta.get("encoder_runtime", "torch"))
+                name = served if run["mode"] == "inproc" else run["mode"].removeprefix("inproc-")
+                p50 = run["latency_ms"]["p50"]
+                out.append(_target(f"paper cached {name} step p50 (inproc)", "<= 150 ms", p50, p50 <= 150, "ms",
+                                   f"{meta['threads']} threads, {meta['device']}"))
         bf16 = _find(result, "inproc" if meta["dtype"] == "bf16" else "inproc-bf16", 1)
-        base = _find(result, "inproc-fp32-uncached" if meta["dtype"] != "fp32" else "inproc-fp32-uncached", 1)
-        if bf16:
+        base = _find(result, "inproc-fp32-uncached", 1)
+        if bf16 and base:
             p50 = bf16["latency_ms"]["p50"]
-            out.append(_target("paper cached bf16 step p50 (inproc)", "<= 150 ms", p50, p50 <= 150, "ms",
-                               f"{meta['threads']} threads, {meta['device']}"))
-            if base:
-                speed = base["latency_ms"]["p50"] / p50
-                out.append(_target("paper cached bf16 vs uncached fp32", ">= 4x", speed, speed >= 4, "x",
-                                   f"{base['latency_ms']['p50']:.0f} ms -> {p50:.0f} ms"))
+            speed = base["latency_ms"]["p50"] / p50
+            out.append(_target("paper cached bf16 vs uncached fp32", ">= 4x", speed, speed >= 4, "x",
+                               f"{base['latency_ms']['p50']:.0f} ms -> {p50:.0f} ms"))
     if meta["device"].startswith("cuda") and meta["preset"] == "paper":
         step = _find(result, "inproc", 1)
         if step:
