@@ -89,6 +89,13 @@ def test_short_run_every_mode_structure(run_bench, tmp_path):
     for t in res["targets"]:
         assert _positive(t["measured"]) and isinstance(t["met"], bool), t
     assert plot.stat().st_size > 10_000
+    # the README tables come from the JSON: one row per run, the echo floors, one row per target
+    from palm_client.bench.report import markdown
+
+    md = markdown({"A": res})
+    assert md.count("| A | tiny fp32 |") == len(res["runs"])
+    assert "| A | " + " | ".join(f"{e['p50']:.2f}" for e in res["echo"].values()) + " |" in md
+    assert sum(line.endswith(" |") and "| A: " in line for line in md.splitlines()) == len(res["targets"])
 
 
 def test_inproc_variants_share_one_model(run_bench):
@@ -298,3 +305,10 @@ def test_paper_step_target_for_every_cached_variant():
         "paper cached fp32 step p50 (inproc)": False,
         "paper cached int8-dynamic-onnx step p50 (inproc)": True,
     }
+
+
+def test_report_cli_needs_labelled_runs(capsys):
+    from palm_client.bench.report import main as report_main
+
+    assert report_main(["run.json"]) == 2
+    assert "LABEL=RUN.json" in capsys.readouterr().err

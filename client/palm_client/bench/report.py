@@ -234,3 +234,68 @@ def plot(result: dict, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def markdown(results: dict[str, dict]) -> str:
+    """README tables of palm-bench JSON results (run label -> result): the runs with their commands,
+    every mode and concurrency, the echo floors and the targets, each row naming its run."""
+    lines = []
+    for label, res in results.items():
+        m = res["meta"]
+        mm = res.get("matmul_gflops", {})
+        lines.append(f"- **{label}** `{m['command'].split(' --json')[0]}` — CPU {m['cpu']} ({m['cores']} cores), "
+                     f"torch threads {m['threads']}, {m['time_utc']}, load average {m['load_avg_start'][0]:.1f} -> "
+                     f"{m.get('load_avg_end', [math.nan])[0]:.1f}; matmul probe fp32 {_f(mm.get('fp32'), 0)} / bf16 "
+                     f"{_f(mm.get('bf16'), 0)} GFLOP/s; one step {res.get('model', {}).get('flops_per_act', math.nan) / 1e9:.2f} GFLOP")
+    lines += ["", "| run | preset dtype | mode | episodes | p50 ms | p99 ms | Acts/s | encode / backbone / sampling ms "
+              "| server total ms | batch | overhead p50 ms | request | GFLOP/s (% matmul) | wMB/step |",
+              "|---|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---:|"]
+    for label, res in results.items():
+        m = res["meta"]
+        for r in res["runs"]:
+            s = r["server_ms"]
+            stages = " / ".join(_f(s.get(k, {}).get("p50"), 0) for k in ("encode", "backbone", "sampling"))
+            inproc = r["mode"].startswith("inproc")
+            share = f" ({100 * r['matmul_fraction']:.0f}%)" if "matmul_fraction" in r else ""
+            wmb = _f(r["weight_bytes_per_act"] / 1e6, 0) if r.get("weight_bytes_per_act") else "-"
+            request = "-" if inproc else f"{r['bytes']['request'] / 1e3:.0f} kB"
+            lines.append(f"| {label} | {m['preset']} {m['dtype']} | {r['mode']} | {r['concurrency']} | "
+                         f"{_f(r['latency_ms']['p50'])} | {_f(r['latency_ms']['p99'])} | {_f(r['throughput_acts_s'])} | "
+                         f"{stages} | {_f(s.get('total', {}).get('p50'))} | {_f(r['batch_size_mean'])} | "
+                         f"{'-' if inproc else _f(r['overhead_ms']['p50'], 2)} | "
+                         f"{request} | "
+                         f"{_f(r.get('model_gflops_per_s'), 0)}{share} | {wmb} |")
+    echoes = {label: res["echo"] for label, res in results.items() if res.get("echo")}
+    if echoes:
+        names = list(dict.fromkeys(n for e in echoes.values() for n in e))
+        lines += ["", "| run | " + " | ".join(f"{n} p50 ms" for n in names) + " |", "|---|" + "---:|" * len(names)]
+        for label, e in echoes.items():
+            lines.append(f"| {label} | " + " | ".join(_f(e.get(n, {}).get("p50"), 2) for n in names) + " |")
+    lines += ["", "| target | want | measured | | run: note |", "|---|---|---|---|---|"]
+    for label, res in results.items():
+        for t in res.get("targets", []):
+            met = "met" if t["met"] else "**not met**"
+            lines.append(f"| {t['name']} | {t['target']} | {_f(t['measured'], 2)} {t['unit']} | {met} | "
+                         f"{label}: {t['note']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m palm_client.bench.report LABEL=RUN.json ...: the README tables of those palm-bench runs."""
+    import json
+
+    args = sys.argv[1:] if argv is None else argv
+    if not args or any("=" not in a for a in args):
+        print("usage: python -m palm_client.bench.report LABEL=RUN.json [LABEL=RUN.json ...]", file=sys.stderr)
+        return 2
+    results = {}
+    for arg in args:
+        label, path = arg.split("=", 1)
+        with open(path) as f:
+            results[label] = json.load(f)
+    sys.stdout.write(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
