@@ -27,6 +27,7 @@ import torch
 from palm.checkpoint import load_checkpoint, load_text_encoder, weights_hash
 from palm.config import PALMConfig, preset
 from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
+from palm.hardware import native_bf16
 from palm.model.palm import PALM
 from palm.model.quant import INT8_DTYPES, quantize_model
 from palm.model.text import TextEncoder
@@ -125,6 +126,11 @@ class PALMPolicy:
         self.onnx_encoder = OnnxEncoder(model.vision, encoder_cache) if encoder_runtime == "onnx" else None
         self.encoder_runtime = encoder_runtime
         if dtype == "bf16":
+            if not native_bf16(device):
+                logging.getLogger("palm.policy").warning(
+                    "event=slow_dtype dtype=bf16 device=%s: this device has no native bf16 (no AMX or AVX-512 BF16 "
+                    "on a CPU), so bf16 is emulated and much slower than fp32; serve fp32, or int8 for fewer weight "
+                    "bytes", device)
             model = bf16_matmul_weights(model)
         elif dtype in INT8_DTYPES:
             model = quantize_model(model, dtype)

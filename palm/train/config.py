@@ -9,6 +9,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 
+from palm.hardware import native_bf16
+
 
 class MAEConfig(BaseModel):
     """Pre-training of the `tiny` image encoder with the MAE objective (how the paper's ViT was trained)."""
@@ -59,19 +61,6 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, description="seed of the model init, the data order and the noise")
     device: str = Field("cpu", description="cpu or cuda")
     mae: MAEConfig = Field(default_factory=MAEConfig)
-
-
-def native_bf16(device: str) -> bool:
-    """Whether `device` ("cpu", "cuda", "cuda:N") computes bf16 matmuls natively."""
-    import torch
-
-    if device.startswith("cuda"):
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())  # oneDNN's own check: AVX-512 BF16 or AMX
-    except (AttributeError, RuntimeError):
-        flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
-        return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def resolve_bf16(setting: bool | str, device: str) -> bool:

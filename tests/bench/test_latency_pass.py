@@ -65,3 +65,19 @@ def test_dit_modulations_precomputed_for_all_steps_match_per_step():
         cached = m.diffusion.sample(noise, lambda y, t: m.dit(y, t, cond, tokens, next(it)))
     assert not torch.allclose(per_step, noise, atol=1e-3)  # the sampler did move the sample
     torch.testing.assert_close(cached, per_step, atol=1e-5, rtol=1e-5)
+
+
+def test_bf16_on_a_device_without_native_bf16_is_warned(caplog):
+    """bf16 is emulated (much slower than fp32) on CPUs without AMX or AVX-512 BF16: the policy says so."""
+    import logging
+
+    from palm.hardware import native_bf16
+    from palm.policy import PALMPolicy
+
+    with caplog.at_level(logging.WARNING, logger="palm.policy"):
+        PALMPolicy.random_init("tiny", device="cpu", dtype="bf16", seed=0)
+        bf16_warned = "event=slow_dtype" in caplog.text
+        caplog.clear()
+        PALMPolicy.random_init("tiny", device="cpu", dtype="fp32", seed=0)
+    assert bf16_warned == (not native_bf16("cpu"))
+    assert "event=slow_dtype" not in caplog.text
