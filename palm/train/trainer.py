@@ -214,7 +214,9 @@ class Trainer:
         self.text_table = torch.stack([self.text.embed(t) for t in self.arrays.texts]).float()  # (K, Dt), one per distinct instruction
         self.features = None
         if cfg.cache_features:
-            key = hashlib.sha256(json.dumps([str(Path(cfg.data).resolve()), self._vision_hash()]).encode()).hexdigest()[:16]
+            # features computed under bf16 autocast differ from fp32 ones: their own cache (fp32 keys unchanged)
+            parts = [str(Path(cfg.data).resolve()), self._vision_hash(), *(["bf16"] if self.bf16 else [])]
+            key = hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:16]
             self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, key, self.bf16, self.rank)
         kept = self.out / BEST_DIR / "validation.json"
         self.best_score = json.loads(kept.read_text())["score"] if kept.is_file() else -math.inf  # survives a resume

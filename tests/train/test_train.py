@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 import subprocess
@@ -137,3 +138,25 @@ def test_sigterm_saves_the_step_it_stopped_at_and_a_rerun_resumes_there(expert_d
     assert state["step"] == int(stopped.group(1)) >= 2
     resumed = Trainer(TrainConfig.model_validate({**json.loads(cfg.read_text()), "steps": state["step"] + 1}))
     assert resumed.step == state["step"]
+
+
+def test_frozen_feature_cache_matches_the_encoder_and_has_its_own_file_per_precision(expert_dataset, tmp_path):
+    """The cached features are the frozen encoder's output for each frame; bf16-autocast features live
+    in their own file (an fp32 run never reads them), fp32 ones keep the key earlier runs wrote."""
+    import torch
+
+    cache = tmp_path / "cache"
+    fp32 = Trainer(_config(expert_dataset, tmp_path / "a", cache_features=True, cache_dir=str(cache), bf16=False))
+    bf16 = Trainer(_config(expert_dataset, tmp_path / "b", cache_features=True, cache_dir=str(cache), bf16=True))
+    files = sorted(p.name for p in cache.glob("features-*.npy"))
+    assert len(files) == 2
+    legacy = [str(expert_dataset.resolve()), fp32._vision_hash()]
+    assert f"features-{hashlib.sha256(json.dumps(legacy).encode()).hexdigest()[:16]}.npy" in files
+    ep = fp32.ds.episode(0)
+    steps = np.arange(3)
+    imgs = np.stack([ep.images(cam, steps) for cam in fp32.mcfg.cameras], axis=1)
+    with torch.no_grad():
+        want = fp32.model.vision_features(torch.from_numpy(imgs)).float()
+    got = fp32.features.lookup(torch.tensor([0]), torch.from_numpy(steps)[None])[0]
+    torch.testing.assert_close(got, want, atol=2e-3, rtol=2e-3)  # stored in float16
+    assert bf16.features.store.shape == fp32.features.store.shape
