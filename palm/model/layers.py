@@ -71,9 +71,10 @@ class CrossAttention(nn.Module):
         h, dh = q.shape[1], q.shape[3]
         w_k, w_v = self.kv.weight.view(2, h, dh, -1).to(q.dtype)  # (h, dh, d_in) each
         b_v = self.kv.bias.view(2, h, 1, dh)[1].to(q.dtype)  # (h, 1, dh); the key bias cancels in the softmax
+        context = context.to(q.dtype)  # once: under autocast q is bf16 while the context may be fp32
         q_in = torch.einsum("bhnk,hke->bhne", q, w_k) * dh**-0.5  # (b, h, n, d_in): queries in the context's space
-        scores = torch.einsum("bhne,bme->bhnm", q_in, context.to(q.dtype))  # (b, h, n, m)
-        pooled = torch.einsum("bhnm,bme->bhne", scores.softmax(-1), context.to(q.dtype))  # (b, h, n, d_in)
+        scores = torch.einsum("bhne,bme->bhnm", q_in, context)  # (b, h, n, m)
+        pooled = torch.einsum("bhnm,bme->bhne", scores.softmax(-1), context)  # (b, h, n, d_in)
         return torch.einsum("bhne,hke->bhnk", pooled, w_v) + b_v  # (b, h, n, dh)
 
 
