@@ -31,11 +31,12 @@ import time
 from pathlib import Path
 
 from palm.eval.report import markdown, write_report
-from palm.eval.rollout import EpisodeOptions, run_episode
+from palm.eval.rollout import EpisodeOptions, add_execution_args, run_episode
+from palm.eval.served_model import add_served_model_args, check_served_model, served_model_args
 from palm.sim.perturb import SPEC_HELP, Perturbation, parse_perturbations
 from palm_client.contract import IMAGE_SIZE
 from palm_client.security import add_connection_args, connect_from_args, security_from_args
-from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
+from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
 PROG = "palm-eval"
 EPILOG = """\
@@ -70,18 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds to wait for the server to answer its first call (default 60)",
     )
     add_connection_args(p)
-    src.add_argument(
-        "--ckpt", metavar="DIR", help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end"
-    )
-    src.add_argument("--preset", choices=["tiny", "paper"], help="with --random-init: the model size preset")
-    src.add_argument(
-        "--random-init",
-        nargs="?",
-        const=True,
-        default=None,
-        metavar="PRESET",
-        help="start palm-serve --preset PRESET --random-init (random weights; as in palm-serve, the preset "
-        "comes from --preset; the older form --random-init PRESET still works)",
+    add_served_model_args(
+        src,
+        ckpt_help="start palm-serve --ckpt DIR on a free port, wait for SERVING, stop it at the end",
+        random_init_help="start palm-serve --preset PRESET --random-init (random weights; as in palm-serve, the "
+        "preset comes from --preset; the older form --random-init PRESET still works)",
     )
     src.add_argument(
         "--policy",
@@ -129,19 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--no-stop-on-done", action="store_true", help="keep running after the server declares the episode done"
     )
-    run.add_argument(
-        "--replan", choices=["chunk", "step"], default="chunk", help="play whole chunks (default) or re-ask every step"
-    )
-    run.add_argument(
-        "--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)"
-    )
-    run.add_argument(
-        "--encoding",
-        type=lower_choice(("raw", "jpeg", "png")),
-        default="raw",
-        metavar="{raw,jpeg,png}",
-        help="image encoding on the wire: raw, jpeg or png (default raw)",
-    )
+    add_execution_args(run)
     out = p.add_argument_group("output")
     out.add_argument("--out", default="out/eval", help="output directory (default out/eval)")
     out.add_argument("--plots", type=at_least(0), default=4, help="progress plots per condition (default 4)")
@@ -184,22 +166,11 @@ def _close_worker() -> None:
 
 def _serve_args(args: argparse.Namespace) -> list[str]:
     """The palm-serve arguments of --ckpt or --random-init (and --serve-arg)."""
-    if args.ckpt:
-        return ["--ckpt", args.ckpt, *args.serve_arg]
-    return ["--preset", args.preset, "--random-init", *args.serve_arg]
+    return [*served_model_args(args), *args.serve_arg]
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    if isinstance(args.random_init, str):  # the older form --random-init PRESET
-        if args.random_init not in ("tiny", "paper"):
-            raise UsageError("--random-init", f"expected the preset tiny or paper, got {args.random_init!r}")
-        if args.preset and args.preset != args.random_init:
-            raise UsageError("--random-init", f"names preset {args.random_init}, --preset says {args.preset}")
-        args.preset, args.random_init = args.random_init, True
-    if args.random_init and not args.preset:
-        raise UsageError("--random-init", "needs a model size: add --preset tiny (or paper)")
-    if args.preset and not args.random_init:
-        raise UsageError("--preset", f"{args.preset} needs --random-init (or serve a checkpoint with --ckpt DIR)")
+    check_served_model(args)
     started = [x for x in (args.server, args.ckpt, args.random_init) if x]
     if args.policy == "expert" and started:
         raise UsageError("--policy", "expert takes no --server/--ckpt/--random-init")

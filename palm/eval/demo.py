@@ -15,8 +15,9 @@ import argparse
 from pathlib import Path
 
 from palm.eval import sim_cli
+from palm.eval.served_model import add_served_model_args, check_served_model, served_model_args
 from palm_client.serve_process import ServeProcess
-from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
+from palm_client.usage import ArgumentParser, at_least, run_cli
 
 PROG = "palm-demo"
 
@@ -24,15 +25,11 @@ PROG = "palm-demo"
 def build_parser() -> argparse.ArgumentParser:
     ap = ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_argument_group("what to serve (default: the shipped fruit-table checkpoint)")
-    src.add_argument("--ckpt", metavar="DIR", help="a checkpoint directory to serve instead")
-    src.add_argument("--preset", choices=["tiny", "paper"], help="with --random-init: the model size preset")
-    src.add_argument(
-        "--random-init",
-        nargs="?",
-        const=True,
-        default=None,
-        metavar="PRESET",
-        help="serve random weights of --preset (as palm-serve; the older form --random-init PRESET still works)",
+    add_served_model_args(
+        src,
+        ckpt_help="a checkpoint directory to serve instead",
+        random_init_help="serve random weights of --preset (as palm-serve; the older form --random-init PRESET still "
+        "works)",
     )
     ap.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the first episode (default 0)")
@@ -44,23 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _serve_args(args: argparse.Namespace) -> list[str]:
-    preset = args.random_init if isinstance(args.random_init, str) else args.preset
-    if args.random_init:
-        if preset not in ("tiny", "paper"):
-            raise UsageError("--random-init", "needs a model size: add --preset tiny (or paper)")
-        if args.ckpt:
-            raise UsageError("--random-init", "serves random weights, --ckpt a checkpoint: give one of them")
-        return ["--preset", preset, "--random-init"]
-    if args.preset:
-        raise UsageError("--preset", f"{args.preset} needs --random-init (or serve a checkpoint with --ckpt DIR)")
-    return ["--ckpt", args.ckpt] if args.ckpt else []
-
-
 def demo(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     out = Path(args.out)
-    serve = _serve_args(args) + ["--zmq-port", "0"]
+    check_served_model(args)
+    serve = served_model_args(args) + ["--zmq-port", "0"]
     log = out / "server.log"
     what = " ".join(serve[:-2]) or "the shipped fruit-table checkpoint"
     print(f"{PROG}: starting palm-serve ({what}); its log: {log}", flush=True)

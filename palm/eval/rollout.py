@@ -19,7 +19,25 @@ import numpy as np
 from palm.eval.metrics import EpisodeLog
 from palm.sim.perturb import Perturbation, apply_perturbation, perturbation_schedule
 from palm_client.contract import GRIPPER_INDEX, gripper_closed
-from palm_client.usage import UsageError
+from palm_client.usage import UsageError, lower_choice
+
+
+def add_execution_args(group) -> None:
+    """The flags of how a client plays the server's chunks, shared by palm-eval and palm-sim:
+    --replan, --ensemble (EpisodeOptions) and --encoding (PolicyClient)."""
+    group.add_argument(
+        "--replan", choices=("chunk", "step"), default="chunk", help="play whole chunks (default) or re-ask every step"
+    )
+    group.add_argument(
+        "--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)"
+    )
+    group.add_argument(
+        "--encoding",
+        type=lower_choice(("raw", "jpeg", "png")),
+        default="raw",
+        metavar="{raw,jpeg,png}",
+        help="image encoding on the wire: raw, jpeg or png (default raw)",
+    )
 
 
 @dataclass

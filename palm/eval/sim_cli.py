@@ -17,12 +17,12 @@ import json
 import sys
 from pathlib import Path
 
-from palm.eval.rollout import EpisodeOptions, run_episode
+from palm.eval.rollout import EpisodeOptions, add_execution_args, run_episode
 from palm.sim.perturb import SPEC_HELP, parse_perturbations
 from palm_client.chain import chain_table, format_chain_table
 from palm_client.contract import IMAGE_SIZE
 from palm_client.security import add_connection_args, connect_from_args
-from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
+from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
 PROG = "palm-sim"
 
@@ -89,22 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KIND[@STEP]",
         help=f"inject perturbations into every episode (repeatable, or a comma list). {SPEC_HELP}",
     )
-    p.add_argument(
-        "--replan",
-        choices=("chunk", "step"),
-        default="chunk",
-        help="server policy: play whole chunks (default) or re-ask every step",
-    )
-    p.add_argument(
-        "--ensemble", action="store_true", help="temporal ensembling of overlapping chunks (with --replan step)"
-    )
-    p.add_argument(
-        "--encoding",
-        type=lower_choice(("raw", "jpeg", "png")),
-        default="raw",
-        metavar="{raw,jpeg,png}",
-        help="image encoding on the wire: raw, jpeg or png (default raw)",
-    )
+    add_execution_args(p)
     p.add_argument(
         "--timeout",
         type=at_least(0.0, float),
