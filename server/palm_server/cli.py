@@ -172,12 +172,13 @@ def serve(argv: list[str] | None = None) -> int:
     if cfg.device == "cpu":
         import torch
 
-        torch.set_num_threads(threads)
-        logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
+        torch.set_num_threads(threads)  # before the model loads: its warm-up runs on these threads
     try:
         policy = load_policy(cfg)
     except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback
         raise UsageError(None, flag_first(" ".join(str(exc).split())[:500] or type(exc).__name__)) from None
+    if cfg.device == "cpu":
+        logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
     try:
         server = PolicyServer(policy, cfg)
     except (ValueError, OSError) as exc:  # a token file or key that cannot be read
