@@ -168,16 +168,15 @@ def serve(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     from palm_server.server import PolicyServer
 
-    threads, why = torch_threads(cfg)
-    if cfg.device == "cpu":
-        import torch
-
-        torch.set_num_threads(threads)  # before the model loads: its warm-up runs on these threads
     try:
         policy = load_policy(cfg)
     except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback
         raise UsageError(None, flag_first(" ".join(str(exc).split())[:500] or type(exc).__name__)) from None
-    if cfg.device == "cpu":
+    if cfg.device == "cpu":  # set once the model has loaded, before server.start() warms it up on these threads
+        import torch
+
+        threads, why = torch_threads(cfg)
+        torch.set_num_threads(threads)
         logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
     try:
         server = PolicyServer(policy, cfg)
