@@ -34,6 +34,10 @@ from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 # Fixed semantic progress anchors at the expert's keyframes (paper, appendix "Progress Labels"):
 # progress is 0 on a subtask's first step, this value at its keyframe, 1 on its last step.
 PROGRESS_ANCHORS = {"grasp_contact": 0.6, "release": 0.7}
+# A deliberate miss (palm-collect --miss-rate): progress climbs to this value as the gripper closes
+# beside the fruit, then falls back to 0 on the step the expert, seeing the hand empty, starts again.
+MISS_PROGRESS = 0.5
+MISS_KEYFRAMES = ("miss_start", "miss_close", "miss_lift", "retry")
 MAX_CONTACTS = 8
 VARIANT_NAMES = ("paper", "random", "chain1", "chain2", "chain3")
 
@@ -121,12 +125,41 @@ def pick_variant(spec: str, seed: int) -> str:
     return str(names[rng.choice(len(names), p=weights / weights.sum())])
 
 
-def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True) -> Episode | None:
+def subtask_anchors(keyframes: list[dict], ends: list[int]) -> list[list[tuple[int, float]]]:
+    """The interior progress anchors `(step, value)` of each subtask from the expert's keyframes.
+
+    The successful attempt's last grasp contact or release gets its `PROGRESS_ANCHORS` value. A
+    deliberate miss that was seen to fail gets `MISS_PROGRESS` at its close and 0 at its retry, so
+    progress falls back when the hand comes up empty. Only keyframes strictly inside their
+    subtask count (`stage_progress` pins its first and last step to 0 and 1).
+    """
+    starts = [0] + [e + 1 for e in ends[:-1]]
+    anchors: list[list[tuple[int, float]]] = []
+    for s, (start, end) in enumerate(zip(starts, ends)):
+        kfs = [(int(k["step"]), k["kind"]) for k in keyframes if int(k["subtask"]) == s and start < int(k["step"]) < end]
+        points: dict[int, float] = {}
+        last_retry = -1
+        for step, kind in kfs:
+            if kind == "retry":
+                closes = [c for c, k in kfs if k == "miss_close" and last_retry < c < step]
+                if closes:
+                    points[closes[-1]] = MISS_PROGRESS
+                points[step] = 0.0
+                last_retry = step
+        functional = [(c, k) for c, k in kfs if k in PROGRESS_ANCHORS and c > last_retry]
+        if functional:  # the last one: a re-pick inside a place subtask anchors on its release
+            points[functional[-1][0]] = PROGRESS_ANCHORS[functional[-1][1]]
+        anchors.append(sorted(points.items()))
+    return anchors
+
+
+def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True,
+            miss_rate: float = 0.0) -> Episode | None:
     """One expert episode with labels, or None when the expert fails within the step budget."""
     from palm.sim.expert import ScriptedExpert
 
     obs, info = env.reset(seed=seed, options={"variant": variant})
-    expert = ScriptedExpert(env, seed)
+    expert = ScriptedExpert(env, seed, miss_rate)
     cams = list(obs["images"])
     images: dict[str, list[np.ndarray]] = {c: [] for c in cams}
     states, actions, frames, sub_index = [], [], [], []
@@ -157,13 +190,8 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
     subtasks = variant_obj.subtask_instructions
     kinds = [s.kind for s in variant_obj.subtasks]
     ends = [c - 1 for c in env.completion_steps]
-    anchors: list[list[tuple[int, float]]] = [[] for _ in ends]
-    starts = [0] + [e + 1 for e in ends[:-1]]
-    for kf in expert.keyframes:  # the last keyframe of each kind inside its subtask
-        s = int(kf["subtask"])
-        if s < len(ends) and starts[s] < int(kf["step"]) < ends[s]:
-            anchors[s] = [(int(kf["step"]), PROGRESS_ANCHORS[kf["kind"]])]
-    stage, progress = stage_progress(T, ends, anchors)
+    anchors = subtask_anchors(expert.keyframes, ends)
+    stage, progress = stage_progress(T, ends, anchors, fallbacks=True)
     recorded = np.minimum(np.array(sub_index), len(subtasks) - 1)
     if not np.array_equal(stage, recorded):
         raise AssertionError(f"stage labels disagree with the env's subtask index (seed {seed})")
@@ -182,6 +210,8 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
             "grasp_contact": np.array([k["step"] for k in expert.keyframes if k["kind"] == "grasp_contact"], np.int64),
             "release": np.array([k["step"] for k in expert.keyframes if k["kind"] == "release"], np.int64),
             "subtask_end": np.array(ends, np.int64),
+            **{kind: np.array([k["step"] for k in expert.keyframes if k["kind"] == kind], np.int64)
+               for kind in MISS_KEYFRAMES if miss_rate > 0},
         },
         tracks={c: (ann["tracks"][j], ann["visible"][j]) for j, c in enumerate(cams)} if store_tracks else {},
         seed=seed,
@@ -212,17 +242,18 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
     t0 = time.perf_counter()
     seed = _JOB["seed"] + slot
     variant = pick_variant(_JOB["variant"], seed)
-    ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"])
+    ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"], _JOB["miss_rate"])
     if ep is None:
         return slot, None, _ENV.step_count, time.perf_counter() - t0
     entry = write_episode(_JOB["out"], ep, slot, _JOB["compression"])
     entry["cameras"] = ep.cameras
+    entry["misses"] = int(len(ep.keyframes.get("miss_start", ())))  # the trainer reads only these episodes' keyframes
     return slot, entry, ep.num_steps, time.perf_counter() - t0
 
 
 def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, variant: str = "paper", image_size: int = 128,
             max_steps: int = 400, compression: str = "gzip", store_tracks: bool = True, max_rounds: int = 4,
-            progress_bar: bool = True) -> dict[str, Any]:
+            progress_bar: bool = True, miss_rate: float = 0.0) -> dict[str, Any]:
     """Collect `episodes` successful expert episodes into `out`; returns the throughput summary."""
     from tqdm import tqdm
 
@@ -231,9 +262,12 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
         raise FileExistsError(f"{out / INDEX_FILE}: a dataset is already there (datasets are written once); choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     pick_variant(variant, seed)  # validate before starting workers
+    if not 0.0 <= miss_rate <= 1.0:
+        raise ValueError(f"--miss-rate: expected a probability in [0, 1], got {miss_rate}")
     params = LabelParams.for_image_size(image_size)
     job = {"out": str(out), "seed": seed, "variant": variant, "image_size": image_size, "max_steps": max_steps,
-           "compression": compression, "store_tracks": store_tracks, "label_params": asdict(params)}
+           "compression": compression, "store_tracks": store_tracks, "label_params": asdict(params),
+           "miss_rate": miss_rate}
     entries: list[dict[str, Any]] = []
     failed: list[int] = []
     steps = 0
@@ -282,7 +316,8 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     meta = {
         "created_by": "palm-collect", "cameras": list(CAMERAS), "image_size": image_size, "control_hz": CONTROL_HZ,
         "collection": {"seed": seed, "variant": variant, "max_steps": max_steps, "compression": compression,
-                       "label_params": asdict(params), "progress_anchors": PROGRESS_ANCHORS, **summary},
+                       "label_params": asdict(params), "progress_anchors": PROGRESS_ANCHORS, "miss_rate": miss_rate,
+                       "miss_progress": MISS_PROGRESS, **summary},
     }
     write_index(out, entries, meta)
     return summary
@@ -311,11 +346,15 @@ def _main(argv: list[str] | None) -> int:
     p.add_argument("--max-steps", type=int, default=400, help="control steps before an expert roll-out counts as failed")
     p.add_argument("--compression", choices=["gzip", "lzf", "none"], default="gzip", help="HDF5 compression of images and maps")
     p.add_argument("--no-tracks", action="store_true", help="do not store the raw 2-D point tracks (labels are kept)")
+    p.add_argument("--miss-rate", type=float, default=0.0,
+                   help="recovery demonstrations: the probability that a pick's first attempt is aimed beside the fruit, "
+                   "closes on nothing and is retried (progress falls back; the trainer does not imitate the miss itself). "
+                   "Default 0")
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar (logs)")
     a = p.parse_args(argv)
     try:
         s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression,
-                    not a.no_tracks, progress_bar=not a.no_progress_bar)
+                    not a.no_tracks, progress_bar=not a.no_progress_bar, miss_rate=a.miss_rate)
     except FileExistsError as exc:  # its message names the file and says what to do
         raise UsageError("--out", str(exc)[:400]) from None
     except ValueError as exc:

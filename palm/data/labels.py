@@ -29,11 +29,12 @@ import numpy as np
 # ---------------------------------------------------------------------------------------------
 
 
-def progress_from_keyframes(num_steps: int, anchors: Sequence[tuple[int, float]]) -> np.ndarray:
+def progress_from_keyframes(num_steps: int, anchors: Sequence[tuple[int, float]], fallbacks: bool = False) -> np.ndarray:
     """Progress per step from keyframe anchors `(step, value)`, linear in between.
 
     Steps before the first anchor take its value, steps after the last anchor take the last value.
-    Anchor values must lie in [0, 1] and must not decrease with the step.
+    Anchor values must lie in [0, 1] and must not decrease with the step, unless `fallbacks`
+    (a failed attempt, after which progress starts again).
 
     >>> progress_from_keyframes(5, [(0, 0.0), (4, 1.0)]).tolist()
     [0.0, 0.25, 0.5, 0.75, 1.0]
@@ -50,7 +51,7 @@ def progress_from_keyframes(num_steps: int, anchors: Sequence[tuple[int, float]]
         raise ValueError(f"anchors: steps must be strictly increasing, got {steps.tolist()}")
     if values.min() < 0.0 or values.max() > 1.0:
         raise ValueError(f"anchors: values must lie in [0, 1], got {values.tolist()}")
-    if np.any(np.diff(values) < 0):
+    if not fallbacks and np.any(np.diff(values) < 0):
         raise ValueError(f"anchors: values must not decrease, got {values.tolist()}")
     return np.interp(np.arange(num_steps), steps, values).astype(np.float32)
 
@@ -59,12 +60,14 @@ def stage_progress(
     num_steps: int,
     subtask_ends: Sequence[int],
     anchors: Sequence[Sequence[tuple[int, float]]] | None = None,
+    fallbacks: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Subtask index and within-subtask progress for a multi-subtask episode.
 
     Subtask k covers the steps `(subtask_ends[k-1], subtask_ends[k]]` (the first starts at step 0):
     it starts at progress 0 on its first step and reaches 1 on the step it is completed. `anchors[k]`
-    adds interior keyframes `(step, value)` of subtask k (e.g. grasp contact), in absolute steps.
+    adds interior keyframes `(step, value)` of subtask k (e.g. grasp contact), in absolute steps;
+    with `fallbacks` their values may fall (a failed attempt: see `progress_from_keyframes`).
     Steps after the last subtask's end stay in the last subtask at progress 1.
 
     Returns `(stage int64 (T,), progress float32 (T,))`.
@@ -86,7 +89,7 @@ def stage_progress(
             if not start < s < end:
                 raise ValueError(f"anchors[{k}]: step {s} lies outside subtask {k}'s open interval ({start}, {end})")
         pts = [(0, 0.0)] + [(s - start, v) for s, v in interior] + [(end - start, 1.0)] if end > start else [(0, 1.0)]
-        progress[start : end + 1] = progress_from_keyframes(end - start + 1, pts)
+        progress[start : end + 1] = progress_from_keyframes(end - start + 1, pts, fallbacks)
         start = end + 1
     return stage, progress
 
@@ -304,3 +307,21 @@ def resize_stack(arr: np.ndarray, size: int) -> np.ndarray:
     res = np.concatenate(out, axis=2).reshape(size, size, n, chans)
     res = np.moveaxis(res, 2, 0)  # (n, size, size, c)
     return res.reshape(n, size, size) if arr.ndim == 3 else res
+
+
+# ---------------------------------------------------------------------------------------------
+# Recovery demonstrations
+# ---------------------------------------------------------------------------------------------
+
+
+def miss_rows(keyframes: dict[str, np.ndarray], chunk: int) -> np.ndarray:
+    """Steps whose window must not be imitated: a deliberate miss's approach and close.
+
+    A window ending at step t is trained on the actions t .. t + chunk - 1, so the `chunk - 1`
+    steps before a miss starts are dropped too. Returns sorted int64 steps (empty without misses).
+    """
+    starts, lifts = keyframes.get("miss_start", np.zeros(0, np.int64)), keyframes.get("miss_lift", np.zeros(0, np.int64))
+    if len(starts) != len(lifts):
+        raise ValueError(f"keyframes: expected one miss_lift per miss_start, got {len(lifts)} and {len(starts)}")
+    rows = [np.arange(max(int(a) - chunk + 1, 0), int(b)) for a, b in zip(starts, lifts)]
+    return np.unique(np.concatenate(rows)).astype(np.int64) if rows else np.zeros(0, np.int64)

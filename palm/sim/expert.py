@@ -6,6 +6,14 @@ or a drop by picking again. Timing, heights, speeds and approach offsets are ran
 episode from its seed, so demonstrations differ. It records the keyframes the progress labels
 anchor on: "grasp_contact" (first step both fingers touch the fruit, once per grasp attempt) and
 "release" (the step the gripper opens over the container).
+
+Recovery demonstrations: with `miss_rate` > 0 the first grasp attempt of a pick subtask is, with
+that probability, aimed `MISS_DISTANCE` beside the fruit, so the gripper closes on nothing; the
+expert then lifts, sees the hand empty and re-reaches. Such a miss records the keyframes
+"miss_start" (its approach begins), "miss_close" (the gripper closes beside the fruit),
+"miss_lift" (the empty lift begins) and, once the hand is seen empty, "retry" (the new attempt
+begins). The approach and the close of a miss are not actions to imitate (the trainer drops those
+windows); the empty lift, the re-reach and the progress falling back to 0 are what it teaches.
 """
 
 from __future__ import annotations
@@ -20,14 +28,18 @@ from palm_client.contract import EXPERT_SEED_OFFSET
 
 REACHED = 0.006  # metres
 YAW_REACHED = 0.06  # radians
+MISS_DISTANCE = (0.035, 0.06)  # metres between the fruit and a deliberate miss's grasp point
 
 
 class ScriptedExpert:
     """expert = ScriptedExpert(env, seed); action = expert.act() after every env.reset / env.step."""
 
-    def __init__(self, env: FruitTableEnv, seed: int = 0):
+    def __init__(self, env: FruitTableEnv, seed: int = 0, miss_rate: float = 0.0):
+        if not 0.0 <= miss_rate <= 1.0:
+            raise ValueError(f"miss_rate: expected a probability in [0, 1], got {miss_rate}")
         self.env = env
         self.seed = seed
+        self.miss_rate = float(miss_rate)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -47,6 +59,9 @@ class ScriptedExpert:
         self._yaw_noise = 0.0
         self._stuck = 0
         self._contact_recorded = False
+        # its own stream: the demonstrations' other random draws are the same with or without misses
+        self._miss_rng = np.random.default_rng([self.seed + EXPERT_SEED_OFFSET, 1])
+        self._miss = None  # (2,) xy offset of the current attempt's deliberate miss, or None
 
     # ------------------------------------------------------------------ helpers
 
@@ -70,12 +85,23 @@ class ScriptedExpert:
         err = float(yaw_goal - self.env.target_rpy[2])  # no wrap: yaw goals stay in [-pi/2, pi/2]
         return float(np.clip(err, -0.2, 0.2)), abs(err)
 
-    def _new_subtask(self) -> None:
+    def _keyframe(self, kind: str) -> None:
+        self.keyframes.append({"step": self.env.step_count, "kind": kind, "subtask": self._subtask})
+
+    def _new_subtask(self, first_pick: bool = False) -> None:
+        """Plan a new attempt; `first_pick`: the first attempt of a pick subtask (it may be a miss)."""
+        if self._miss is not None:  # the miss is over: the hand was seen empty
+            self._keyframe("retry")
+            self._miss = None
         self._phase = "approach"
         self._wait = 0
         self._stuck = 0
         self._offset = self.rng.uniform(-0.004, 0.004, 2)
         self._yaw_noise = float(self.rng.uniform(-0.15, 0.15))
+        if first_pick and self.miss_rate > 0 and self._miss_rng.random() < self.miss_rate:
+            angle = self._miss_rng.uniform(0, 2 * np.pi)
+            self._miss = self._miss_rng.uniform(*MISS_DISTANCE) * np.array([np.cos(angle), np.sin(angle)])
+            self._keyframe("miss_start")
 
     def _action(self, dpos, dyaw: float, close: bool) -> np.ndarray:
         a = np.zeros(7, dtype=np.float32)
@@ -94,7 +120,8 @@ class ScriptedExpert:
             return self._action(np.zeros(3), 0.0, False)
         if env.subtask_index != self._subtask:  # a detector fired: plan the next subtask
             self._subtask = env.subtask_index
-            self._new_subtask()
+            self._miss = None  # a miss that grasped after all: the pick is done
+            self._new_subtask(first_pick=sub.kind == "pick")
             if sub.kind == "place":  # the pick just succeeded: the fruit is in the hand
                 self._phase = "transit"
         fruit = sub.obj
@@ -110,7 +137,7 @@ class ScriptedExpert:
         pos, _ = env.body_pose(fruit)
         yaw_goal = self._grasp_yaw(fruit)
         grasp_z = max(pos[2], 0.018)
-        goal_xy = pos[:2] + self._offset
+        goal_xy = pos[:2] + self._offset + (self._miss if self._miss is not None else 0.0)
         if self._phase == "approach":
             dpos, dist = self._move(np.array([*goal_xy, self.hover]))
             dyaw, yaw_err = self._yaw_delta(yaw_goal)
@@ -122,15 +149,18 @@ class ScriptedExpert:
             dyaw, _ = self._yaw_delta(yaw_goal)
             if dist < REACHED * 0.6:
                 self._phase, self._wait, self._contact_recorded = "close", 0, False
+                if self._miss is not None:
+                    self._keyframe("miss_close")
             return self._action(dpos, dyaw, False)
         if self._phase == "close":
             if held and not self._contact_recorded:  # once per grasp attempt
                 self._contact_recorded = True
-                self.keyframes.append({"step": env.step_count, "kind": "grasp_contact",
-                                       "subtask": self._subtask})
+                self._keyframe("grasp_contact")
             self._wait += 1
             if self._wait > self.close_wait + 2:
                 self._phase, self._wait = "lift", 0
+                if self._miss is not None:
+                    self._keyframe("miss_lift")
             return self._action(np.zeros(3), 0.0, True)
         # lift
         dpos, dist = self._move(np.array([*env.target_pos[:2], self.hover]))
@@ -162,7 +192,7 @@ class ScriptedExpert:
             dpos, dist = self._move(np.array([*goal_xy, release_z]), slow=True)
             if dist < REACHED:
                 self._phase, self._wait = "release", 0
-                self.keyframes.append({"step": env.step_count, "kind": "release", "subtask": self._subtask})
+                self._keyframe("release")
                 return self._action(np.zeros(3), 0.0, False)
             return self._action(dpos, 0.0, True)
         if self._phase == "release":
@@ -179,10 +209,10 @@ class ScriptedExpert:
         return self._action(dpos, 0.0, False)
 
 
-def run_expert_episode(env: FruitTableEnv, seed: int, on_step=None) -> dict:
+def run_expert_episode(env: FruitTableEnv, seed: int, on_step=None, miss_rate: float = 0.0) -> dict:
     """Roll out one expert episode; on_step(obs, action, info) is called after every step."""
     obs, info = env.reset(seed=seed)
-    expert = ScriptedExpert(env, seed)
+    expert = ScriptedExpert(env, seed, miss_rate)
     done = False
     while not done:
         action = expert.act()

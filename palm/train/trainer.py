@@ -22,6 +22,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -35,6 +36,7 @@ from palm.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from palm.config import PALMConfig, preset
 from palm.data.arrays import TrainingArrays, build_once
 from palm.data.format import EpisodeDataset
+from palm.data.labels import miss_rows
 from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
@@ -94,22 +96,58 @@ class BatchPlan(torch.utils.data.Sampler):
 class FeatureCache:
     """Frozen-encoder features of every frame of a dataset, computed once, memory-mapped from disk."""
 
-    def __init__(self, model: PALM, ds: EpisodeDataset, cameras: list[str], directory: Path, key: str, bf16: bool, rank: int = 0):
+    def __init__(self, model: PALM, ds: EpisodeDataset, cameras: list[str], directory: Path, key: str, bf16: bool, rank: int = 0,
+                 source_key: Callable[[str], str] | None = None):
+        """`source_key(root)`: the cache key of another dataset; a merged dataset (palm.data.merge)
+        copies its episodes' features from its sources' caches in `directory` where they exist."""
         directory.mkdir(parents=True, exist_ok=True)
         self.offsets = np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64)
         c, n, d = len(cameras), model.cfg.vision.num_patches + 1, model.cfg.vision.width
         path = directory / f"features-{key}.npy"
         if rank == 0:  # once, by one process, even when two runs share the cache
-            build_once(path, lambda: self._build(model, ds, cameras, path, (c, n, d), bf16))
+            sources = self._source_caches(ds, directory, source_key, (c, n, d)) if source_key else {}
+            build_once(path, lambda: self._build(model, ds, cameras, path, (c, n, d), bf16, sources))
         if dist.is_initialized():
             dist.barrier()
         self.store = np.load(path, mmap_mode="r")
+        if self.store.shape[0] != self.offsets[-1]:  # the key names the dataset's path, not its contents
+            raise ValueError(f"{path}: the feature cache holds {self.store.shape[0]} frames but {ds.root} has "
+                             f"{self.offsets[-1]}: the dataset changed since it was cached; delete the file to rebuild it")
 
-    def _build(self, model: PALM, ds: EpisodeDataset, cameras: list[str], path: Path, shape: tuple[int, int, int], bf16: bool) -> None:
+    @staticmethod
+    def _source_caches(ds: EpisodeDataset, directory: Path, source_key: Callable[[str], str],
+                       shape: tuple[int, int, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The complete caches of a merged dataset's sources: root -> (features, episode offsets)."""
+        found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for root in sorted({e["source"] for e in ds.entries if "source" in e and "source_index" in e}):
+            path = directory / f"features-{source_key(root)}.npy"
+            if not path.is_file():
+                continue
+            try:
+                lengths = EpisodeDataset(root).lengths
+            except (FileNotFoundError, ValueError):
+                continue
+            store = np.load(path, mmap_mode="r")
+            offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+            if store.shape == (offsets[-1], *shape):
+                found[root] = (store, offsets)
+        return found
+
+    def _build(self, model: PALM, ds: EpisodeDataset, cameras: list[str], path: Path, shape: tuple[int, int, int], bf16: bool,
+               sources: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
         c, n, d = shape
         tmp = path.with_suffix(".partial.npy")
         store = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(int(self.offsets[-1]), c, n, d))
+        copied = 0
         for e in tqdm(range(len(ds)), desc="caching frozen features", unit="episode"):
+            entry, lo, hi = ds.entries[e], int(self.offsets[e]), int(self.offsets[e + 1])
+            if entry.get("source") in sources:  # a merged episode whose source is cached: copy its rows
+                src, src_offsets = sources[entry["source"]]
+                i = int(entry["source_index"])
+                if src_offsets[i + 1] - src_offsets[i] == hi - lo:
+                    store[lo:hi] = src[src_offsets[i] : src_offsets[i + 1]]
+                    copied += 1
+                    continue
             f = ds.episode(e)
             for start in range(0, f.num_steps, 64):
                 steps = np.arange(start, min(start + 64, f.num_steps))
@@ -118,6 +156,8 @@ class FeatureCache:
                     feats = model.vision_features(torch.from_numpy(imgs))
                 store[self.offsets[e] + steps] = feats.float().numpy().astype(np.float16)
             ds.release(e)
+        if copied:
+            print(f"frozen features: {copied} of {len(ds)} episodes copied from their sources' caches")
         store.flush()
         del store
         os.replace(tmp, path)
@@ -209,15 +249,21 @@ class Trainer:
             dist.barrier()
         self.arrays = TrainingArrays(self.ds, cache_dir, **arrays, progress=False)
         first_val = int(self.arrays.offsets[len(self.ds) - cfg.val_episodes])
-        self.train_rows = np.arange(first_val)  # episodes are contiguous rows: the last ones are held out
+        # episodes are contiguous rows: the last ones are held out; a deliberate miss is not imitated
+        self.train_rows = np.setdiff1d(np.arange(first_val), self._miss_rows(len(self.ds) - cfg.val_episodes))
         self.val_rows = np.arange(first_val, len(self.arrays))
         self.text_table = torch.stack([self.text.embed(t) for t in self.arrays.texts]).float()  # (K, Dt), one per distinct instruction
         self.features = None
         if cfg.cache_features:
             # features computed under bf16 autocast differ from fp32 ones: their own cache (fp32 keys unchanged)
-            parts = [str(Path(cfg.data).resolve()), self._vision_hash(), *(["bf16"] if self.bf16 else [])]
-            key = hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:16]
-            self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, key, self.bf16, self.rank)
+            vision = self._vision_hash()
+
+            def cache_key(data: str) -> str:
+                parts = [str(Path(data).resolve()), vision, *(["bf16"] if self.bf16 else [])]
+                return hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:16]
+
+            self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, cache_key(cfg.data), self.bf16,
+                                         self.rank, source_key=cache_key)
         kept = self.out / BEST_DIR / "validation.json"
         self.best_score = json.loads(kept.read_text())["score"] if kept.is_file() else -math.inf  # survives a resume
 
@@ -230,6 +276,21 @@ class Trainer:
         if (self.ckpt_dir / STATE_FILE).is_file():
             self._resume()
         self.net = DistributedDataParallel(self.model, find_unused_parameters=True) if self.world > 1 else self.model
+
+    def _miss_rows(self, episodes: int) -> np.ndarray:
+        """Dataset rows of the first `episodes` whose windows would imitate a deliberate miss
+        (palm-collect --miss-rate): its approach and its close (`palm.data.labels.miss_rows`)."""
+        rows = [np.zeros(0, np.int64)]
+        for e in range(episodes):
+            entry = self.ds.entries[e]
+            kinds = [k.get("kind") for k in entry.get("info", {}).get("expert_keyframes", [])]
+            if entry.get("misses", kinds.count("miss_start")):
+                rows.append(self.arrays.offsets[e] + miss_rows(self.ds.episode(e).keyframes(), self.mcfg.chunk))
+                self.ds.release(e)
+        dropped = np.concatenate(rows)
+        if self.rank == 0 and len(dropped):
+            print(f"recovery demonstrations: {len(dropped)} windows of deliberate misses are not imitated")
+        return dropped
 
     def _vision_hash(self) -> str:
         h = hashlib.sha256()

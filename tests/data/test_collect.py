@@ -105,3 +105,24 @@ def test_variant_spec_errors_name_the_flag():
     with pytest.raises(ValueError, match="--variant"):
         pick_variant("paper,bogus", 0)
     assert json.dumps(pick_variant("random", 1)) == '"random"'
+
+
+def test_recovery_demonstrations_record_their_misses(tmp_path):
+    from palm.data.collect import MISS_PROGRESS
+
+    out = tmp_path / "misses"
+    assert main(["--episodes", "1", "--out", str(out), "--seed", "3", "--image-size", "64", "--miss-rate", "1",
+                 "--no-progress-bar"]) == 0
+    ds = EpisodeDataset(out)
+    assert ds.meta["collection"]["miss_rate"] == 1.0 and ds.entries[0]["misses"] == 3
+    f = ds.episode(0)
+    kf = f.keyframes()
+    assert len(kf["miss_start"]) == len(kf["miss_close"]) == len(kf["miss_lift"]) == len(kf["retry"]) == 3
+    progress = f.progress
+    for close, retry in zip(kf["miss_close"], kf["retry"]):
+        assert progress[close] == pytest.approx(MISS_PROGRESS) and progress[retry] == 0.0  # it falls back
+
+
+def test_miss_rate_errors_name_the_flag(tmp_path, capsys):
+    assert main(["--episodes", "1", "--out", str(tmp_path / "x"), "--miss-rate", "2"]) == 2
+    assert "--miss-rate" in capsys.readouterr().err

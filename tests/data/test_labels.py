@@ -153,3 +153,45 @@ def test_resize_stack_equals_one_by_one():
     np.testing.assert_allclose(L.resize_stack(imgs, 8).astype(int), np.stack([L.resize_image(im, 8) for im in imgs]).astype(int), atol=1)
     big = rng.uniform(0, 1, (600, 8, 8)).astype(np.float32)  # more channels than one cv2.resize call takes
     np.testing.assert_allclose(L.resize_stack(big, 2)[599], L.resize_map(big[599], 2), atol=1e-6)
+
+
+def test_progress_falls_back_only_when_allowed():
+    from palm.data.labels import progress_from_keyframes
+
+    with pytest.raises(ValueError, match="must not decrease"):
+        progress_from_keyframes(7, [(0, 0.0), (2, 0.5), (4, 0.0), (6, 1.0)])
+    p = progress_from_keyframes(7, [(0, 0.0), (2, 0.5), (4, 0.0), (6, 1.0)], fallbacks=True)
+    np.testing.assert_allclose(p, [0.0, 0.25, 0.5, 0.25, 0.0, 0.5, 1.0])
+
+
+def test_a_failed_miss_anchors_progress_back_to_zero():
+    from palm.data.collect import MISS_PROGRESS, PROGRESS_ANCHORS, subtask_anchors
+    from palm.data.labels import stage_progress
+
+    keyframes = [{"step": 0, "kind": "miss_start", "subtask": 0}, {"step": 4, "kind": "miss_close", "subtask": 0},
+                 {"step": 6, "kind": "miss_lift", "subtask": 0}, {"step": 8, "kind": "retry", "subtask": 0},
+                 {"step": 12, "kind": "grasp_contact", "subtask": 0}, {"step": 18, "kind": "release", "subtask": 1}]
+    ends = [15, 20]
+    anchors = subtask_anchors(keyframes, ends)
+    assert anchors == [[(4, MISS_PROGRESS), (8, 0.0), (12, PROGRESS_ANCHORS["grasp_contact"])],
+                       [(18, PROGRESS_ANCHORS["release"])]]
+    stage, progress = stage_progress(21, ends, anchors, fallbacks=True)
+    assert progress[4] == MISS_PROGRESS and progress[8] == 0.0 and progress[15] == 1.0 and progress[16] == 0.0
+    assert (np.diff(progress[4:9]) < 0).all()  # it falls while the empty hand closes and lifts
+    # a grasp contact during the miss itself (touched, not held) is not the successful attempt's anchor
+    touched = keyframes[:2] + [{"step": 5, "kind": "grasp_contact", "subtask": 0}] + keyframes[2:]
+    assert subtask_anchors(touched, ends) == anchors
+    # a miss that grasped after all (no retry) keeps the ordinary anchors
+    assert subtask_anchors(keyframes[:3] + [{"step": 7, "kind": "grasp_contact", "subtask": 0}], ends) == [
+        [(7, PROGRESS_ANCHORS["grasp_contact"])], []]
+
+
+def test_miss_rows_drop_the_approach_and_the_close_with_the_chunk_before():
+    from palm.data.labels import miss_rows
+
+    kf = {"miss_start": np.array([10, 40]), "miss_lift": np.array([15, 43]), "retry": np.array([17, 45])}
+    assert miss_rows(kf, 3).tolist() == [8, 9, 10, 11, 12, 13, 14, 38, 39, 40, 41, 42]
+    assert miss_rows({"miss_start": np.array([0]), "miss_lift": np.array([2])}, 3).tolist() == [0, 1]
+    assert miss_rows({"subtask_end": np.array([5])}, 3).tolist() == []
+    with pytest.raises(ValueError, match="miss_lift"):
+        miss_rows({"miss_start": np.array([1, 5]), "miss_lift": np.array([3])}, 3)

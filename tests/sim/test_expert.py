@@ -54,3 +54,49 @@ def test_progress_labels_from_anchors_with_a_retried_grasp():
     assert p[0] == 0 and abs(p[8] - 0.6) < 1e-6 and p[10] == 1.0
     assert abs(p[4] - 0.6 * 4 / 8) < 1e-6  # linear between the anchors
     assert p[11] == 0 and abs(p[13] - 0.7) < 1e-6 and p[15] == 1.0
+
+
+def test_a_deliberate_miss_closes_beside_the_fruit_and_is_retried(env):
+    import numpy as np
+
+    from palm.sim import ScriptedExpert
+    from palm.sim.expert import MISS_DISTANCE
+
+    env.reset(seed=2)
+    expert = ScriptedExpert(env, 2, miss_rate=1.0)
+    done, info, gaps = False, {}, []
+    while not done:
+        before = len(expert.keyframes)
+        action = expert.act()
+        if any(k["kind"] == "miss_close" for k in expert.keyframes[before:]):  # where the hand closes
+            fruit = env.body_pose(env.subtask.obj)[0]
+            gaps.append(float(np.linalg.norm(env.target_pos[:2] - fruit[:2])))
+        _, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+    assert info["success"]
+    kinds = [k["kind"] for k in expert.keyframes if k["kind"].startswith("miss") or k["kind"] == "retry"]
+    assert kinds == ["miss_start", "miss_close", "miss_lift", "retry"] * 3  # every pick's first attempt misses
+    assert len(gaps) == 3 and min(gaps) > MISS_DISTANCE[0] - 0.01
+
+
+def test_misses_draw_from_their_own_stream(env):
+    from palm.sim import ScriptedExpert
+
+    # the episode's timing and speeds are the same with or without misses (its own random stream)
+    params = []
+    for rate in (0.0, 1.0):
+        env.reset(seed=4)
+        e = ScriptedExpert(env, 4, miss_rate=rate)
+        for _ in range(3):
+            env.step(e.act())
+        params.append((e.speed, e.hover, e.close_wait, e.release_wait, tuple(e._offset), e._yaw_noise))
+    assert params[0] == params[1]
+
+
+def test_miss_rate_must_be_a_probability(env):
+    import pytest
+
+    from palm.sim import ScriptedExpert
+
+    with pytest.raises(ValueError, match="miss_rate"):
+        ScriptedExpert(env, 0, miss_rate=1.5)

@@ -160,3 +160,32 @@ def test_frozen_feature_cache_matches_the_encoder_and_has_its_own_file_per_preci
     got = fp32.features.lookup(torch.tensor([0]), torch.from_numpy(steps)[None])[0]
     torch.testing.assert_close(got, want, atol=2e-3, rtol=2e-3)  # stored in float16
     assert bf16.features.store.shape == fp32.features.store.shape
+
+
+def test_windows_of_a_deliberate_miss_are_not_imitated(tmp_path):
+    from palm.data.labels import miss_rows
+
+    data = tmp_path / "misses"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    subprocess.run([sys.executable, "-m", "palm.data.collect", "--episodes", "1", "--out", str(data), "--seed", "7",
+                    "--image-size", "64", "--miss-rate", "1", "--no-progress-bar"], check=True, env=env, capture_output=True, timeout=300)
+    tr = Trainer(_config(data, tmp_path / "run", model=micro_model_for_images(64), steps=1, cache_features=False))
+    dropped = miss_rows(tr.ds.episode(0).keyframes(), tr.mcfg.chunk)
+    assert len(dropped) >= 3 * 8  # three misses, each an approach of several steps
+    assert tr.train_rows.tolist() == sorted(set(range(len(tr.arrays))) - set(dropped.tolist()))
+    assert np.isfinite(tr.fit()[0]["total"])
+
+
+def test_a_merged_dataset_copies_its_sources_cached_features(expert_dataset, tmp_path, capsys):
+    from palm.data.merge import merge_datasets
+
+    cache = tmp_path / "cache"
+    first = Trainer(_config(expert_dataset, tmp_path / "a", steps=1, cache_dir=str(cache)))
+    merge_datasets(tmp_path / "merged", [expert_dataset, expert_dataset])
+    capsys.readouterr()
+    merged = Trainer(_config(tmp_path / "merged", tmp_path / "b", steps=1, cache_dir=str(cache)))
+    assert "4 of 4 episodes copied from their sources' caches" in capsys.readouterr().out
+    n = first.features.store.shape[0]
+    assert merged.features.store.shape[0] == 2 * n
+    np.testing.assert_array_equal(merged.features.store[:n], first.features.store)
+    np.testing.assert_array_equal(merged.features.store[n:], first.features.store)

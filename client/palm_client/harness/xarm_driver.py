@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +71,14 @@ class XArmDriver:
         self.echo = echo
         meta = client.metadata
         self.control_hz = float(cfg.control_hz or meta.get("control_hz") or CONTROL_HZ)
+        # a stop asked from outside (Ctrl-C, SIGTERM): the loop ends at its next servo target,
+        # never in the middle of a call, so no lock or socket is left half-used
+        self.stop_requested = threading.Event()
+        self.stop_reason = ""
+
+    def request_stop(self, reason: str) -> None:
+        self.stop_reason = reason
+        self.stop_requested.set()
 
     def _stop_from_watchdog(self, reason: str) -> None:
         self.echo(f"palm-xarm: {reason}: stopping the arm")
@@ -89,6 +98,9 @@ class XArmDriver:
             executor = ChunkExecutor(ep, replan="chunk", control_hz=self.control_hz)
             next_tick = time.monotonic()
             while report.steps < max_steps:
+                if self.stop_requested.is_set():
+                    report.outcome, report.reason = "interrupted", self.stop_reason
+                    break
                 if watchdog.tripped.is_set():
                     report.outcome, report.reason = "watchdog", watchdog.reason
                     break
@@ -173,6 +185,8 @@ class XArmDriver:
         self.robot.set_gripper(cmd.gripper)
         drot = (cmd.pose[3:] - pose[3:] + np.pi) % (2 * np.pi) - np.pi
         for k in range(1, n_servo + 1):
+            if self.stop_requested.is_set():
+                return  # the loop ends the episode before its next step
             if self.robot.stopped:
                 raise XArmError("arm stopped during the step (watchdog)")
             a = k / n_servo
@@ -228,8 +242,21 @@ stopped (set_state(4)) and disconnected in every case.""",
 EXIT_CODES = {"done": 0, "max_steps": 0, "watchdog": 4, "error": 3, "interrupted": 130}  # 2: a usage error
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
+STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+
+
+def install_stop_handlers(driver: XArmDriver) -> dict[int, Any]:
+    """Ctrl-C and SIGTERM (systemd, docker stop) ask `driver` to stop at its next servo target; a
+    second one raises KeyboardInterrupt at once. Returns the old handlers (for `signal.signal`)."""
+
+    def on_signal(signum, _frame) -> None:
+        if driver.stop_requested.is_set():  # asked twice: do not wait for the loop
+            raise KeyboardInterrupt(STOP_SIGNALS[signum])
+        driver.request_stop(STOP_SIGNALS[signum])
+
+    if threading.current_thread() is not threading.main_thread():  # handlers live in the main thread only
+        return {}
+    return {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
 
 
 VirtualArm = Callable[[dict[str, int], int], tuple[Any, dict[str, Any]]]  # (camera sizes, seed) -> (api, cameras)
@@ -272,6 +299,7 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
     sizes = {c["name"]: int(c["height"]) for c in client.metadata["cameras"]}
     cams = {}
     robot = None
+    old_handlers: dict[int, Any] = {}
     try:
         if cfg.arm.ip == "virtual":
             # A full dry rehearsal of the real path. One servo target per control step = one sim step.
@@ -287,9 +315,8 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
             api = connect_xarm(cfg.arm.ip)
         rig = CameraRig(cams, sizes)
         robot = XArmRobot(api, cfg.arm, dry_run=args.dry_run)
-        # SIGTERM (systemd, docker stop) takes the same clean-stop path as Ctrl-C.
-        signal.signal(signal.SIGTERM, _raise_interrupt)
         driver = XArmDriver(client, robot, rig, cfg)
+        old_handlers = install_stop_handlers(driver)
         print(
             f"palm-xarm: {cfg.arm.ip} at {driver.control_hz:g} Hz, server {args.server}"
             f"{' (dry run)' if args.dry_run else ''}",
@@ -297,6 +324,8 @@ def drive(argv: list[str] | None, virtual: VirtualArm | None = None) -> int:
         )
         report = driver.run(args.instruction, args.max_steps, seed=args.seed, subtasks=args.subtask)
     finally:
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
         for cam in cams.values():
             cam.close()
         if robot is not None:
