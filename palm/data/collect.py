@@ -28,15 +28,9 @@ import numpy as np
 
 from palm.data.annotators import LabelParams, labels_from_annotations
 from palm.data.format import INDEX_FILE, Episode, write_episode, write_index
-from palm.data.labels import project_points, stage_progress
+from palm.data.labels import MISS_PROGRESS, PROGRESS_ANCHORS, project_points, stage_progress
 from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
-# Fixed semantic progress anchors at the expert's keyframes (paper, appendix "Progress Labels"):
-# progress is 0 on a subtask's first step, this value at its keyframe, 1 on its last step.
-PROGRESS_ANCHORS = {"grasp_contact": 0.6, "release": 0.7}
-# A deliberate miss (palm-collect --miss-rate): progress climbs to this value as the gripper closes
-# beside the fruit, then falls back to 0 on the step the expert, seeing the hand empty, starts again.
-MISS_PROGRESS = 0.5
 MISS_KEYFRAMES = ("miss_start", "miss_close", "miss_lift", "retry")
 MAX_CONTACTS = 8
 VARIANT_NAMES = ("paper", "random", "chain1", "chain2", "chain3")

@@ -29,6 +29,14 @@ import numpy as np
 # ---------------------------------------------------------------------------------------------
 
 
+# Fixed semantic progress anchors at the expert's keyframes (paper, appendix "Progress Labels"):
+# progress is 0 on a subtask's first step, this value at its keyframe, 1 on its last step.
+PROGRESS_ANCHORS = {"grasp_contact": 0.6, "release": 0.7}
+# A deliberate miss (palm-collect --miss-rate): progress climbs to this value as the gripper closes
+# beside the fruit, then falls back to 0 on the step the expert, seeing the hand empty, starts again.
+MISS_PROGRESS = 0.5
+
+
 def progress_from_keyframes(num_steps: int, anchors: Sequence[tuple[int, float]], fallbacks: bool = False) -> np.ndarray:
     """Progress per step from keyframe anchors `(step, value)`, linear in between.
 

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from palm.data.labels import stage_progress
+from palm.data.labels import PROGRESS_ANCHORS, stage_progress  # the training labels' anchors
 from palm_client.contract import GRIPPER_THRESHOLD
 
 REPEAT_GRASPS = 3
@@ -49,8 +49,6 @@ JITTER_SPAN = 0.03
 STILL_MOVE = 0.002
 STILL_STEPS = 30
 AHEAD_STEPS = 10
-# the same anchors as the training labels (palm.data.collect.PROGRESS_ANCHORS)
-PROGRESS_ANCHORS = {"grasp_contact": 0.6, "release": 0.7}
 
 
 @dataclass

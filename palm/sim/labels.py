@@ -10,6 +10,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from palm.data.labels import PROGRESS_ANCHORS  # the training labels' anchors
 from palm.sim.scene import CONTAINER_BY_NAME, CONTAINERS, DISTRACTORS, FRUITS, PLATE_THICKNESS, BOWL_FLOOR
 
 POINTS_PER_BODY = 16
@@ -20,9 +21,6 @@ TRACKED_BODIES = tuple(
 PLACEMENT_POINTS = 8
 DEPTH_TOLERANCE = 0.01  # metres: a tracked point counts as visible when it is the surface seen
 
-# Fixed semantic progress anchors at the expert's keyframes (the paper's "functional keyframes"):
-# progress is 0 at a subtask's first step, this value at its keyframe, 1 at its last step.
-PROGRESS_ANCHOR = {"grasp_contact": 0.6, "release": 0.7}
 
 
 # ----------------------------------------------------------------------------- cameras
@@ -199,7 +197,7 @@ def progress_labels(subtask_index: np.ndarray, keyframes: list[dict]) -> np.ndar
 
     subtask_index (T,) is the subtask being worked on at each step; keyframes are dicts with
     "step", "kind" ("grasp_contact" or "release") and "subtask" (as the expert records them).
-    Anchors: 0 at a subtask's first step, PROGRESS_ANCHOR[kind] at its last keyframe, 1 at its
+    Anchors: 0 at a subtask's first step, PROGRESS_ANCHORS[kind] at its last keyframe, 1 at its
     last step.
     """
     subtask_index = np.asarray(subtask_index)
@@ -211,7 +209,7 @@ def progress_labels(subtask_index: np.ndarray, keyframes: list[dict]) -> np.ndar
         inside = [kf for kf in keyframes if kf["subtask"] == s and first < kf["step"] < last]
         if inside:  # the last one: a retried grasp or a re-grasp before a release counts once
             xs.append(int(inside[-1]["step"]))
-            ys.append(PROGRESS_ANCHOR[inside[-1]["kind"]])
+            ys.append(PROGRESS_ANCHORS[inside[-1]["kind"]])
         xs.append(max(last, first + 1))
         ys.append(1.0)
         progress[steps] = np.interp(steps, xs, ys).astype(np.float32)
