@@ -189,3 +189,16 @@ def test_a_merged_dataset_copies_its_sources_cached_features(expert_dataset, tmp
     assert merged.features.store.shape[0] == 2 * n
     np.testing.assert_array_equal(merged.features.store[:n], first.features.store)
     np.testing.assert_array_equal(merged.features.store[n:], first.features.store)
+
+
+def test_a_stale_feature_cache_is_refused_with_what_to_do(expert_dataset, tmp_path):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(expert_dataset, data)
+    Trainer(_config(data, tmp_path / "a", steps=1, cache_dir=str(tmp_path / "cache")))
+    index = json.loads((data / "dataset.json").read_text())
+    index["episodes"] = index["episodes"][:1]  # the dataset changes under the same path
+    (data / "dataset.json").write_text(json.dumps(index))
+    with pytest.raises(ValueError, match="the dataset changed since it was cached; delete the file"):
+        Trainer(_config(data, tmp_path / "b", steps=1, cache_dir=str(tmp_path / "cache")))
