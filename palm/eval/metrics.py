@@ -75,6 +75,7 @@ class EpisodeLog:
     server_done_step: int | None = None  # first step at which the server said episode_done
     events: list[dict[str, Any]] = field(default_factory=list)  # perturbations
     wall_s: float = 0.0
+    target_xy: np.ndarray | None = None  # (T, 2) xy of the simulator's current subtask's fruit at t
 
     @property
     def num_steps(self) -> int:
@@ -215,6 +216,44 @@ def failure_rates(logs: Sequence[EpisodeLog]) -> dict[str, float]:
 # ---------------------------------------------------------------------------------------------
 # True progress of a roll-out
 # ---------------------------------------------------------------------------------------------
+
+
+GRASP_HOLD_STEPS = 10  # a close counts as a grasp when the fruit is held within this many steps
+GRASP_NEAR_CM = 2.0
+
+
+def grasp_attempts(log: EpisodeLog) -> list[dict[str, Any]]:
+    """Every close of the gripper during a pick subtask: the step, the tool's xy distance from the
+    fruit to pick (cm) and whether that fruit is held within `GRASP_HOLD_STEPS` steps."""
+    if log.target_xy is None:
+        return []
+    closed = np.asarray(log.gripper) >= 0.5
+    out = []
+    for t in np.flatnonzero(closed & ~np.concatenate([[False], closed[:-1]])):
+        k = int(log.subtask[t])
+        if k >= len(log.subtask_kinds) or log.subtask_kinds[k] != "pick":
+            continue
+        fruit = log.subtask_objects[k]
+        dist = float(np.linalg.norm(log.tcp[t, :2] - log.target_xy[t]))
+        held = any(h == fruit for h in log.held[t : t + GRASP_HOLD_STEPS + 1])
+        out.append({"step": int(t), "subtask": k, "distance_cm": round(100 * dist, 2), "held": held})
+    return out
+
+
+def grasp_summary(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
+    """Where the policy closes the gripper in its picks: closes per episode, the median distance
+    from the fruit, the share within `GRASP_NEAR_CM`, the share that hold the fruit."""
+    attempts = [a for lg in logs for a in grasp_attempts(lg)]
+    if not attempts:
+        return {"closes": 0, "per_episode": 0.0, "median_cm": None, "near": None, "held": None}
+    dist = np.array([a["distance_cm"] for a in attempts])
+    return {
+        "closes": len(attempts),
+        "per_episode": len(attempts) / max(len(logs), 1),
+        "median_cm": float(np.median(dist)),
+        "near": float(np.mean(dist <= GRASP_NEAR_CM)),
+        "held": float(np.mean([a["held"] for a in attempts])),
+    }
 
 
 def true_progress(log: EpisodeLog) -> np.ndarray:

@@ -10,7 +10,16 @@ from typing import Any
 import numpy as np
 
 from palm.data.format import json_default
-from palm.eval.metrics import EpisodeLog, failure_modes, failure_rates, progress_error, true_progress
+from palm.eval.metrics import (
+    GRASP_NEAR_CM,
+    EpisodeLog,
+    failure_modes,
+    failure_rates,
+    grasp_attempts,
+    grasp_summary,
+    progress_error,
+    true_progress,
+)
 from palm.sim.record import subtask_axis
 from palm_client.chain import chain_table
 
@@ -24,6 +33,7 @@ def summarize(logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mappi
             **chain_table([lg.completed for lg in logs], K),
             "failure_rates": failure_rates(logs),
             "progress": progress_error(logs),
+            "grasps": grasp_summary(logs),
             "steps_per_s": float(sum(lg.num_steps for lg in logs) / max(sum(lg.wall_s for lg in logs), 1e-9)),
             "episodes_detail": [
                 {
@@ -34,6 +44,7 @@ def summarize(logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mappi
                     "server_done_step": lg.server_done_step,
                     "perturbations": lg.events,
                     "failures": failure_modes(lg),
+                    "grasps": grasp_attempts(lg),
                     "wall_s": round(lg.wall_s, 2),
                 }
                 for lg in logs
@@ -68,11 +79,28 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | "
             f"{'-' if mae is None else f'{mae:.3f}'} |"
         )
+    if any(c.get("grasps", {}).get("closes") for c in conds.values()):
+        lines += [
+            "",
+            "| Condition | gripper closes in picks | per episode | median distance to the fruit "
+            f"| within {GRASP_NEAR_CM:g} cm | holding the fruit |",
+            "|---|---|---|---|---|---|",
+        ]
+        for cond, c in conds.items():
+            g = c.get("grasps") or {}
+            if not g.get("closes"):
+                lines.append(f"| {cond} | 0 | 0 | - | - | - |")
+                continue
+            lines.append(
+                f"| {cond} | {g['closes']} | {g['per_episode']:.1f} | {g['median_cm']:.1f} cm | "
+                f"{100 * g['near']:.0f}% | {100 * g['held']:.0f}% |"
+            )
     lines += [
         "",
         "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
         "Switch Ahead (the server's subtask ahead of the simulator's for 10 steps) is a diagnostic, "
-        "not one of the paper's modes.",
+        "not one of the paper's modes. The grasp table counts every close of the gripper during a pick subtask "
+        "(its tool-to-fruit distance in xy, and whether that fruit is held within 10 steps).",
     ]
     return "\n".join(lines) + "\n"
 

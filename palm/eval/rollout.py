@@ -93,7 +93,7 @@ def run_episode(
         except ValueError as exc:  # e.g. replan "step" with a model trained on strided history
             episode.end()
             raise UsageError("--replan", str(exc).removeprefix("replan: ")) from None
-    tcp, grip, held, sub, pred, srv = [], [], [], [], [], []
+    tcp, grip, held, sub, pred, srv, target = [], [], [], [], [], [], []
     events: list[dict[str, Any]] = []
     server_done: int | None = None
     try:
@@ -106,6 +106,8 @@ def run_episode(
                         recorder.mark(ev.step, kind)
                     obs = env.observe()
             tcp.append(obs["state"][:3].copy())
+            fruit = env.subtask.obj if env.subtask is not None else None
+            target.append(env.body_pose(fruit)[0][:2].copy() if fruit is not None else np.full(2, np.nan))
             held.append(_held_fruit(env))
             sub.append(env.subtask_index)
             progress = subtask_pred = None
@@ -158,4 +160,5 @@ def run_episode(
         server_done_step=server_done,
         events=events,
         wall_s=time.perf_counter() - t0,
+        target_xy=np.array(target, dtype=np.float32).reshape(-1, 2),
     )

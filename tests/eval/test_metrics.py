@@ -146,3 +146,25 @@ def test_palm_eval_is_torch_free():
 
     code = "import sys, palm.eval.cli, palm.eval.sim_cli, palm.eval.rollout, palm.eval.report; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_grasp_attempts_measure_each_close_in_a_pick():
+    T = 40
+    sub = np.array([0] * 30 + [1] * 10)
+    grip = np.zeros(T)
+    grip[5:9] = 1  # a close 1 cm from the grape, which it then holds
+    grip[15:18] = 1  # a close 5 cm from it: nothing held
+    grip[32:35] = 1  # a close during the place subtask: not a grasp attempt
+    tcp = np.zeros((T, 3))
+    tcp[5, 0], tcp[15, 1] = 0.01, 0.05
+    held = [None] * T
+    held[8] = "grape"
+    held[20] = "orange"  # another fruit held does not count
+    log = make_log(T=T, subtask=sub, gripper=grip, tcp=tcp, held=held)
+    assert M.grasp_attempts(log) == []  # no fruit positions recorded: nothing to measure
+    log.target_xy = np.zeros((T, 2), np.float32)
+    att = M.grasp_attempts(log)
+    assert [(a["step"], a["distance_cm"], a["held"]) for a in att] == [(5, 1.0, True), (15, 5.0, False)]
+    s = M.grasp_summary([log, make_log(T=T)])
+    assert s["closes"] == 2 and s["per_episode"] == 1.0 and s["median_cm"] == 3.0 and s["near"] == 0.5 and s["held"] == 0.5
+    assert M.grasp_summary([make_log()])["median_cm"] is None
