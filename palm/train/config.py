@@ -49,6 +49,7 @@ class TrainConfig(BaseModel):
     cache_features: bool = Field(True, description="encode every frame once with the frozen encoder and train on the cached features")
     cache_dir: str | None = Field(None, description="where the frozen-feature cache and the flat training arrays live (default: out); runs on the same data can share one")
     workers: int = Field(1, ge=0, description="processes that build the flat training arrays the first time (batches are gathered in the main process, one ahead)")
+    history_dropout: float = Field(0.0, ge=0, lt=1, description="share of training windows whose history is made still (every past step is the newest one, and only the newest is supervised), as at an episode's first step: the reach must then come from the frame, not from continuing the motion seen in the history")
     heads_every: PositiveInt = Field(1, description="the expensive Local and Dynamic heads take part every N-th step (Global, Spatial, actions, progress and stage every step)")
     val_episodes: int = Field(0, ge=0, description="episodes held out (the dataset's last ones) for the open-loop validation figures")
     val_every: int = Field(0, ge=0, description="steps between open-loop validations on the held-out episodes (0: never); the best is kept in out/best")

@@ -72,6 +72,16 @@ def load_vision_weights(model: PALM, path: str) -> dict | None:
     return None  # saved beside the checkpoint as vision_encoder.safetensors
 
 
+START_STEPS = 12  # validation's reach_cos_start: windows of an episode's first steps (the first reach)
+
+
+def reach_cosine(actions: torch.Tensor, expert: torch.Tensor) -> float:
+    """Mean cosine of the chunks' summed xy motion (b, chunk, 7) with the expert's, where the expert moves."""
+    motion, expert_motion = actions[..., :2].sum(1), expert[..., :2].sum(1)  # (b, 2)
+    moving = expert_motion.norm(dim=-1) > 1e-3
+    return float(F.cosine_similarity(motion[moving], expert_motion[moving], dim=-1).mean()) if moving.any() else float("nan")
+
+
 class BatchPlan(torch.utils.data.Sampler):
     """Yields the index list of every step from `start`: epoch-wise permutations seeded by (seed, epoch)."""
 
@@ -307,11 +317,19 @@ class Trainer:
         return c.min_lr_ratio + (1 - c.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
 
     # batches ------------------------------------------------------------------------------------
-    def model_batch(self, rows: np.ndarray, with_heads: bool = True) -> dict[str, torch.Tensor]:
-        """The windows ending at dataset rows `rows` (b,), as the model's batch (see `PALM.loss`)."""
+    def model_batch(self, rows: np.ndarray, with_heads: bool = True, still: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+        """The windows ending at dataset rows `rows` (b,), as the model's batch (see `PALM.loss`).
+
+        still (b,) bool: windows whose history is made still, as at an episode's first step (the
+        padding repeats the newest frame, state and instruction); their past steps are not supervised.
+        """
         m = self.mcfg
         finetune = self.cfg.stage == "finetune"
         raw = self.arrays.batch(rows, m.history, m.history_stride, m.chunk, self.cfg.instruction_mode)
+        if still is not None and still.any():
+            for k in ("frame_index", "state", "text_id"):  # (b, T, ...): every past step becomes the newest
+                raw[k][still, :-1] = raw[k][still, -1:]
+            raw["valid"][still, :-1] = False
         b: dict[str, torch.Tensor] = {
             "text_emb": self.text_table[torch.from_numpy(raw["text_id"])],  # (b, T, Dt): each step's own instruction
             **{k: torch.from_numpy(np.ascontiguousarray(raw[k])) for k in ("state", "valid", "actions", "progress", "stage")},
@@ -341,7 +359,10 @@ class Trainer:
         with ThreadPoolExecutor(1) as pool:
             pending = None
             for step, positions in zip(range(self.step, self.cfg.steps), plan):
-                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0)
+                still = None
+                if self.cfg.history_dropout > 0:  # seeded by the step: a resumed run draws the same windows
+                    still = np.random.default_rng([self.cfg.seed, step]).random(len(positions)) < self.cfg.history_dropout
+                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0, still)
                 if pending is not None:
                     yield pending.result()
                 pending = job
@@ -380,32 +401,41 @@ class Trainer:
 
         reach_cos: cosine of the chunk's summed xy motion with the expert's (windows where the
         expert moves); gripper_acc: open/closed agreement of every chunk step; progress_mae and
-        stage_acc at the newest step. The DiT samples from fixed noise, as the server would.
+        stage_acc at the newest step. reach_cos_start: reach_cos on the windows of the episodes'
+        first `START_STEPS` steps, the first reach, where no motion is in the history to continue
+        (what the closed loop starts from). The DiT samples from fixed noise, as the server would.
         """
         n = min(self.cfg.val_windows, len(self.val_rows))
         rows = self.val_rows[np.linspace(0, len(self.val_rows) - 1, n).astype(np.int64)]
+        pred, batch = self._predict(rows)
+        expert = batch["actions"][:, -1].float()  # (n, chunk, 7)
+        actions = pred["actions"].float()
+        g = self.mcfg.pose_dim  # the gripper entry
+        figures = {
+            "reach_cos": reach_cosine(actions, expert),
+            "gripper_acc": float(((actions[..., g] > 0.5) == (expert[..., g] > 0.5)).float().mean()),
+            "stage_acc": float((pred["stage"] == batch["stage"][:, -1]).float().mean()),
+        }
+        if self.mcfg.predict_progress:
+            figures["progress_mae"] = float((pred["progress"].float() - batch["progress"][:, -1].float()).abs().mean())
+        start = self.val_rows[self.arrays.locate(self.val_rows)[1] < START_STEPS][: self.cfg.val_windows]
+        if len(start):
+            pred, batch = self._predict(start)
+            figures["reach_cos_start"] = reach_cosine(pred["actions"].float(), batch["actions"][:, -1].float())
+        return figures
+
+    def _predict(self, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The model's answers for the windows ending at `rows`, sampled from fixed noise, and the batch."""
         batch = self.model_batch(rows, with_heads=False)
         m, was_training = self.model, self.model.training
         m.eval()
         with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             feats = batch["vision_feats"] if "vision_feats" in batch else m.vision_features(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
             out = m.window(batch["text_emb"], batch["state"], feats)
-            noise = torch.randn(n, m.cfg.chunk, m.y_dim, generator=torch.Generator().manual_seed(self.cfg.seed)).to(self.device)
+            noise = torch.randn(len(rows), m.cfg.chunk, m.y_dim, generator=torch.Generator().manual_seed(self.cfg.seed)).to(self.device)
             pred = m.sample_chunk(out, noise)
         m.train(was_training)
-        expert = batch["actions"][:, -1].float()  # (n, chunk, 7)
-        actions = pred["actions"].float()
-        motion, expert_motion = actions[..., :2].sum(1), expert[..., :2].sum(1)  # (n, 2)
-        moving = expert_motion.norm(dim=-1) > 1e-3
-        g = m.cfg.pose_dim  # the gripper entry
-        figures = {
-            "reach_cos": float(F.cosine_similarity(motion[moving], expert_motion[moving], dim=-1).mean()) if moving.any() else float("nan"),
-            "gripper_acc": float(((actions[..., g] > 0.5) == (expert[..., g] > 0.5)).float().mean()),
-            "stage_acc": float((pred["stage"] == batch["stage"][:, -1]).float().mean()),
-        }
-        if m.cfg.predict_progress:
-            figures["progress_mae"] = float((pred["progress"].float() - batch["progress"][:, -1].float()).abs().mean())
-        return figures
+        return pred, batch
 
     def _keep_if_best(self, figures: dict[str, float]) -> bool:
         score = figures["reach_cos"] + figures["gripper_acc"] - figures.get("progress_mae", 0.0)

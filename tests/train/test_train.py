@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from palm.train.config import TrainConfig, load_train_config
 from palm.train.trainer import Trainer
@@ -202,3 +203,19 @@ def test_a_stale_feature_cache_is_refused_with_what_to_do(expert_dataset, tmp_pa
     (data / "dataset.json").write_text(json.dumps(index))
     with pytest.raises(ValueError, match="the dataset changed since it was cached; delete the file"):
         Trainer(_config(data, tmp_path / "b", steps=1, cache_dir=str(tmp_path / "cache")))
+
+
+def test_history_dropout_makes_the_history_still_and_validation_reports_the_first_reach(expert_dataset, tmp_path):
+    tr = Trainer(_config(expert_dataset, tmp_path / "h", steps=2, val_episodes=1, val_windows=16, history_dropout=0.5))
+    rows = tr.train_rows[[40, 60]]
+    plain = tr.model_batch(rows, with_heads=False)
+    still = tr.model_batch(rows, with_heads=False, still=np.array([True, False]))
+    T = still["state"].shape[1]
+    assert plain["valid"][0, :-1].all() and not still["valid"][0, :-1].any() and still["valid"][0, -1]
+    for k in ("state", "vision_feats", "text_emb"):  # every past step of the still window is its newest step
+        assert torch.equal(still[k][0], still[k][0, -1:].expand_as(still[k][0])), k
+        assert torch.equal(still[k][1], plain[k][1]), k  # the other window is untouched
+        assert torch.equal(still[k][0, -1], plain[k][0, -1]), k
+    assert T > 1 and torch.equal(still["actions"], plain["actions"])
+    figures = tr.validate()
+    assert -1 <= figures["reach_cos_start"] <= 1 and np.isfinite(tr.fit()[0]["total"])
