@@ -201,11 +201,9 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
         subtasks=list(subtasks),
         labels=labels,
         keyframes={
-            "grasp_contact": np.array([k["step"] for k in expert.keyframes if k["kind"] == "grasp_contact"], np.int64),
-            "release": np.array([k["step"] for k in expert.keyframes if k["kind"] == "release"], np.int64),
-            "subtask_end": np.array(ends, np.int64),
             **{kind: np.array([k["step"] for k in expert.keyframes if k["kind"] == kind], np.int64)
-               for kind in MISS_KEYFRAMES if miss_rate > 0},
+               for kind in ("grasp_contact", "release", *(MISS_KEYFRAMES if miss_rate > 0 else ()))},
+            "subtask_end": np.array(ends, np.int64),
         },
         tracks={c: (ann["tracks"][j], ann["visible"][j]) for j, c in enumerate(cams)} if store_tracks else {},
         seed=seed,

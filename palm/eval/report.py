@@ -11,6 +11,7 @@ import numpy as np
 
 from palm.data.format import json_default
 from palm.eval.metrics import (
+    GRASP_HOLD_STEPS,
     GRASP_NEAR_CM,
     EpisodeLog,
     failure_modes,
@@ -100,7 +101,7 @@ def markdown(summary: Mapping[str, Any]) -> str:
         "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
         "Switch Ahead (the server's subtask ahead of the simulator's for 10 steps) is a diagnostic, "
         "not one of the paper's modes. The grasp table counts every close of the gripper during a pick subtask "
-        "(its tool-to-fruit distance in xy, and whether that fruit is held within 10 steps).",
+        f"(its tool-to-fruit distance in xy, and whether that fruit is held within {GRASP_HOLD_STEPS} steps).",
     ]
     return "\n".join(lines) + "\n"
 

@@ -262,6 +262,8 @@ class Trainer:
         # episodes are contiguous rows: the last ones are held out; a deliberate miss is not imitated
         self.train_rows = np.setdiff1d(np.arange(first_val), self._miss_rows(len(self.ds) - cfg.val_episodes))
         self.val_rows = np.arange(first_val, len(self.arrays))
+        # the held-out windows of the episodes' first steps (validation's reach_cos_start)
+        self.val_start_rows = self.val_rows[self.arrays.locate(self.val_rows)[1] < START_STEPS][: cfg.val_windows]
         self.text_table = torch.stack([self.text.embed(t) for t in self.arrays.texts]).float()  # (K, Dt), one per distinct instruction
         self.features = None
         if cfg.cache_features:
@@ -418,9 +420,8 @@ class Trainer:
         }
         if self.mcfg.predict_progress:
             figures["progress_mae"] = float((pred["progress"].float() - batch["progress"][:, -1].float()).abs().mean())
-        start = self.val_rows[self.arrays.locate(self.val_rows)[1] < START_STEPS][: self.cfg.val_windows]
-        if len(start):
-            pred, batch = self._predict(start)
+        if len(self.val_start_rows):
+            pred, batch = self._predict(self.val_start_rows)
             figures["reach_cos_start"] = reach_cosine(pred["actions"].float(), batch["actions"][:, -1].float())
         return figures
 
