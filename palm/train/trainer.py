@@ -72,6 +72,29 @@ def load_vision_weights(model: PALM, path: str) -> dict | None:
     return None  # saved beside the checkpoint as vision_encoder.safetensors
 
 
+def with_overrides(model: PALM, overrides: dict) -> PALM:
+    """The model rebuilt with `overrides` of its config and its weights carried over (`init_from`
+    with `model.*` overrides). Only the history may change a weight's shape: a shorter window keeps
+    the newest positions' step embeddings, the ones a full window gives its newest steps."""
+    cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
+    new = PALM(cfg, with_heads=model.heads is not None)
+    state = model.state_dict()
+    if cfg.history > model.cfg.history:
+        raise ValueError(f"model.history: {cfg.history} exceeds the init_from checkpoint's {model.cfg.history}; "
+                         "a longer window has step embeddings no checkpoint position trained")
+    state["step_embed"] = state["step_embed"][model.cfg.history - cfg.history :]  # (T', D): the newest T' positions
+    target = new.state_dict()
+    for key, value in state.items():
+        if key in target and target[key].shape != value.shape:
+            raise ValueError(f"model: the overrides {sorted(overrides)} change the shape of weight {key} "
+                             f"({tuple(value.shape)} in the init_from checkpoint, {tuple(target[key].shape)} now); "
+                             "only model.history may change a weight's shape with init_from")
+    missing, unexpected = new.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"model: the overrides {sorted(overrides)} change the model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    return new
+
+
 START_STEPS = 12  # validation's reach_cos_start: windows of an episode's first steps (the first reach)
 
 
@@ -236,6 +259,8 @@ class Trainer:
         self.ds = EpisodeDataset(cfg.data)
         if cfg.init_from:
             self.model, meta = load_checkpoint(cfg.init_from, with_heads=True)
+            if cfg.model:  # e.g. model.history=1: the checkpoint's config with these fields changed
+                self.model = with_overrides(self.model, cfg.model)
             source = meta["encoders"]["vision"]
             self.vision_source = None if source.get("kind") == "file" else source  # a "file" encoder is re-saved beside ours
         else:

@@ -219,3 +219,18 @@ def test_history_dropout_makes_the_history_still_and_validation_reports_the_firs
     assert T > 1 and torch.equal(still["actions"], plain["actions"])
     figures = tr.validate()
     assert -1 <= figures["reach_cos_start"] <= 1 and np.isfinite(tr.fit()[0]["total"])
+
+
+def test_init_from_with_a_shorter_history_keeps_the_weights_and_the_newest_step_embeddings(expert_dataset, tmp_path):
+    Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
+    source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
+    short = Trainer(_config(expert_dataset, tmp_path / "short", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 1}, steps=1))
+    assert short.model.cfg.history == 1 and source.cfg.history > 1
+    torch.testing.assert_close(short.model.step_embed, source.step_embed[-1:])  # the newest position
+    torch.testing.assert_close(short.model.dit.state_dict(), source.dit.state_dict())
+    assert np.isfinite(short.fit()[0]["total"])
+    assert json.loads((tmp_path / "short" / "ckpt" / "config.json").read_text())["config"]["history"] == 1
+    with pytest.raises(ValueError, match=r"backbone\.|history"):
+        Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
+    with pytest.raises(ValueError, match="model.history: 9 exceeds"):
+        Trainer(_config(expert_dataset, tmp_path / "long", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 9}))
