@@ -74,8 +74,9 @@ def load_vision_weights(model: PALM, path: str) -> dict | None:
 
 def with_overrides(model: PALM, overrides: dict) -> PALM:
     """The model rebuilt with `overrides` of its config and its weights carried over (`init_from`
-    with `model.*` overrides). Only the history may change a weight's shape: a shorter window keeps
-    the newest positions' step embeddings, the ones a full window gives its newest steps."""
+    with `model.*` overrides). Only two overrides may change a weight's shape: a shorter history keeps
+    the newest positions' step embeddings, the ones a full window gives its newest steps, and
+    `predict_progress: false` drops the DiT's progress channel."""
     cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
     new = PALM(cfg, with_heads=model.heads is not None)
     state = model.state_dict()
@@ -83,12 +84,17 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
         raise ValueError(f"model.history: {cfg.history} exceeds the init_from checkpoint's {model.cfg.history}; "
                          "a longer window has step embeddings no checkpoint position trained")
     state["step_embed"] = state["step_embed"][model.cfg.history - cfg.history :]  # (T', D): the newest T' positions
+    if model.cfg.predict_progress and not cfg.predict_progress:  # the "no progress" ablation: the DiT loses its progress channel
+        a = cfg.action_dim
+        state["dit.y_in.weight"] = state["dit.y_in.weight"][:, :a]  # (W, 7 + 1) -> (W, 7)
+        state["dit.final.linear.weight"] = state["dit.final.linear.weight"][:a]  # (7 + 1, W) -> (7, W)
+        state["dit.final.linear.bias"] = state["dit.final.linear.bias"][:a]
     target = new.state_dict()
     for key, value in state.items():
         if key in target and target[key].shape != value.shape:
             raise ValueError(f"model: the overrides {sorted(overrides)} change the shape of weight {key} "
                              f"({tuple(value.shape)} in the init_from checkpoint, {tuple(target[key].shape)} now); "
-                             "only model.history may change a weight's shape with init_from")
+                             "only model.history and model.predict_progress may change a weight's shape with init_from")
     missing, unexpected = new.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ValueError(f"model: the overrides {sorted(overrides)} change the model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}")

@@ -221,7 +221,7 @@ def test_history_dropout_makes_the_history_still_and_validation_reports_the_firs
     assert -1 <= figures["reach_cos_start"] <= 1 and np.isfinite(tr.fit()[0]["total"])
 
 
-def test_init_from_with_a_shorter_history_keeps_the_weights_and_the_newest_step_embeddings(expert_dataset, tmp_path):
+def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
     Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
     source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
     short = Trainer(_config(expert_dataset, tmp_path / "short", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 1}, steps=1))
@@ -230,6 +230,10 @@ def test_init_from_with_a_shorter_history_keeps_the_weights_and_the_newest_step_
     torch.testing.assert_close(short.model.dit.state_dict(), source.dit.state_dict())
     assert np.isfinite(short.fit()[0]["total"])
     assert json.loads((tmp_path / "short" / "ckpt" / "config.json").read_text())["config"]["history"] == 1
+    ablation = Trainer(_config(expert_dataset, tmp_path / "ablation", init_from=str(tmp_path / "full" / "ckpt"),
+                               model={"predict_progress": False}, instruction_mode="task", steps=1))
+    torch.testing.assert_close(ablation.model.dit.final.linear.weight, source.dit.final.linear.weight[: source.cfg.action_dim])
+    assert ablation.model.y_dim == source.cfg.action_dim and np.isfinite(ablation.fit()[0]["total"])
     with pytest.raises(ValueError, match=r"backbone\.|history"):
         Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
     with pytest.raises(ValueError, match="model.history: 9 exceeds"):
