@@ -4,12 +4,11 @@
 # per window (37 against 289 windows/s in one forward+backward of 64 windows, 2 threads), and in
 # closed loop the history is the policy's own motion, which the 7-step models continue (README,
 # "the copycat finding"). The window keeps the newest position's step embedding.
-# Then: palm-train policy --config configs/fruit-tiny-h1.yaml      (from the repository's parent folder
-# holding data/ and runs/, as the other configs)
+# Then: palm-train policy --config configs/fruit-tiny-h1.yaml
 data: data/fruit-mixed
 out: runs/fruit-tiny-h1
 cache_dir: runs/cache
-init_from: main/training/fruit-tiny-next
+init_from: training/fruit-tiny-next
 model:
   history: 1
 preset: tiny
