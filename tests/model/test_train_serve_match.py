@@ -6,6 +6,7 @@ must give the same window, hence the same actions for the same noise.
 """
 
 import numpy as np
+import pytest
 import torch
 
 from palm.config import ResamplerConfig
@@ -24,10 +25,12 @@ def _recorded_episode(cfg, ticks: int, seed: int = 0):
     return images, states
 
 
-def test_served_window_equals_the_training_window_across_a_subtask_switch():
+@pytest.mark.parametrize("history", [None, 1])  # the micro window, and the one-step window of configs/fruit-tiny-h1.yaml
+def test_served_window_equals_the_training_window_across_a_subtask_switch(history):
     torch.manual_seed(0)
     cfg = micro_config(
-        history_stride=3, resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True)
+        history_stride=3, resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True),
+        **({"history": history} if history else {}),
     )
     model = PALM(cfg, with_heads=False).eval()
     text = HashTextEncoder(cfg.text.dim)
