@@ -25,7 +25,7 @@ def _recorded_episode(cfg, ticks: int, seed: int = 0):
     return images, states
 
 
-@pytest.mark.parametrize("history", [None, 1])  # the micro window, and the one-step window of configs/fruit-tiny-h1.yaml
+@pytest.mark.parametrize("history", [None, 1])  # the micro window, and configs/fruit-tiny-h1.yaml's one step
 def test_served_window_equals_the_training_window_across_a_subtask_switch(history):
     torch.manual_seed(0)
     cfg = micro_config(
