@@ -130,6 +130,7 @@ class DiTConfig(_Strict):
     train_timesteps: PositiveInt = Field(100, description="diffusion steps of the training schedule")
     sampling_steps: PositiveInt = Field(10, description="DDIM steps at inference (paper: 10)")
     schedule: Literal["squaredcos_cap_v2"] = Field("squaredcos_cap_v2", description="cosine noise schedule")
+    sample_noise_scale: float = Field(1.0, ge=0, le=1, description="scale of the starting noise of DDIM sampling at inference: 1 draws from the learned distribution, 0 starts every chunk from the prior's mean (deterministic, closer to the mean action; README \"Sampling noise\")")
 
     @model_validator(mode="after")
     def _check(self) -> "DiTConfig":

@@ -180,8 +180,10 @@ class PALM(nn.Module):
     # inference
     # ------------------------------------------------------------------------------------------
     def sample_chunk(self, out: WindowOutputs, noise: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Decode the newest step of each window. noise (b, chunk, y_dim) -> unnormalized actions etc."""
+        """Decode the newest step of each window. noise (b, chunk, y_dim), scaled by `dit.sample_noise_scale`
+        -> unnormalized actions etc."""
         aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)
+        noise = noise * self.cfg.dit.sample_noise_scale
         logits = self.stage_logits(aff)
         cond, tokens = self.dit_condition(act, logits)
         mods = iter(self.dit.modulations(cond, [int(t) for t in self.diffusion.sampler.timesteps]))

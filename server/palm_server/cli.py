@@ -71,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "encoder_cache", metavar="DIR")
     add(what, "vision_weights", metavar="FILE")
     add(what, "text_dir", metavar="DIR")
+    add(what, "noise_scale", type=float, metavar="S")
     add(what, "threads", type=int, metavar="N")
     net = p.add_argument_group("transports")
     add(net, "host")
@@ -150,13 +151,17 @@ def load_policy(cfg: ServerConfig):
 
     runtime = {"encoder_runtime": cfg.encoder_runtime, "encoder_cache": cfg.encoder_cache}
     if cfg.ckpt:
-        return PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, confine=True,
-                                          vision_weights=cfg.vision_weights, text_dir=cfg.text_dir, **runtime)
-    if cfg.random_init:
-        return PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed, **runtime)
-    from palm.checkpoint import default_checkpoint_dir
+        policy = PALMPolicy.from_checkpoint(cfg.ckpt, device=cfg.device, dtype=cfg.dtype, confine=True,
+                                            vision_weights=cfg.vision_weights, text_dir=cfg.text_dir, **runtime)
+    elif cfg.random_init:
+        policy = PALMPolicy.random_init(cfg.preset, device=cfg.device, dtype=cfg.dtype, seed=cfg.seed, **runtime)
+    else:
+        from palm.checkpoint import default_checkpoint_dir
 
-    return PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype, **runtime)
+        policy = PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype, **runtime)
+    if cfg.noise_scale is not None:
+        policy.set_noise_scale(cfg.noise_scale)
+    return policy
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,6 +34,9 @@ class ServerConfig(BaseModel):
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")
     text_dir: str | None = Field(None, description="the CLIP text model directory, for a checkpoint that records one")
+    noise_scale: float | None = Field(None, ge=0, le=1, description="scale of the DiT's starting noise: 1 samples the "
+                                      "learned action distribution, 0 starts every chunk from the prior's mean "
+                                      "(deterministic); default: the checkpoint's dit.sample_noise_scale")
     threads: int | None = Field(None, ge=1, le=1024, description="torch threads of the model (default: "
                                 "OMP_NUM_THREADS if set, else the usable cores, less one for the I/O threads "
                                 "from 3 cores up)")

@@ -192,3 +192,20 @@ def test_export_with_heads_keeps_them_for_continued_training(micro_cfg, tmp_path
     carried, _ = load_checkpoint(out, with_heads=True)
     for name, p in trained.heads.state_dict().items():  # bf16 storage: the heads come back within its rounding
         torch.testing.assert_close(carried.heads.state_dict()[name], p, rtol=1e-2, atol=1e-3)
+
+
+def test_zero_noise_scale_samples_the_same_chunk_from_any_noise(micro_cfg, tmp_path):
+    pol = _policy(micro_cfg)
+    rng = np.random.default_rng(4)
+    obs = [random_obs(micro_cfg, rng) for _ in range(2)]
+    sampled = [pol.step(pol.new_episode("x", s), *obs[0]).actions for s in (0, 1)]
+    assert not np.allclose(*sampled)  # scale 1: two seeds, two draws
+    pol.set_noise_scale(0.0)
+    first, second = (pol.step(pol.new_episode("x", s), *obs[0]).actions for s in (0, 1))
+    np.testing.assert_allclose(first, second, atol=1e-6)  # scale 0: the seed no longer matters
+    with pytest.raises(ValueError, match="noise_scale: 2.0 is outside"):
+        pol.set_noise_scale(2.0)
+    # the scale is part of the checkpoint's config, so a checkpoint serves with its own
+    model = PALM(micro_cfg.model_copy(update={"dit": micro_cfg.dit.model_copy(update={"sample_noise_scale": 0.0})}))
+    save_checkpoint(model, tmp_path / "ckpt", HashTextEncoder(micro_cfg.text.dim))
+    assert PALMPolicy.from_checkpoint(tmp_path / "ckpt").cfg.dit.sample_noise_scale == 0.0

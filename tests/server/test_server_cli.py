@@ -8,6 +8,7 @@ import threading
 import time
 
 import pytest
+from palm_client.usage import UsageError
 
 from palm_client import PolicyClient, errors
 from palm_server.cli import build_parser, load_config
@@ -141,3 +142,13 @@ def test_sigusr1_drains_then_exits_0_when_the_last_episode_ends(make_obs):
         assert srv.proc.wait(30) == 0
         log = srv.output()
         assert "event=drain replica=r7 open=1" in log and "event=drained replica=r7" in log
+
+
+def test_noise_scale_flag_reaches_the_served_policy():
+    from palm_server.cli import load_policy
+
+    served = ["--preset", "tiny", "--random-init"]
+    assert load_policy(load_config(served)).cfg.dit.sample_noise_scale == 1.0
+    assert load_policy(load_config([*served, "--noise-scale", "0"])).cfg.dit.sample_noise_scale == 0.0
+    with pytest.raises(UsageError, match="--noise-scale: input should be less than or equal to 1, got 1.5"):
+        load_config(["--noise-scale", "1.5"])
