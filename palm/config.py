@@ -130,6 +130,7 @@ class DiTConfig(_Strict):
     train_timesteps: PositiveInt = Field(100, description="diffusion steps of the training schedule")
     sampling_steps: PositiveInt = Field(10, description="DDIM steps at inference (paper: 10)")
     schedule: Literal["squaredcos_cap_v2"] = Field("squaredcos_cap_v2", description="cosine noise schedule")
+    train_draws: PositiveInt = Field(1, le=64, description="noise draws per action target in training (each its own timestep and noise): the DiT learns from K draws per backbone pass, at the DiT's cost only")
     sample_noise_scale: float = Field(1.0, ge=0, le=1, description="scale of the starting noise of DDIM sampling at inference: 1 draws from the learned distribution, 0 starts every chunk from the prior's mean (deterministic, closer to the mean action; README \"Sampling noise\")")
 
     @model_validator(mode="after")

@@ -239,11 +239,13 @@ class PALM(nn.Module):
         info["stage"] = stage_loss.item()
         info["stage_acc"] = masked_mean((logits.argmax(-1) == stage).float()).item()
 
+        k = self.cfg.dit.train_draws
         y = self.chunk_target(batch["actions"], batch["progress"]).flatten(0, 1)  # (b*T, chunk, y_dim)
-        noisy, eps, td = self.diffusion.add_noise(y)
+        noisy, eps, td = self.diffusion.add_noise(y.repeat(k, 1, 1))  # (k*b*T, chunk, y_dim): k draws per target
         cond, tokens = self.dit_condition(out.action.flatten(0, 1), logits)
-        eps_hat = self.dit(noisy.to(cond.dtype), td, cond, tokens)
-        action_loss = masked_mean(((eps_hat.float() - eps) ** 2).flatten(1).mean(1))
+        eps_hat = self.dit(noisy.to(cond.dtype), td, cond.repeat(k, 1), tokens.repeat(k, 1, 1))
+        per_draw = ((eps_hat.float() - eps) ** 2).flatten(1).mean(1).view(k, -1)  # (k, b*T)
+        action_loss = masked_mean(per_draw.mean(0))
         info["action"] = action_loss.item()
         total = w.action * action_loss + w.stage * stage_loss
 

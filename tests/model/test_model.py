@@ -209,3 +209,17 @@ def test_zero_noise_scale_samples_the_same_chunk_from_any_noise(micro_cfg, tmp_p
     model = PALM(micro_cfg.model_copy(update={"dit": micro_cfg.dit.model_copy(update={"sample_noise_scale": 0.0})}))
     save_checkpoint(model, tmp_path / "ckpt", HashTextEncoder(micro_cfg.text.dim))
     assert PALMPolicy.from_checkpoint(tmp_path / "ckpt").cfg.dit.sample_noise_scale == 0.0
+
+
+def test_train_draws_give_the_dit_k_noisy_copies_of_every_target(micro_cfg):
+    cfg = micro_cfg.model_copy(update={"dit": micro_cfg.dit.model_copy(update={"train_draws": 3})})
+    torch.manual_seed(0)
+    model = PALM(cfg)
+    batch = random_batch(cfg, b=2)
+    seen = []
+    model.dit.register_forward_hook(lambda mod, args, out: seen.append((args[0].shape[0], args[1].clone())))
+    loss, info = model.loss(batch)
+    b, t = batch["state"].shape[:2]
+    assert seen[0][0] == 3 * b * t and len(set(seen[0][1].tolist())) > 1  # k copies, each with its own timestep
+    loss.backward()
+    assert np.isfinite(info["action"]) and model.dit.final.linear.weight.grad.abs().sum() > 0  # (adaLN-Zero: only the last layer at init)
