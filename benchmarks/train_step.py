@@ -12,6 +12,11 @@ process so that the allocator setting is that process's own, and the variants in
   - both: what palm-train runs now.
 Autocast follows `bf16: auto` (fp32 on a CPU without native bf16). Prints the median per variant
 and the ratio to the baseline.
+
+    python benchmarks/train_step.py --threads 2 --histories 7,3,2,1
+
+times what palm-train runs now ("both") with each window length (`model.history`) instead, the
+ratio to the first.
 """
 
 from __future__ import annotations
@@ -25,7 +30,9 @@ import time
 VARIANTS = {"baseline": (False, False), "allocator": (True, False), "query-side": (False, True), "both": (True, True)}
 
 
-def child(keep: bool, query_side: bool, threads: int, batch: int, heads: bool, repeats: int) -> list[float]:
+def child(
+    keep: bool, query_side: bool, threads: int, batch: int, heads: bool, repeats: int, history: int | None = None
+) -> list[float]:
     import torch
 
     if keep:
@@ -43,6 +50,8 @@ def child(keep: bool, query_side: bool, threads: int, batch: int, heads: bool, r
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     cfg = preset("tiny")
+    if history:
+        cfg = cfg.model_copy(update={"history": history})
     model = PALM(cfg, with_heads=True)
     rb = random_batch(cfg, b=batch)
     t, c = cfg.history, len(cfg.cameras)
@@ -80,15 +89,20 @@ def main() -> None:
     )
     ap.add_argument("--repeats", type=int, default=3, help="timed steps per child (default 3)")
     ap.add_argument("--rounds", type=int, default=2, help="times each variant runs, interleaved (default 2)")
+    ap.add_argument("--histories", help="window lengths to compare instead of the variants, e.g. 7,3,2,1")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        keep, query_side = VARIANTS[args.child]
-        print(json.dumps(child(keep, query_side, args.threads, args.batch, args.heads, args.repeats)))
+        name, _, history = args.child.partition("@")
+        keep, query_side = VARIANTS[name]
+        print(
+            json.dumps(child(keep, query_side, args.threads, args.batch, args.heads, args.repeats, int(history or 0)))
+        )
         return
-    times: dict[str, list[float]] = {name: [] for name in VARIANTS}
+    names = [f"both@{h}" for h in args.histories.split(",")] if args.histories else list(VARIANTS)
+    times: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(args.rounds):
-        for name in VARIANTS:
+        for name in names:
             cmd = [
                 sys.executable,
                 __file__,
@@ -105,14 +119,16 @@ def main() -> None:
             times[name] += json.loads(out.strip().splitlines()[-1])
     with open("/proc/loadavg") as f:
         load = f.read().split()[:3]
-    base = sorted(times["baseline"])[len(times["baseline"]) // 2]
+    first = times[names[0]]
+    base = sorted(first)[len(first) // 2]
     print(
         f"tiny fine-tune step, {args.batch} windows, {args.threads} thread(s), heads {'on' if args.heads else 'off'}, "
         f"load average {' '.join(load)}"
     )
     for name, ts in times.items():
         med = sorted(ts)[len(ts) // 2]
-        print(f"  {name:<11} {med * 1000:8.0f} ms  {args.batch / med:6.1f} windows/s  {base / med:5.2f}x")
+        label = f"history {name.split('@')[1]}" if "@" in name else name
+        print(f"  {label:<11} {med * 1000:8.0f} ms  {args.batch / med:6.1f} windows/s  {base / med:5.2f}x")
 
 
 if __name__ == "__main__":

@@ -10,10 +10,13 @@ init_from: training/fruit-tiny-next
 model:
   history: 1
   predict_progress: false
+  dit:
+    train_draws: 4
+    sample_noise_scale: 0.0
 preset: tiny
 stage: finetune
 instruction_mode: task
-steps: 3000
+steps: 3600
 batch_size: 256
 lr: 5.0e-4
 weight_decay: 1.0e-4

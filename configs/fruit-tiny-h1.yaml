@@ -4,6 +4,8 @@
 # per window (37 against 289 windows/s in one forward+backward of 64 windows, 2 threads), and in
 # closed loop the history is the policy's own motion, which the 7-step models continue (README,
 # "the copycat finding"). The window keeps the newest position's step embedding.
+# The DiT learns from 4 noise draws per target (dit.train_draws) and samples from zero noise
+# (dit.sample_noise_scale: 0, also what the checkpoint serves with). README "The one-step window".
 # Then: palm-train policy --config configs/fruit-tiny-h1.yaml
 data: data/fruit-mixed
 out: runs/fruit-tiny-h1
@@ -11,10 +13,13 @@ cache_dir: runs/cache
 init_from: training/fruit-tiny-next
 model:
   history: 1
+  dit:
+    train_draws: 4
+    sample_noise_scale: 0.0
 preset: tiny
 stage: finetune
 instruction_mode: subtask
-steps: 3000
+steps: 3600
 batch_size: 256
 lr: 5.0e-4
 weight_decay: 1.0e-4
