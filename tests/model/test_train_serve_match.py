@@ -29,7 +29,8 @@ def _recorded_episode(cfg, ticks: int, seed: int = 0):
 def test_served_window_equals_the_training_window_across_a_subtask_switch(history):
     torch.manual_seed(0)
     cfg = micro_config(
-        history_stride=3, resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True),
+        history_stride=3,
+        resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True),
         **({"history": history} if history else {}),
     )
     model = PALM(cfg, with_heads=False).eval()
