@@ -36,6 +36,18 @@ MAX_SPIN_US = 100_000  # the longest tight poll a client may ask for (a busy cor
 _HEALTH_STATUS = {0: "UNKNOWN", 1: "SERVING", 2: "NOT_SERVING", 3: "SERVICE_UNKNOWN"}
 
 
+def _grpc_error(exc: grpc.RpcError) -> errors.PolicyError:
+    """The typed error for a failed gRPC call. This client never cancels a call itself (a slow call
+    ends as DEADLINE_EXCEEDED), so CANCELLED means the server dropped it, as a server that stops does
+    with a call that arrived as it shut down: UNAVAILABLE, which the client retries with the same seq."""
+    code = exc.code()
+    name = code.name if code else "UNKNOWN"
+    details = exc.details() or str(code)
+    if name == "CANCELLED":
+        return errors.Unavailable(f"server cancelled the call (shutting down?): {details}")
+    return errors.from_code(name, details)
+
+
 def parse_url(url: str) -> tuple[str, str, int]:
     """"grpc://host:port" or "zmq://host:port" -> (scheme, host, port)."""
     u = urlparse(url)
@@ -68,8 +80,7 @@ class GrpcClientTransport:
             try:
                 reply = getattr(self.stub, method)(request, timeout=timeout_s, metadata=metadata)
             except grpc.RpcError as exc:
-                code = exc.code()
-                raise errors.from_code(code.name if code else "UNKNOWN", exc.details() or str(code)) from None
+                raise _grpc_error(exc) from None
         return wire.to_dict(reply)
 
     def health(self, timeout_s: float | None = 2.0) -> str:
@@ -82,7 +93,7 @@ class GrpcClientTransport:
         try:
             reply = check(None, timeout=timeout_s)
         except grpc.RpcError as exc:
-            raise errors.from_code(exc.code().name, exc.details() or "") from None
+            raise _grpc_error(exc) from None
         status = reply[1] if len(reply) >= 2 and reply[0] == 0x08 else 0
         return _HEALTH_STATUS.get(status, str(status))
 
