@@ -13,6 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator,
 
 from palm_client.contract import CAMERA_NAMES, CONTROL_HZ
 
+CNN_STRIDE = 8  # the cnn_keypoints encoder's output map is 1/8 of its input side
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
@@ -26,8 +28,12 @@ def _check_heads(width: int, heads: int, where: str) -> None:
 class VisionConfig(_Strict):
     """The per-frame image encoder (frozen in serving and in the paper)."""
 
-    kind: Literal["mae_vit", "tiny_vit"] = Field("mae_vit", description="mae_vit: ViT-B/16 with MAE weights; tiny_vit: small ViT pre-trained by us with MAE")
-    image_size: PositiveInt = Field(224, description="square input resolution in pixels")
+    kind: Literal["mae_vit", "tiny_vit", "cnn_keypoints"] = Field(
+        "mae_vit",
+        description="mae_vit: ViT-B/16 with MAE weights; tiny_vit: small ViT pre-trained by us with MAE; "
+        "cnn_keypoints: a small CNN with spatial-softmax keypoints, trained end to end (not frozen)",
+    )
+    image_size: PositiveInt = Field(224, description="square input resolution in pixels (what clients send)")
     patch_size: PositiveInt = Field(16, description="ViT patch size in pixels")
     width: PositiveInt = Field(768, description="ViT hidden size")
     depth: PositiveInt = Field(12, description="ViT transformer blocks")
@@ -35,16 +41,36 @@ class VisionConfig(_Strict):
     mlp_ratio: float = Field(4.0, gt=0, description="ViT MLP hidden size / width")
     frozen: bool = Field(True, description="keep the encoder frozen (the paper does)")
     weights: str | None = Field(None, description="local path to mae_pretrain_vit_base.pth or to our tiny encoder safetensors")
+    cnn_size: PositiveInt = Field(64, description="cnn_keypoints: the side the input is area-downsampled to before the CNN")
+    cnn_channels: list[PositiveInt] = Field(
+        default_factory=lambda: [32, 64, 64, 128],
+        description="cnn_keypoints: channels of its 4 conv layers (strides 2, 2, 1, 2: an 8x downsampled map)",
+    )
+    keypoints: PositiveInt = Field(32, description="cnn_keypoints: spatial-softmax keypoints (read at 1/4 of cnn_size)")
+    random_shift: int = Field(4, ge=0, description="cnn_keypoints: random-shift augmentation in training, pixels at cnn_size")
 
     @model_validator(mode="after")
     def _check(self) -> "VisionConfig":
         _check_heads(self.width, self.heads, "vision")
-        if self.image_size % self.patch_size != 0:
+        if self.kind == "cnn_keypoints":
+            if self.frozen:
+                raise ValueError("vision.frozen: a cnn_keypoints encoder is trained end to end; set vision.frozen: false")
+            if self.cnn_size % CNN_STRIDE != 0 or self.cnn_size > self.image_size:
+                raise ValueError(f"vision.cnn_size: {self.cnn_size} must be a multiple of {CNN_STRIDE} and at most "
+                                 f"vision.image_size {self.image_size}")
+            if self.image_size % self.cnn_size != 0:
+                raise ValueError(f"vision.image_size: {self.image_size} must be a multiple of vision.cnn_size {self.cnn_size}")
+            if len(self.cnn_channels) != 4:
+                raise ValueError(f"vision.cnn_channels: expected 4 channel counts, got {self.cnn_channels}")
+        elif self.image_size % self.patch_size != 0:
             raise ValueError(f"vision.image_size: {self.image_size} is not a multiple of vision.patch_size {self.patch_size}")
         return self
 
     @property
     def grid(self) -> int:
+        """Side of the encoder's token grid: image_size / patch_size (ViT), cnn_size / 8 (CNN)."""
+        if self.kind == "cnn_keypoints":
+            return self.cnn_size // CNN_STRIDE
         return self.image_size // self.patch_size
 
     @property

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from palm.model.cnn_encoder import make_image_encoder
 from palm.model.vision import ViTEncoder
 from palm_client.contract import ENCODER_RUNTIMES
 
@@ -116,7 +117,7 @@ def export_onnx(encoder: ViTEncoder, path: Path) -> Path:
 
 
 def _fp32_copy(encoder: ViTEncoder) -> ViTEncoder:
-    copy = ViTEncoder(encoder.cfg)
+    copy = make_image_encoder(encoder.cfg)
     copy.load_state_dict({k: v.float() for k, v in encoder.state_dict().items()})
     return copy
 

@@ -26,12 +26,12 @@ from torch import nn
 from palm.config import PALMConfig
 from palm.model.affordance import AffordanceHeads
 from palm.model.backbone import GROUPS, Backbone, StepLayout, structured_attention_mask
+from palm.model.cnn_encoder import make_image_encoder
 from palm.model.diffusion import ChunkDiffusion
 from palm.model.dit import DiT
 from palm.model.layers import MLP
 from palm.model.normalizer import Normalizer
 from palm.model.resampler import PerceiverResampler
-from palm.model.vision import ViTEncoder
 
 
 @dataclass
@@ -63,7 +63,7 @@ class PALM(nn.Module):
         self.y_dim = cfg.action_dim + (1 if cfg.predict_progress else 0)
 
         # encoders ----------------------------------------------------------------------------
-        self.vision = ViTEncoder(cfg.vision)
+        self.vision = make_image_encoder(cfg.vision)
         if cfg.vision.frozen:
             self.vision.requires_grad_(False)
         self.resampler = PerceiverResampler(cfg.resampler, cfg.vision.width, cond_width=d)
@@ -270,7 +270,8 @@ class PALM(nn.Module):
             glob = self.heads.global_(group["global"])
             terms = []
             if "global_mask" in batch:
-                future = self.window_features(batch, "future_vision_feats", "future_images", steps)
+                with torch.no_grad():  # a target: a trainable encoder learns from the online frames only
+                    future = self.window_features(batch, "future_vision_feats", "future_images", steps)
                 future_patches = None if future is None else future[:, :, :, 1:].flatten(0, 1)  # (b*T', C, P, Dv)
                 terms.append(("global", w.global_, self.heads.global_.loss(glob, target("global_mask").float(), future_patches)))
             if "local_heatmap" in batch:

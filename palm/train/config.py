@@ -46,7 +46,7 @@ class TrainConfig(BaseModel):
     min_lr_ratio: float = Field(0.05, ge=0, le=1, description="cosine floor as a fraction of lr")
     grad_clip: PositiveFloat = Field(1.0, description="global gradient-norm clip")
     bf16: bool | Literal["auto"] = Field("auto", description="bf16 autocast; auto: on where the device computes bf16 natively (CPUs with AMX or AVX-512 BF16, GPUs that support it), off elsewhere (on an AVX2 CPU bf16 matmuls are emulated, ~100x slower than fp32)")
-    cache_features: bool = Field(True, description="encode every frame once with the frozen encoder and train on the cached features")
+    cache_features: bool = Field(True, description="encode every frame once with the frozen encoder and train on the cached features (a cnn_keypoints encoder: cache its 64 px input frames instead)")
     cache_dir: str | None = Field(None, description="where the frozen-feature cache and the flat training arrays live (default: out); runs on the same data can share one")
     workers: int = Field(1, ge=0, description="processes that build the flat training arrays the first time (batches are gathered in the main process, one ahead)")
     history_dropout: float = Field(0.0, ge=0, lt=1, description="share of training windows whose history is made still (every past step is the newest one, and only the newest is supervised), as at an episode's first step: the reach must then come from the frame, not from continuing the motion seen in the history")

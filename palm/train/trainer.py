@@ -41,6 +41,7 @@ from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
 from palm.train.config import TrainConfig, resolve_bf16
+from palm.train.image_cache import ImageCache
 
 STATE_FILE = "train_state.pt"
 BEST_DIR = "best"
@@ -76,10 +77,14 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     """The model rebuilt with `overrides` of its config and its weights carried over (`init_from`
     with `model.*` overrides). Only two overrides may change a weight's shape: a shorter history keeps
     the newest positions' step embeddings, the ones a full window gives its newest steps, and
-    `predict_progress: false` drops the DiT's progress channel."""
+    `predict_progress: false` drops the DiT's progress channel. A new `vision.kind` (the same token
+    shape) starts its encoder from scratch and carries everything else over."""
     cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
     new = PALM(cfg, with_heads=model.heads is not None)
     state = model.state_dict()
+    new_encoder = cfg.vision.kind != model.cfg.vision.kind  # e.g. the tiny ViT -> cnn_keypoints: it starts untrained
+    if new_encoder:
+        state = {k: v for k, v in state.items() if not k.startswith("vision.")}
     if cfg.history > model.cfg.history:
         raise ValueError(f"model.history: {cfg.history} exceeds the init_from checkpoint's {model.cfg.history}; "
                          "a longer window has step embeddings no checkpoint position trained")
@@ -96,6 +101,8 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
                              f"({tuple(value.shape)} in the init_from checkpoint, {tuple(target[key].shape)} now); "
                              "only model.history and model.predict_progress may change a weight's shape with init_from")
     missing, unexpected = new.load_state_dict(state, strict=False)
+    if new_encoder:
+        missing = [k for k in missing if not k.startswith("vision.")]
     if missing or unexpected:
         raise ValueError(f"model: the overrides {sorted(overrides)} change the model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}")
     return new
@@ -296,8 +303,11 @@ class Trainer:
         # the held-out windows of the episodes' first steps (validation's reach_cos_start)
         self.val_start_rows = self.val_rows[self.arrays.locate(self.val_rows)[1] < START_STEPS][: cfg.val_windows]
         self.text_table = torch.stack([self.text.embed(t) for t in self.arrays.texts]).float()  # (K, Dt), one per distinct instruction
-        self.features = None
-        if cfg.cache_features:
+        self.features = self.images = None
+        if cfg.cache_features and self.mcfg.vision.kind == "cnn_keypoints":  # trained end to end: cache its input frames
+            key = hashlib.sha256(json.dumps([str(Path(cfg.data).resolve()), self.mcfg.cameras]).encode()).hexdigest()[:16]
+            self.images = ImageCache(self.ds, self.mcfg.cameras, self.mcfg.vision.cnn_size, cache_dir, key, self.rank)
+        elif cfg.cache_features:
             # features computed under bf16 autocast differ from fp32 ones: their own cache (fp32 keys unchanged)
             vision = self._vision_hash()
 
@@ -369,6 +379,8 @@ class Trainer:
         }
         if self.features is not None:
             b["vision_feats"] = self.features.lookup(raw["episode"], raw["frame_index"])  # (b, T, C, 1+P, Dv)
+        elif self.images is not None:
+            b["images"] = self.images.lookup(raw["episode"], raw["frame_index"])  # (b, T, C, s, s, 3)
         else:
             b["images"] = torch.from_numpy(self._window_images(raw["episode"], raw["frame_index"]))  # (b, T, C, H, W, 3)
         if not finetune or with_heads:  # the future frame feeds the Dynamic head (finetune) or the frame head (pretrain)
@@ -377,8 +389,11 @@ class Trainer:
             for k in FINETUNE_TARGETS:
                 if with_heads or k not in EXPENSIVE_TARGETS:
                     b[k] = torch.from_numpy(np.asarray(raw[k]))
-            if self.features is not None:  # the frame at t+n of the newest step: the Global head's object-feature target
-                b["future_vision_feats"] = self.features.lookup(raw["episode"], raw["future_index"][:, -1:])  # (b, 1, C, 1+P, Dv)
+            future = raw["future_index"][:, -1:]  # the frame at t+n of the newest step: the Global head's object-feature target
+            if self.features is not None:
+                b["future_vision_feats"] = self.features.lookup(raw["episode"], future)  # (b, 1, C, 1+P, Dv)
+            elif self.images is not None:
+                b["future_images"] = self.images.lookup(raw["episode"], future)  # (b, 1, C, s, s, 3)
         return {k: v.to(self.device) for k, v in b.items()}
 
     def _window_images(self, episode: np.ndarray, frame_index: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from palm.config import ResamplerConfig
+from palm.config import ResamplerConfig, VisionConfig
 from palm.model.diffusion import ChunkDiffusion
 from palm.model.palm import PALM
 from palm.model.text import HashTextEncoder
@@ -25,13 +25,20 @@ def _recorded_episode(cfg, ticks: int, seed: int = 0):
     return images, states
 
 
-@pytest.mark.parametrize("history", [None, 1])  # the micro window, and configs/fruit-tiny-h1.yaml's one step
-def test_served_window_equals_the_training_window_across_a_subtask_switch(history):
+CNN = VisionConfig(
+    kind="cnn_keypoints", image_size=64, cnn_size=32, width=32, heads=2, frozen=False, cnn_channels=[8] * 4, keypoints=4
+)
+
+
+# the micro window; configs/fruit-tiny-h1.yaml's one step; configs/fruit-tiny-cnn.yaml's one step and keypoint CNN
+@pytest.mark.parametrize("history,vision", [(None, None), (1, None), (1, CNN)])
+def test_served_window_equals_the_training_window_across_a_subtask_switch(history, vision):
     torch.manual_seed(0)
     cfg = micro_config(
         history_stride=3,
         resampler=ResamplerConfig(width=32, depth=1, heads=2, num_latents=2, conditioned=True),
         **({"history": history} if history else {}),
+        **({"vision": vision} if vision else {}),
     )
     model = PALM(cfg, with_heads=False).eval()
     text = HashTextEncoder(cfg.text.dim)

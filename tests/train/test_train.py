@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from palm.checkpoint import load_checkpoint
+from palm.model.cnn_encoder import area_downsample
 from palm.train.config import TrainConfig, load_train_config
 from palm.train.trainer import Trainer
 from palm.testing import micro_model_for_images
@@ -238,3 +240,22 @@ def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_ove
         Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
     with pytest.raises(ValueError, match="model.history: 9 exceeds"):
         Trainer(_config(expert_dataset, tmp_path / "long", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 9}))
+
+
+def test_init_from_with_the_keypoint_cnn_trains_it_from_the_image_cache(expert_dataset, tmp_path):
+    Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
+    source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
+    cnn = {"history": 1, "vision": {"kind": "cnn_keypoints", "frozen": False, "cnn_size": 64, "cnn_channels": [8, 8, 8, 8], "keypoints": 4}}
+    tr = Trainer(_config(expert_dataset, tmp_path / "cnn", init_from=str(tmp_path / "full" / "ckpt"), model=cnn, steps=2,
+                         cache_features=True, cache_dir=str(tmp_path / "cache")))
+    torch.testing.assert_close(tr.model.dit.state_dict(), source.dit.state_dict())  # all but the encoder carried over
+    assert tr.features is None and len(list((tmp_path / "cache").glob("images-64px-*.npy"))) == 1
+    batch = tr.model_batch(tr.train_rows[:3])
+    assert batch["images"].shape == (3, 1, 2, 64, 64, 3) and batch["future_images"].shape == (3, 1, 2, 64, 64, 3)
+    frame = torch.from_numpy(np.ascontiguousarray(tr.ds.episode(0).images(tr.mcfg.cameras[0], np.array([0]))))
+    assert torch.equal(tr.images.lookup(np.array([0]), np.array([[0]]))[0, 0, 0], area_downsample(frame, 64)[0])
+    assert all(np.isfinite(h["total"]) for h in tr.fit())
+    meta = json.loads((tmp_path / "cnn" / "ckpt" / "config.json").read_text())
+    assert meta["encoders"]["vision"]["kind"] == "trainable" and meta["config"]["vision"]["kind"] == "cnn_keypoints"
+    served, _ = load_checkpoint(tmp_path / "cnn" / "ckpt")
+    torch.testing.assert_close(served.vision.state_dict(), tr.model.vision.state_dict())
