@@ -24,7 +24,7 @@ model:
 preset: tiny
 stage: finetune
 instruction_mode: subtask
-steps: 2400
+steps: 1800
 batch_size: 256
 lr: 5.0e-4
 weight_decay: 1.0e-4

@@ -77,12 +77,53 @@ def set_dotted(tree: dict, key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
+MAX_EXTENDS = 8  # the longest chain of `extends:` a config file may have
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """`over`'s keys on top of `base`'s, nested dicts merged key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_config_tree(path: str | Path) -> dict[str, Any]:
+    """A YAML/JSON config file as a dict. `extends: OTHER` (a path relative to this file) reads OTHER
+    first and puts this file's keys on top of it (nested dicts merged), so a variant states only what
+    it changes."""
+    chain: list[Path] = []
+    trees: list[dict[str, Any]] = []
+    current: Path | None = Path(path)
+    while current is not None:
+        current = current.resolve()
+        if current in chain:
+            raise ValueError(f"extends: {current} extends itself (via {' -> '.join(str(c) for c in chain)})")
+        if len(chain) == MAX_EXTENDS:
+            raise ValueError(f"extends: more than {MAX_EXTENDS} files in the chain from {path}")
+        if not current.is_file():
+            where = f" (extended by {chain[-1]})" if chain else ""
+            raise FileNotFoundError(f"config: no file at {current}{where}")
+        text = current.read_text()
+        tree = json.loads(text) if current.suffix == ".json" else (yaml.safe_load(text) or {})
+        if not isinstance(tree, dict):
+            raise ValueError(f"config: {current} is not a mapping of keys to values")
+        parent = tree.pop("extends", None)
+        if parent is not None and not isinstance(parent, str):
+            raise ValueError(f"extends: expected a path to another config file in {current}, got {parent!r}")
+        chain.append(current)
+        trees.append(tree)
+        current = current.parent / parent if parent else None
+    merged: dict[str, Any] = {}
+    for tree in reversed(trees):  # the base first, each variant on top
+        merged = deep_merge(merged, tree)
+    return merged
+
+
 def load_train_config(path: str | None, overrides: list[str]) -> TrainConfig:
-    """Read YAML/JSON, apply `a.b=value` overrides (values parsed as YAML), validate."""
-    tree: dict[str, Any] = {}
-    if path:
-        text = Path(path).read_text()
-        tree = json.loads(text) if path.endswith(".json") else (yaml.safe_load(text) or {})
+    """Read YAML/JSON (with `extends:`, see `read_config_tree`), apply `a.b=value` overrides (values
+    parsed as YAML), validate."""
+    tree: dict[str, Any] = read_config_tree(path) if path else {}
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r}: expected key=value, e.g. steps=500 or model.backbone.depth=2")

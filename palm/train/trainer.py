@@ -40,7 +40,7 @@ from palm.data.labels import miss_rows
 from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
-from palm.train.config import TrainConfig, resolve_bf16
+from palm.train.config import TrainConfig, deep_merge, resolve_bf16
 from palm.train.image_cache import ImageCache
 
 STATE_FILE = "train_state.pt"
@@ -48,13 +48,6 @@ BEST_DIR = "best"
 FINETUNE_TARGETS = ("global_mask", "local_heatmap", "spatial_points", "spatial_valid", "dynamic_mask")
 EXPENSIVE_TARGETS = ("local_heatmap", "dynamic_mask")  # the transformer heads: every `heads_every`-th step
 MAX_POINTS = 8  # spatial placement points per camera in a batch
-
-
-def deep_merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def model_config(cfg: TrainConfig) -> PALMConfig:

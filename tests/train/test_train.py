@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -30,6 +32,28 @@ def test_config_file_and_overrides(tmp_path):
         load_train_config(str(path), ["steps"])
     with pytest.raises(ValueError, match="stepz"):
         load_train_config(str(path), ["stepz=3"])
+
+
+def test_a_config_extends_another_and_states_only_what_it_changes(tmp_path):
+    (tmp_path / "base.yaml").write_text("data: /data/x\nsteps: 10\nmodel:\n  history: 1\n  dit:\n    train_draws: 4\n")
+    (tmp_path / "variants").mkdir()
+    (tmp_path / "variants" / "ablation.yaml").write_text(
+        "extends: ../base.yaml\nmodel:\n  predict_progress: false\n  dit:\n    train_draws: 2\ninstruction_mode: task\n")
+    cfg = load_train_config(str(tmp_path / "variants" / "ablation.yaml"), ["steps=20"])
+    assert cfg.data == "/data/x" and cfg.steps == 20 and cfg.instruction_mode == "task"
+    assert cfg.model == {"history": 1, "dit": {"train_draws": 2}, "predict_progress": False}
+    (tmp_path / "loop.yaml").write_text("extends: loop.yaml\nsteps: 3\n")
+    with pytest.raises(ValueError, match="extends itself"):
+        load_train_config(str(tmp_path / "loop.yaml"), [])
+    (tmp_path / "orphan.yaml").write_text("extends: missing.yaml\n")
+    with pytest.raises(FileNotFoundError, match="missing.yaml .extended by"):
+        load_train_config(str(tmp_path / "orphan.yaml"), [])
+    # the shipped variants: the ablation is its recipe's config with the progress channel off
+    repo = Path(__file__).resolve().parents[2] / "configs"
+    for variant, recipe in (("fruit-tiny-h1-no-progress", "fruit-tiny-h1"), ("fruit-tiny-cnn-no-progress", "fruit-tiny-cnn")):
+        a, b = load_train_config(str(repo / f"{variant}.yaml"), []), load_train_config(str(repo / f"{recipe}.yaml"), [])
+        assert a.model == {**b.model, "predict_progress": False} and a.instruction_mode == "task"
+        assert a.model_dump(exclude={"model", "out", "instruction_mode"}) == b.model_dump(exclude={"model", "out", "instruction_mode"})
 
 
 def test_finetune_and_pretrain_steps_write_a_checkpoint(expert_dataset, tmp_path):
