@@ -17,9 +17,12 @@ on stderr and exit status 2. The pieces, shared by every CLI (torch-free):
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from palm_client import errors
@@ -125,6 +128,25 @@ def lower_choice(choices: tuple[str, ...]) -> Callable[[str], str]:
         return text.lower()
 
     return parse
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Inside, SIGTERM raises KeyboardInterrupt in the main thread, as Ctrl-C does: a command that
+    started children (a palm-serve, a worker pool) stops them in its `finally` blocks instead of
+    dying with them still running. Outside the main thread it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def run_cli(prog: str, main: Callable[[list[str] | None], Any], argv: list[str] | None = None) -> int:

@@ -36,7 +36,7 @@ from palm.eval.served_model import add_served_model_args, check_served_model, se
 from palm.sim.perturb import SPEC_HELP, Perturbation, parse_perturbations
 from palm_client.contract import IMAGE_SIZE
 from palm_client.security import add_connection_args, connect_from_args, security_from_args
-from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
+from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli, sigterm_as_interrupt
 
 PROG = "palm-eval"
 EPILOG = """\
@@ -285,7 +285,8 @@ def _main(argv: list[str] | None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(PROG, _main, argv)
+    with sigterm_as_interrupt():  # SIGTERM stops the palm-serve it started, as Ctrl-C does
+        return run_cli(PROG, _main, argv)
 
 
 if __name__ == "__main__":

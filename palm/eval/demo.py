@@ -17,7 +17,7 @@ from pathlib import Path
 from palm.eval import sim_cli
 from palm.eval.served_model import add_served_model_args, check_served_model, served_model_args
 from palm_client.serve_process import ServeProcess
-from palm_client.usage import ArgumentParser, at_least, run_cli
+from palm_client.usage import ArgumentParser, at_least, run_cli, sigterm_as_interrupt
 
 PROG = "palm-demo"
 
@@ -86,7 +86,8 @@ def demo(argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(PROG, demo, argv)
+    with sigterm_as_interrupt():  # SIGTERM stops the palm-serve it started, as Ctrl-C does
+        return run_cli(PROG, demo, argv)
 
 
 if __name__ == "__main__":
