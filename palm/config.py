@@ -7,13 +7,15 @@ names the field.
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
 
 from palm_client.contract import CAMERA_NAMES, CONTROL_HZ
 
-CNN_STRIDE = 8  # the cnn_keypoints encoder's output map is 1/8 of its input side
+CNN_STRIDES = (2, 2, 1, 2)  # the cnn_keypoints encoder's 4 conv layers; the keypoints read the map after the third
+CNN_STRIDE = math.prod(CNN_STRIDES)  # its output map is 1/8 of its input side
 
 
 class _Strict(BaseModel):

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from palm.config import CNN_STRIDE, VisionConfig
+from palm.config import CNN_STRIDES, VisionConfig
 from palm.model.layers import sincos_2d
 from palm.model.vision import ViTEncoder
 
@@ -73,10 +73,10 @@ class KeypointCNN(nn.Module):
         super().__init__()
         self.cfg = cfg
         c1, c2, c3, c4 = cfg.cnn_channels
+        s1, s2, s3, s4 = CNN_STRIDES
         # 64 -> 32 -> 16 -> 16 (the keypoints read this map) -> 8 (the patch tokens)
-        self.stem = nn.Sequential(_conv(3, c1, 2), _conv(c1, c2, 2), _conv(c2, c3, 1))
-        self.down = _conv(c3, c4, 2)
-        assert 2 * 2 * 1 * 2 == CNN_STRIDE
+        self.stem = nn.Sequential(_conv(3, c1, s1), _conv(c1, c2, s2), _conv(c2, c3, s3))
+        self.down = _conv(c3, c4, s4)
         self.keypoint_maps = nn.Conv2d(c3, cfg.keypoints, 1)
         self.log_temperature = nn.Parameter(torch.zeros(()))
         self.keypoint_embed = nn.Sequential(

@@ -20,23 +20,19 @@ from tqdm import tqdm
 from palm.data.arrays import build_once
 from palm.data.format import EpisodeDataset
 from palm.model.cnn_encoder import area_downsample
+from palm.train.frame_store import episode_offsets, open_frame_store, read_rows
 
 
 class ImageCache:
     def __init__(self, ds: EpisodeDataset, cameras: list[str], size: int, directory: Path, key: str, rank: int = 0):
         directory.mkdir(parents=True, exist_ok=True)
-        self.offsets = np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64)
+        self.offsets = episode_offsets(ds)
         path = directory / f"images-{size}px-{key}.npy"
         if rank == 0:  # once, by one process
             build_once(path, lambda: self._build(ds, cameras, size, path))
         if dist.is_initialized():
             dist.barrier()
-        self.store = np.load(path, mmap_mode="r")
-        if self.store.shape[0] != self.offsets[-1]:
-            raise ValueError(
-                f"{path}: the image cache holds {self.store.shape[0]} frames but {ds.root} has "
-                f"{self.offsets[-1]}: the dataset changed since it was cached; delete the file to rebuild it"
-            )
+        self.store = open_frame_store(path, self.offsets, ds, "image cache")
 
     def _build(self, ds: EpisodeDataset, cameras: list[str], size: int, path: Path) -> None:
         tmp = path.with_suffix(".partial.npy")
@@ -56,8 +52,4 @@ class ImageCache:
 
     def lookup(self, episode: np.ndarray, frame_index: np.ndarray) -> torch.Tensor:
         """episode (b,), frame_index (b, T) -> uint8 frames (b, T, C, s, s, 3)."""
-        rows = (np.asarray(self.offsets)[np.asarray(episode)][:, None] + np.asarray(frame_index)).reshape(-1)
-        order = np.argsort(rows, kind="stable")  # read the memmap in file order, then put rows back
-        frames = np.empty((len(rows), *self.store.shape[1:]), np.uint8)
-        frames[order] = self.store[rows[order]]
-        return torch.from_numpy(frames).view(*np.shape(frame_index), *self.store.shape[1:])
+        return read_rows(self.store, self.offsets, episode, frame_index, np.uint8)

@@ -41,6 +41,7 @@ from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
 from palm.train.config import TrainConfig, deep_merge, resolve_bf16
+from palm.train.frame_store import episode_offsets, open_frame_store, read_rows
 from palm.train.image_cache import ImageCache
 
 STATE_FILE = "train_state.pt"
@@ -140,7 +141,7 @@ class FeatureCache:
         """`source_key(root)`: the cache key of another dataset; a merged dataset (palm.data.merge)
         copies its episodes' features from its sources' caches in `directory` where they exist."""
         directory.mkdir(parents=True, exist_ok=True)
-        self.offsets = np.concatenate([[0], np.cumsum(ds.lengths)]).astype(np.int64)
+        self.offsets = episode_offsets(ds)
         c, n, d = len(cameras), model.cfg.vision.num_patches + 1, model.cfg.vision.width
         path = directory / f"features-{key}.npy"
         if rank == 0:  # once, by one process, even when two runs share the cache
@@ -148,10 +149,7 @@ class FeatureCache:
             build_once(path, lambda: self._build(model, ds, cameras, path, (c, n, d), bf16, sources))
         if dist.is_initialized():
             dist.barrier()
-        self.store = np.load(path, mmap_mode="r")
-        if self.store.shape[0] != self.offsets[-1]:  # the key names the dataset's path, not its contents
-            raise ValueError(f"{path}: the feature cache holds {self.store.shape[0]} frames but {ds.root} has "
-                             f"{self.offsets[-1]}: the dataset changed since it was cached; delete the file to rebuild it")
+        self.store = open_frame_store(path, self.offsets, ds, "feature cache")
 
     @staticmethod
     def _source_caches(ds: EpisodeDataset, directory: Path, source_key: Callable[[str], str],
@@ -163,11 +161,10 @@ class FeatureCache:
             if not path.is_file():
                 continue
             try:
-                lengths = EpisodeDataset(root).lengths
+                offsets = episode_offsets(EpisodeDataset(root))
             except (FileNotFoundError, ValueError):
                 continue
             store = np.load(path, mmap_mode="r")
-            offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
             if store.shape == (offsets[-1], *shape):
                 found[root] = (store, offsets)
         return found
@@ -203,11 +200,7 @@ class FeatureCache:
 
     def lookup(self, episode: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
         """episode (b,), frame_index (b, T) -> features (b, T, C, 1 + P, Dv) float32."""
-        rows = (np.asarray(self.offsets)[np.asarray(episode)][:, None] + np.asarray(frame_index)).reshape(-1)
-        order = np.argsort(rows, kind="stable")  # read the memmap in file order, then put rows back
-        feats = np.empty((len(rows), *self.store.shape[1:]), np.float32)
-        feats[order] = self.store[rows[order]]
-        return torch.from_numpy(feats).view(*np.shape(frame_index), *self.store.shape[1:])
+        return read_rows(self.store, self.offsets, episode, frame_index, np.float32)
 
 
 class StopRequest:
