@@ -193,6 +193,9 @@ class PALMConfig(_Strict):
     chunk: PositiveInt = Field(3, description="n: action steps predicted per call; affordances are predicted at t+n")
     action_dim: PositiveInt = Field(7, description="6-D end-effector delta + gripper")
     pose_dim: PositiveInt = Field(6, description="end-effector pose (xyz + roll pitch yaw) in the state")
+    hidden_pose: list[int] = Field(default_factory=list, description="pose entries the policy does not see (0 x, 1 y, 2 z, 3-5 roll pitch yaw), "
+                                   "held at the dataset mean in training and serving: [0, 1] makes the reach direction come from the images "
+                                   "(along a straight reach, the tool's xy from the start pose gives the direction: a copycat shortcut)")
     max_stages: PositiveInt = Field(8, description="stage head classes: the most subtasks one instruction may have")
     control_hz: float = Field(CONTROL_HZ, gt=0, description="control rate the policy was trained at")
     predict_progress: bool = Field(True, description="the DiT also predicts one progress value per step (False: the paper's 'no progress' ablation)")
@@ -217,6 +220,9 @@ class PALMConfig(_Strict):
     def _check(self) -> "PALMConfig":
         if self.pose_dim >= self.action_dim:
             raise ValueError(f"pose_dim: {self.pose_dim} must be smaller than action_dim {self.action_dim} (the last action entry is the gripper)")
+        bad = [i for i in self.hidden_pose if not 0 <= i < self.pose_dim]
+        if bad or len(set(self.hidden_pose)) != len(self.hidden_pose):
+            raise ValueError(f"hidden_pose: expected distinct pose indices in [0, {self.pose_dim}), got {self.hidden_pose}")
         if self.history_stride > self.chunk:
             raise ValueError(f"history_stride: {self.history_stride} exceeds chunk {self.chunk}: the client would run out of actions between Acts")
         if self.affordance.map_size % self.vision.grid != 0:

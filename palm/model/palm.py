@@ -131,8 +131,11 @@ class PALM(nn.Module):
         return view.reshape(*lead, c * view.shape[2], view.shape[3])
 
     def state_token(self, state: torch.Tensor) -> torch.Tensor:
-        """(..., 7) -> (..., D): normalized pose Linear | one-hot gripper Linear, concatenated, MLP."""
+        """(..., 7) -> (..., D): normalized pose Linear | one-hot gripper Linear, concatenated, MLP.
+        The `hidden_pose` entries are held at 0 (the dataset mean) whatever the state says."""
         pose = self.normalizer.normalize_pose(state[..., : self.cfg.pose_dim])
+        if self.cfg.hidden_pose:
+            pose = pose.index_fill(-1, torch.tensor(self.cfg.hidden_pose, device=pose.device), 0.0)
         grip = F.one_hot((state[..., self.cfg.pose_dim] > 0.5).long(), 2).to(pose.dtype)
         return self.state_mlp(torch.cat([self.pose_proj(pose), self.gripper_proj(grip)], dim=-1))
 

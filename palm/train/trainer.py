@@ -437,7 +437,8 @@ class Trainer:
         expert moves); gripper_acc: open/closed agreement of every chunk step; progress_mae and
         stage_acc at the newest step. reach_cos_start: reach_cos on the windows of the episodes'
         first `START_STEPS` steps, the first reach, where no motion is in the history to continue
-        (what the closed loop starts from). The DiT samples from fixed noise, as the server would.
+        (what the closed loop starts from); reach_cos_first: on the very first step, the one only the
+        images can answer (a policy that reads the reach direction off the state fails it). The DiT samples from fixed noise, as the server would.
         """
         n = min(self.cfg.val_windows, len(self.val_rows))
         rows = self.val_rows[np.linspace(0, len(self.val_rows) - 1, n).astype(np.int64)]
@@ -455,6 +456,9 @@ class Trainer:
         if len(self.val_start_rows):
             pred, batch = self._predict(self.val_start_rows)
             figures["reach_cos_start"] = reach_cosine(pred["actions"].float(), batch["actions"][:, -1].float())
+            first = self.arrays.locate(self.val_start_rows)[1] == 0
+            if first.any():
+                figures["reach_cos_first"] = reach_cosine(pred["actions"][first].float(), batch["actions"][first, -1].float())
         return figures
 
     def _predict(self, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:

@@ -223,3 +223,37 @@ def test_train_draws_give_the_dit_k_noisy_copies_of_every_target(micro_cfg):
     assert seen[0][0] == 3 * b * t and len(set(seen[0][1].tolist())) > 1  # k copies, each with its own timestep
     loss.backward()
     assert np.isfinite(info["action"]) and model.dit.final.linear.weight.grad.abs().sum() > 0  # (adaLN-Zero: only the last layer at init)
+
+
+def test_hidden_pose_entries_do_not_reach_the_policy_and_survive_a_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    model = PALM(micro_config(hidden_pose=[0, 1]))
+    model.normalizer.fit(torch.randn(50, 7), torch.randn(50, 6))
+    save_checkpoint(model, tmp_path / "ckpt", HashTextEncoder(16))
+    policy = PALMPolicy.from_checkpoint(tmp_path / "ckpt")
+    assert policy.model.cfg.hidden_pose == [0, 1]
+    rng = np.random.default_rng(0)
+    images, state = random_obs(policy.model.cfg, rng)
+
+    def chunk(moved: int) -> np.ndarray:
+        s = state.copy()
+        s[moved] += 0.3
+        ep = policy.new_episode("x", 1)
+        return policy.step(ep, images, s).actions
+
+    ep = policy.new_episode("x", 1)
+    plain = policy.step(ep, images, state).actions
+    np.testing.assert_array_equal(chunk(0), plain)  # x and y are not seen
+    np.testing.assert_array_equal(chunk(1), plain)
+    token = policy.model.state_token
+    base = torch.from_numpy(state)
+    for moved, seen in ((0, False), (1, False), (2, True), (5, True)):
+        s = base.clone()
+        s[moved] += 0.3
+        assert torch.equal(token(s), token(base)) != seen, moved  # z and the angles are seen
+
+
+@pytest.mark.parametrize("hidden", [[6], [-1], [0, 0]])
+def test_hidden_pose_refuses_entries_outside_the_pose(hidden):
+    with pytest.raises(ValueError, match=r"hidden_pose: expected distinct pose indices in \[0, 6\)"):
+        micro_config(hidden_pose=hidden)

@@ -244,7 +244,8 @@ def test_history_dropout_makes_the_history_still_and_validation_reports_the_firs
         assert torch.equal(still[k][0, -1], plain[k][0, -1]), k
     assert T > 1 and torch.equal(still["actions"], plain["actions"])
     figures = tr.validate()
-    assert -1 <= figures["reach_cos_start"] <= 1 and np.isfinite(tr.fit()[0]["total"])
+    assert -1 <= figures["reach_cos_start"] <= 1 and -1 <= figures["reach_cos_first"] <= 1
+    assert np.isfinite(tr.fit()[0]["total"])
 
 
 def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
