@@ -34,7 +34,7 @@ import numpy as np
 
 from palm_client import PolicyClient, errors
 from palm_client.serve_process import ServeProcess, free_port
-from palm_client.usage import ArgumentParser, run_cli
+from palm_client.usage import ArgumentParser, run_cli, sigterm_as_interrupt
 
 PROG = "palm-stress"
 HOST = "127.0.0.1"  # loopback only, by construction
@@ -425,53 +425,58 @@ def run(opts) -> dict:
     )
     tally = Tally()
     stop = threading.Event()
-    life.start()
-    resets = reset_burst(life, opts.resets, opts.timeout_s) if opts.resets else None
-    memory = [{"t_s": 0.0, "requests": 0, "rss_mb": life.rss_mb(), "server_life": life.lives}]
-    threads = [
-        threading.Thread(target=Driver(k, "grpc" if k % 2 == 0 else "zmq", life, tally, opts, stop).run, daemon=True)
-        for k in range(opts.episodes)
-    ]
-    threads += [
-        threading.Thread(target=garbage, args=(life, tally, opts, stop), daemon=True),
-        threading.Thread(target=churn, args=(life, tally, opts, stop), daemon=True),
-    ]
-    t0 = time.monotonic()
-    for t in threads:
-        t.start()
-    next_restart = t0 + opts.restart_every_s if opts.restart_every_s > 0 else float("inf")
-    next_sample = t0 + opts.sample_s
-    while time.monotonic() - t0 < opts.duration_s and tally.counts["requests"] < opts.max_requests:
-        time.sleep(0.2)
-        now = time.monotonic()
-        if now >= next_sample:
-            memory.append(
-                {
-                    "t_s": round(now - t0, 1),
-                    "requests": tally.counts["requests"],
-                    "rss_mb": life.rss_mb(),
-                    "server_life": life.lives,
-                }
+    try:  # the server stops whatever ends the run (an error, Ctrl-C, SIGTERM)
+        life.start()
+        resets = reset_burst(life, opts.resets, opts.timeout_s) if opts.resets else None
+        memory = [{"t_s": 0.0, "requests": 0, "rss_mb": life.rss_mb(), "server_life": life.lives}]
+        threads = [
+            threading.Thread(
+                target=Driver(k, "grpc" if k % 2 == 0 else "zmq", life, tally, opts, stop).run, daemon=True
             )
-            next_sample = now + opts.sample_s
-        if now >= next_restart:
-            life.restart()
-            tally.add("server_restarts")
-            next_restart = time.monotonic() + opts.restart_every_s
-    memory.append(
-        {
-            "t_s": round(time.monotonic() - t0, 1),
-            "requests": tally.counts["requests"],
-            "rss_mb": life.rss_mb(),
-            "server_life": life.lives,
-        }
-    )
-    stop.set()
-    life.up.set()
-    for t in threads:
-        t.join(opts.timeout_s + opts.ttl_s + 5)
-    wall = time.monotonic() - t0
-    life.close()
+            for k in range(opts.episodes)
+        ]
+        threads += [
+            threading.Thread(target=garbage, args=(life, tally, opts, stop), daemon=True),
+            threading.Thread(target=churn, args=(life, tally, opts, stop), daemon=True),
+        ]
+        t0 = time.monotonic()
+        for t in threads:
+            t.start()
+        next_restart = t0 + opts.restart_every_s if opts.restart_every_s > 0 else float("inf")
+        next_sample = t0 + opts.sample_s
+        while time.monotonic() - t0 < opts.duration_s and tally.counts["requests"] < opts.max_requests:
+            time.sleep(0.2)
+            now = time.monotonic()
+            if now >= next_sample:
+                memory.append(
+                    {
+                        "t_s": round(now - t0, 1),
+                        "requests": tally.counts["requests"],
+                        "rss_mb": life.rss_mb(),
+                        "server_life": life.lives,
+                    }
+                )
+                next_sample = now + opts.sample_s
+            if now >= next_restart:
+                life.restart()
+                tally.add("server_restarts")
+                next_restart = time.monotonic() + opts.restart_every_s
+        memory.append(
+            {
+                "t_s": round(time.monotonic() - t0, 1),
+                "requests": tally.counts["requests"],
+                "rss_mb": life.rss_mb(),
+                "server_life": life.lives,
+            }
+        )
+        stop.set()
+        life.up.set()
+        for t in threads:
+            t.join(opts.timeout_s + opts.ttl_s + 5)
+        wall = time.monotonic() - t0
+    finally:
+        stop.set()
+        life.close()
     lat = np.asarray(tally.latency_ms) if tally.latency_ms else np.zeros(1)
     c = tally.counts
     return {
@@ -536,7 +541,8 @@ def main_args(argv: list[str] | None = None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_cli(PROG, main_args, argv)
+    with sigterm_as_interrupt():  # SIGTERM stops the palm-serve it started, as Ctrl-C does
+        return run_cli(PROG, main_args, argv)
 
 
 if __name__ == "__main__":

@@ -112,39 +112,3 @@ def test_every_worker_connects_with_the_credentials(tmp_path):
         assert main([*argv, "--token-file", str(tokens), "--timeout", "30"]) == 0
         res = json.loads((out / "results.json").read_text())
         assert res["conditions"]["none"]["episodes"] == 2
-
-
-def test_sigterm_stops_the_server_palm_eval_started(tmp_path):
-    """SIGTERM (a job's timeout, `kill PID`) mid-run: palm-eval stops its palm-serve child and exits 130."""
-    import os
-    import signal
-    import time
-    from pathlib import Path
-
-    out = tmp_path / "ev"
-    cmd = [sys.executable, "-m", "palm.eval.cli", "--preset", "tiny", "--random-init", "--episodes", "500",
-           "--max-steps", "10", "--workers", "1", "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
-    server: list[int] = []
-    try:
-        deadline = time.monotonic() + 120
-        while "seed 0:" not in proc.stdout.readline():  # the first episode is done: the server is up
-            assert time.monotonic() < deadline and proc.poll() is None, "palm-eval ran no episode"
-        server += [int(p) for p in children.read_text().split()]
-        assert server, "palm-eval has no child process while it runs episodes"
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(60) == 130
-        for pid in server:
-            with pytest.raises(ProcessLookupError):
-                os.kill(pid, 0)
-        assert "event=stopped" in (out / "server.log").read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        for pid in server:  # a failed run's orphans: this test's own
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass

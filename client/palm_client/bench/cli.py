@@ -22,7 +22,7 @@ from palm_client.contract import ENCODER_RUNTIMES, SERVING_DTYPES
 from palm_client.cores import model_threads, usable_cores
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client.security import add_connection_args, security_from_args
-from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli
+from palm_client.usage import ArgumentParser, UsageError, at_least, lower_choice, run_cli, sigterm_as_interrupt
 
 MODES = ("inproc", "grpc", "zmq", "openpi", "pool", "front")
 # opt-in: the same round trips against a second palm-serve with tokens + TLS (gRPC) / tokens + CURVE (ZeroMQ)
@@ -223,7 +223,8 @@ def _run_inproc(args, threads: int, with_runs: bool) -> tuple[dict | None, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_cli("palm-bench", bench, argv)
+    with sigterm_as_interrupt():  # SIGTERM stops the palm-serve and echo children it started, as Ctrl-C does
+        return run_cli("palm-bench", bench, argv)
 
 
 def bench(argv: list[str] | None = None) -> int:
