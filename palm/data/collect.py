@@ -148,12 +148,15 @@ def subtask_anchors(keyframes: list[dict], ends: list[int]) -> list[list[tuple[i
 
 
 def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True,
-            miss_rate: float = 0.0) -> Episode | None:
-    """One expert episode with labels, or None when the expert fails within the step budget."""
-    from palm.sim.expert import ScriptedExpert
+            miss_rate: float = 0.0, detour_rate: float = 0.0) -> Episode | None:
+    """One expert episode with labels, or None when the expert fails within the step budget.
+    With `detour_rate` > 0 some free-space steps are detours (`palm.sim.expert.Detours`): the arm is
+    driven off the expert's path while the recorded action stays the expert's way back."""
+    from palm.sim.expert import Detours, ScriptedExpert
 
     obs, info = env.reset(seed=seed, options={"variant": variant})
     expert = ScriptedExpert(env, seed, miss_rate)
+    detours = Detours(expert, detour_rate)
     cams = list(obs["images"])
     images: dict[str, list[np.ndarray]] = {c: [] for c in cams}
     states, actions, frames, sub_index = [], [], [], []
@@ -174,8 +177,8 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
             actions.append(np.concatenate([np.zeros(6, np.float32), last[6:]]))
             break
         a = np.asarray(expert.act(), np.float32)
-        actions.append(a)
-        obs, _, terminated, truncated, info = env.step(a)
+        actions.append(a)  # the expert's action, also on a detour's steps
+        obs, _, terminated, truncated, info = env.step(detours.executed(a))
         if truncated and not terminated:
             return None
         done = terminated
@@ -208,7 +211,7 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
         tracks={c: (ann["tracks"][j], ann["visible"][j]) for j, c in enumerate(cams)} if store_tracks else {},
         seed=seed,
         variant={"name": variant, "assignment": [list(p) for p in variant_obj.assignment], "subtask_kinds": kinds},
-        info={"subtasks_completed": len(ends), "expert_keyframes": expert.keyframes},
+        info={"subtasks_completed": len(ends), "expert_keyframes": expert.keyframes, "detour_steps": detours.steps},
     )
 
 
@@ -234,7 +237,8 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
     t0 = time.perf_counter()
     seed = _JOB["seed"] + slot
     variant = pick_variant(_JOB["variant"], seed)
-    ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"], _JOB["miss_rate"])
+    ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"], _JOB["miss_rate"],
+                 _JOB["detour_rate"])
     if ep is None:
         return slot, None, _ENV.step_count, time.perf_counter() - t0
     entry = write_episode(_JOB["out"], ep, slot, _JOB["compression"])
@@ -245,7 +249,7 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
 
 def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, variant: str = "paper", image_size: int = 128,
             max_steps: int = 400, compression: str = "gzip", store_tracks: bool = True, max_rounds: int = 4,
-            progress_bar: bool = True, miss_rate: float = 0.0) -> dict[str, Any]:
+            progress_bar: bool = True, miss_rate: float = 0.0, detour_rate: float = 0.0) -> dict[str, Any]:
     """Collect `episodes` successful expert episodes into `out`; returns the throughput summary."""
     from tqdm import tqdm
 
@@ -256,10 +260,12 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     pick_variant(variant, seed)  # validate before starting workers
     if not 0.0 <= miss_rate <= 1.0:
         raise ValueError(f"--miss-rate: expected a probability in [0, 1], got {miss_rate}")
+    if not 0.0 <= detour_rate <= 1.0:
+        raise ValueError(f"--detour-rate: expected a probability in [0, 1], got {detour_rate}")
     params = LabelParams.for_image_size(image_size)
     job = {"out": str(out), "seed": seed, "variant": variant, "image_size": image_size, "max_steps": max_steps,
            "compression": compression, "store_tracks": store_tracks, "label_params": asdict(params),
-           "miss_rate": miss_rate}
+           "miss_rate": miss_rate, "detour_rate": detour_rate}
     entries: list[dict[str, Any]] = []
     failed: list[int] = []
     steps = 0
@@ -309,7 +315,7 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
         "created_by": "palm-collect", "cameras": list(CAMERAS), "image_size": image_size, "control_hz": CONTROL_HZ,
         "collection": {"seed": seed, "variant": variant, "max_steps": max_steps, "compression": compression,
                        "label_params": asdict(params), "progress_anchors": PROGRESS_ANCHORS, "miss_rate": miss_rate,
-                       "miss_progress": MISS_PROGRESS, **summary},
+                       "detour_rate": detour_rate, "miss_progress": MISS_PROGRESS, **summary},
     }
     write_index(out, entries, meta)
     return summary
@@ -342,11 +348,15 @@ def _main(argv: list[str] | None) -> int:
                    help="recovery demonstrations: the probability that a pick's first attempt is aimed beside the fruit, "
                    "closes on nothing and is retried (progress falls back; the trainer does not imitate the miss itself). "
                    "Default 0")
+    p.add_argument("--detour-rate", type=float, default=0.0,
+                   help="corrective demonstrations: the probability per free-space step that the arm is driven off the "
+                   "expert's path for 2-6 steps while the recorded action stays the expert's way back (default 0)")
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar (logs)")
     a = p.parse_args(argv)
     try:
         s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression,
-                    not a.no_tracks, progress_bar=not a.no_progress_bar, miss_rate=a.miss_rate)
+                    not a.no_tracks, progress_bar=not a.no_progress_bar, miss_rate=a.miss_rate,
+                    detour_rate=a.detour_rate)
     except FileExistsError as exc:  # its message names the file and says what to do
         raise UsageError("--out", str(exc)[:400]) from None
     except ValueError as exc:

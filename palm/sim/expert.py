@@ -26,6 +26,8 @@ from palm.sim.scene import CONTAINER_BY_NAME, FRUIT_BY_NAME
 from palm.sim.task import is_grasped
 from palm_client.contract import EXPERT_SEED_OFFSET
 
+DETOUR_STEPS = (2, 7)  # control steps a detour lasts: [low, high)
+DETOUR_PHASES = ("approach", "transit")  # free-space motion at hover height, the gripper's state fixed
 REACHED = 0.006  # metres
 YAW_REACHED = 0.06  # radians
 MISS_DISTANCE = (0.035, 0.06)  # metres between the fruit and a deliberate miss's grasp point
@@ -62,6 +64,11 @@ class ScriptedExpert:
         # its own stream: the demonstrations' other random draws are the same with or without misses
         self._miss_rng = np.random.default_rng([self.seed + EXPERT_SEED_OFFSET, 1])
         self._miss = None  # (2,) xy offset of the current attempt's deliberate miss, or None
+
+    @property
+    def phase(self) -> str:
+        """approach, descend, close, lift (a pick), transit, lower, release, retract (a place)."""
+        return self._phase
 
     # ------------------------------------------------------------------ helpers
 
@@ -207,6 +214,38 @@ class ScriptedExpert:
             if self._stuck > 15:  # the fruit missed the container: pick it again
                 self._new_subtask()
         return self._action(dpos, 0.0, False)
+
+
+class Detours:
+    """Corrective demonstrations (DART-style): during the expert's free-space motion a detour begins
+    with probability `rate` per step and, for `DETOUR_STEPS` steps, the arm is driven sideways in a
+    random horizontal direction at the expert's speed instead of by the expert. The recorded action
+    stays the expert's own, which points back to its goal from wherever the detour took the arm:
+    the states a policy drifts into, labelled with the way back.
+
+    executed = detours.executed(action) after every `expert.act()`; `detours.steps` counts the
+    steps that were not the expert's."""
+
+    def __init__(self, expert: "ScriptedExpert", rate: float):
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"--detour-rate: expected a probability in [0, 1], got {rate}")
+        self.expert, self.rate = expert, float(rate)
+        self.rng = np.random.default_rng([expert.seed + EXPERT_SEED_OFFSET, 2])  # its own stream: the rest is unchanged
+        self.left, self.move, self.steps = 0, np.zeros(3), 0
+
+    def executed(self, action: np.ndarray) -> np.ndarray:
+        """The action to send to the simulator for the expert's `action` (7,)."""
+        if self.left == 0 and self.rate > 0 and self.expert.phase in DETOUR_PHASES and self.rng.random() < self.rate:
+            angle = self.rng.uniform(0, 2 * np.pi)
+            self.left = int(self.rng.integers(*DETOUR_STEPS))
+            self.move = self.expert.speed * np.array([np.cos(angle), np.sin(angle), 0.0])
+        if self.left == 0:
+            return action
+        self.left -= 1
+        self.steps += 1
+        out = np.array(action, np.float32, copy=True)
+        out[:3] = self.move  # sideways at hover height; the rotation and the gripper stay the expert's
+        return out
 
 
 def run_expert_episode(env: FruitTableEnv, seed: int, on_step=None, miss_rate: float = 0.0) -> dict:

@@ -126,3 +126,31 @@ def test_recovery_demonstrations_record_their_misses(tmp_path):
 def test_miss_rate_errors_name_the_flag(tmp_path, capsys):
     assert main(["--episodes", "1", "--out", str(tmp_path / "x"), "--miss-rate", "2"]) == 2
     assert "--miss-rate" in capsys.readouterr().err
+
+
+def _moves_against_the_label(f) -> int:
+    """Steps where the arm moved >= 2 cm over the next 3 steps against the recorded action's xy."""
+    state, action = np.asarray(f.state), np.asarray(f.action)
+    n = 0
+    for t in range(len(state) - 3):
+        moved, label = state[t + 3, :2] - state[t, :2], action[t, :2]
+        if np.linalg.norm(moved) >= 0.02 and np.linalg.norm(label) > 1e-3:
+            n += int(moved @ label / (np.linalg.norm(moved) * np.linalg.norm(label)) < -0.5)
+    return n
+
+
+def test_detours_drive_the_arm_off_the_path_and_record_the_way_back(tmp_path):
+    out, plain = tmp_path / "detours", tmp_path / "plain"
+    common = ["--episodes", "1", "--seed", "3", "--image-size", "64", "--no-progress-bar"]
+    assert main([*common, "--out", str(out), "--detour-rate", "0.1"]) == 0
+    assert main([*common, "--out", str(plain)]) == 0
+    ds, ref = EpisodeDataset(out), EpisodeDataset(plain)
+    assert ds.meta["collection"]["detour_rate"] == 0.1 and ds.entries[0]["info"]["detour_steps"] > 0
+    assert ref.entries[0]["info"]["detour_steps"] == 0
+    assert ds.episode(0).subtasks == ref.episode(0).subtasks  # the same task, completed
+    assert _moves_against_the_label(ds.episode(0)) >= 3 and _moves_against_the_label(ref.episode(0)) == 0
+
+
+def test_detour_rate_errors_name_the_flag(tmp_path, capsys):
+    assert main(["--episodes", "1", "--out", str(tmp_path / "x"), "--detour-rate", "-0.5"]) == 2
+    assert "--detour-rate" in capsys.readouterr().err

@@ -100,3 +100,42 @@ def test_miss_rate_must_be_a_probability(env):
 
     with pytest.raises(ValueError, match="miss_rate"):
         ScriptedExpert(env, 0, miss_rate=1.5)
+
+
+def test_a_detour_drives_sideways_only_in_free_space_and_leaves_the_expert_unchanged(env):
+    import numpy as np
+
+    from palm.sim import ScriptedExpert
+    from palm.sim.expert import DETOUR_PHASES, DETOUR_STEPS, Detours
+
+    env.reset(seed=2)
+    expert = ScriptedExpert(env, 2)
+    detours = Detours(expert, rate=1.0)  # a detour whenever one may start
+    phases, sideways = [], 0
+    for _ in range(120):
+        action = expert.act()
+        started = detours.left == 0 and expert.phase in DETOUR_PHASES
+        executed = detours.executed(action)
+        if started:
+            assert DETOUR_STEPS[0] - 1 <= detours.left < DETOUR_STEPS[1]
+        if not np.array_equal(executed, action):
+            sideways += 1
+            assert abs(np.linalg.norm(executed[:2]) - expert.speed) < 1e-6  # sideways at the expert's speed
+            assert executed[2] == 0 and np.array_equal(executed[3:], action[3:])  # level; rotation, gripper: the expert
+        phases.append(expert.phase)
+        env.step(executed)
+    assert sideways == detours.steps > 0 and "approach" in phases
+    env.reset(seed=2)
+    off = Detours(ScriptedExpert(env, 2), rate=0.0)
+    a = off.expert.act()
+    assert np.array_equal(off.executed(a), a) and off.steps == 0
+
+
+def test_detour_rate_must_be_a_probability(env):
+    import pytest
+
+    from palm.sim import ScriptedExpert
+    from palm.sim.expert import Detours
+
+    with pytest.raises(ValueError, match="--detour-rate"):
+        Detours(ScriptedExpert(env, 0), rate=2.0)
