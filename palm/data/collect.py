@@ -148,15 +148,20 @@ def subtask_anchors(keyframes: list[dict], ends: list[int]) -> list[list[tuple[i
 
 
 def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True,
-            miss_rate: float = 0.0, detour_rate: float = 0.0) -> Episode | None:
+            miss_rate: float = 0.0, detour_rate: float = 0.0, driver: Any = None,
+            detour_max_steps: int | None = None) -> Episode | None:
     """One expert episode with labels, or None when the expert fails within the step budget.
     With `detour_rate` > 0 some free-space steps are detours (`palm.sim.expert.Detours`): the arm is
-    driven off the expert's path while the recorded action stays the expert's way back."""
-    from palm.sim.expert import Detours, ScriptedExpert
+    driven off the expert's path while the recorded action stays the expert's way back; `driver`
+    (a `palm.data.policy_driver.PolicyDriver`) drives the detours instead of sideways moves."""
+    from palm.sim.expert import DETOUR_STEPS, Detours, ScriptedExpert
 
     obs, info = env.reset(seed=seed, options={"variant": variant})
     expert = ScriptedExpert(env, seed, miss_rate)
-    detours = Detours(expert, detour_rate)
+    span = DETOUR_STEPS if detour_max_steps is None else (DETOUR_STEPS[0], detour_max_steps + 1)
+    detours = Detours(expert, detour_rate, driver, span)
+    if driver is not None:
+        driver.reset(seed, info["subtask_instruction"])
     cams = list(obs["images"])
     images: dict[str, list[np.ndarray]] = {c: [] for c in cams}
     states, actions, frames, sub_index = [], [], [], []
@@ -176,6 +181,8 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
             last = actions[-1] if actions else np.zeros(7, np.float32)
             actions.append(np.concatenate([np.zeros(6, np.float32), last[6:]]))
             break
+        if driver is not None:
+            driver.observe(obs, env.subtask.instruction if env.subtask else "")
         a = np.asarray(expert.act(), np.float32)
         actions.append(a)  # the expert's action, also on a detour's steps
         obs, _, terminated, truncated, info = env.step(detours.executed(a))
@@ -220,16 +227,21 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
 # ---------------------------------------------------------------------------------------------
 
 _ENV: Any = None
+_DRIVER: Any = None  # the --detour-policy, one per worker
 _JOB: dict[str, Any] = {}
 
 
 def _init_worker(job: dict[str, Any]) -> None:
-    global _ENV, _JOB
+    global _ENV, _JOB, _DRIVER
     os.environ.setdefault("MUJOCO_GL", "egl")
     from palm.sim.env import FruitTableEnv
 
     _JOB = job
     _ENV = FruitTableEnv(image_size=job["image_size"], render_images=True, max_steps=job["max_steps"])
+    if job["detour_policy"]:
+        from palm.data.policy_driver import PolicyDriver
+
+        _DRIVER = PolicyDriver(job["detour_policy"])
 
 
 def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
@@ -238,7 +250,7 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
     seed = _JOB["seed"] + slot
     variant = pick_variant(_JOB["variant"], seed)
     ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"], _JOB["miss_rate"],
-                 _JOB["detour_rate"])
+                 _JOB["detour_rate"], _DRIVER, _JOB["detour_max_steps"])
     if ep is None:
         return slot, None, _ENV.step_count, time.perf_counter() - t0
     entry = write_episode(_JOB["out"], ep, slot, _JOB["compression"])
@@ -249,7 +261,8 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
 
 def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, variant: str = "paper", image_size: int = 128,
             max_steps: int = 400, compression: str = "gzip", store_tracks: bool = True, max_rounds: int = 4,
-            progress_bar: bool = True, miss_rate: float = 0.0, detour_rate: float = 0.0) -> dict[str, Any]:
+            progress_bar: bool = True, miss_rate: float = 0.0, detour_rate: float = 0.0, detour_policy: str | None = None,
+            detour_max_steps: int | None = None) -> dict[str, Any]:
     """Collect `episodes` successful expert episodes into `out`; returns the throughput summary."""
     from tqdm import tqdm
 
@@ -262,10 +275,23 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
         raise ValueError(f"--miss-rate: expected a probability in [0, 1], got {miss_rate}")
     if not 0.0 <= detour_rate <= 1.0:
         raise ValueError(f"--detour-rate: expected a probability in [0, 1], got {detour_rate}")
+    from palm.sim.expert import DETOUR_STEPS
+
+    detour_max_steps = DETOUR_STEPS[1] - 1 if detour_max_steps is None else int(detour_max_steps)
+    if detour_max_steps < DETOUR_STEPS[0]:
+        raise ValueError(f"--detour-max-steps: expected at least {DETOUR_STEPS[0]}, got {detour_max_steps}")
+    if detour_policy is not None:
+        if not (Path(detour_policy) / "config.json").is_file():
+            raise ValueError(f"--detour-policy: expected a checkpoint directory (with config.json), got {detour_policy}")
+        size = json.loads((Path(detour_policy) / "config.json").read_text())["config"]["vision"]["image_size"]
+        if size != image_size:
+            raise ValueError(f"--detour-policy: {detour_policy} takes {size} px frames, the simulator would render "
+                             f"{image_size} px (--image-size)")
     params = LabelParams.for_image_size(image_size)
     job = {"out": str(out), "seed": seed, "variant": variant, "image_size": image_size, "max_steps": max_steps,
            "compression": compression, "store_tracks": store_tracks, "label_params": asdict(params),
-           "miss_rate": miss_rate, "detour_rate": detour_rate}
+           "miss_rate": miss_rate, "detour_rate": detour_rate,
+           "detour_policy": str(detour_policy) if detour_policy else None, "detour_max_steps": detour_max_steps}
     entries: list[dict[str, Any]] = []
     failed: list[int] = []
     steps = 0
@@ -315,7 +341,8 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
         "created_by": "palm-collect", "cameras": list(CAMERAS), "image_size": image_size, "control_hz": CONTROL_HZ,
         "collection": {"seed": seed, "variant": variant, "max_steps": max_steps, "compression": compression,
                        "label_params": asdict(params), "progress_anchors": PROGRESS_ANCHORS, "miss_rate": miss_rate,
-                       "detour_rate": detour_rate, "miss_progress": MISS_PROGRESS, **summary},
+                       "detour_rate": detour_rate, "detour_policy": job["detour_policy"],
+                       "detour_max_steps": detour_max_steps, "miss_progress": MISS_PROGRESS, **summary},
     }
     write_index(out, entries, meta)
     return summary
@@ -326,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    from palm.sim.expert import DETOUR_STEPS
+
     p = ArgumentParser(
         prog="palm-collect",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -351,12 +380,17 @@ def _main(argv: list[str] | None) -> int:
     p.add_argument("--detour-rate", type=float, default=0.0,
                    help="corrective demonstrations: the probability per free-space step that the arm is driven off the "
                    "expert's path for 2-6 steps while the recorded action stays the expert's way back (default 0)")
+    p.add_argument("--detour-max-steps", type=int, default=None,
+                   help=f"the longest detour, in steps (each lasts {DETOUR_STEPS[0]} to this; default {DETOUR_STEPS[1] - 1})")
+    p.add_argument("--detour-policy", metavar="CKPT", default=None,
+                   help="DAgger-style: this checkpoint's policy (in-process, CPU) drives the detours instead of sideways "
+                   "moves; the recorded actions stay the expert's")
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar (logs)")
     a = p.parse_args(argv)
     try:
         s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression,
                     not a.no_tracks, progress_bar=not a.no_progress_bar, miss_rate=a.miss_rate,
-                    detour_rate=a.detour_rate)
+                    detour_rate=a.detour_rate, detour_policy=a.detour_policy, detour_max_steps=a.detour_max_steps)
     except FileExistsError as exc:  # its message names the file and says what to do
         raise UsageError("--out", str(exc)[:400]) from None
     except ValueError as exc:

@@ -217,19 +217,20 @@ class ScriptedExpert:
 
 
 class Detours:
-    """Corrective demonstrations (DART-style): during the expert's free-space motion a detour begins
-    with probability `rate` per step and, for `DETOUR_STEPS` steps, the arm is driven sideways in a
-    random horizontal direction at the expert's speed instead of by the expert. The recorded action
-    stays the expert's own, which points back to its goal from wherever the detour took the arm:
-    the states a policy drifts into, labelled with the way back.
+    """Corrective demonstrations (DART / DAgger-style): during the expert's free-space motion a
+    detour begins with probability `rate` per step and, for `steps` steps, something other than the
+    expert drives the arm: by default a move sideways in a random horizontal direction at the
+    expert's speed, or `driver.action()` (e.g. a trained policy: `palm.data.policy_driver`). The
+    recorded action stays the expert's own, which points back to its goal from wherever the detour
+    took the arm: the states a policy drifts into, labelled with the way back.
 
     executed = detours.executed(action) after every `expert.act()`; `detours.steps` counts the
     steps that were not the expert's."""
 
-    def __init__(self, expert: "ScriptedExpert", rate: float):
+    def __init__(self, expert: "ScriptedExpert", rate: float, driver=None, steps: tuple[int, int] = DETOUR_STEPS):
         if not 0.0 <= rate <= 1.0:
             raise ValueError(f"--detour-rate: expected a probability in [0, 1], got {rate}")
-        self.expert, self.rate = expert, float(rate)
+        self.expert, self.rate, self.driver, self.span = expert, float(rate), driver, steps
         self.rng = np.random.default_rng([expert.seed + EXPERT_SEED_OFFSET, 2])  # its own stream: the rest is unchanged
         self.left, self.move, self.steps = 0, np.zeros(3), 0
 
@@ -237,12 +238,14 @@ class Detours:
         """The action to send to the simulator for the expert's `action` (7,)."""
         if self.left == 0 and self.rate > 0 and self.expert.phase in DETOUR_PHASES and self.rng.random() < self.rate:
             angle = self.rng.uniform(0, 2 * np.pi)
-            self.left = int(self.rng.integers(*DETOUR_STEPS))
+            self.left = int(self.rng.integers(*self.span))
             self.move = self.expert.speed * np.array([np.cos(angle), np.sin(angle), 0.0])
         if self.left == 0:
             return action
         self.left -= 1
         self.steps += 1
+        if self.driver is not None:
+            return np.asarray(self.driver.action(), np.float32)
         out = np.array(action, np.float32, copy=True)
         out[:3] = self.move  # sideways at hover height; the rotation and the gripper stay the expert's
         return out

@@ -1,6 +1,7 @@
 """palm-collect on the real simulator and scripted expert (small images, few episodes)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -154,3 +155,45 @@ def test_detours_drive_the_arm_off_the_path_and_record_the_way_back(tmp_path):
 def test_detour_rate_errors_name_the_flag(tmp_path, capsys):
     assert main(["--episodes", "1", "--out", str(tmp_path / "x"), "--detour-rate", "-0.5"]) == 2
     assert "--detour-rate" in capsys.readouterr().err
+
+
+SHIPPED = str(Path(__file__).resolve().parents[2] / "palm" / "assets" / "checkpoints" / "fruit-tiny")
+
+
+def test_a_policy_drives_the_detours_and_the_labels_stay_the_experts(tmp_path):
+    out = tmp_path / "dagger"
+    argv = ["--episodes", "1", "--seed", "3", "--no-progress-bar", "--out", str(out), "--detour-rate", "0.2",
+            "--detour-max-steps", "9", "--detour-policy", SHIPPED]
+    assert main(argv) == 0
+    ds = EpisodeDataset(out)
+    assert ds.meta["collection"]["detour_policy"] == SHIPPED and ds.meta["collection"]["detour_max_steps"] == 9
+    assert ds.entries[0]["info"]["detour_steps"] > 0 and _moves_against_the_label(ds.episode(0)) > 0
+
+
+def test_the_policy_driver_acts_every_stride_as_a_client_would():
+    from palm.data.policy_driver import PolicyDriver
+    from palm.policy import PALMPolicy
+    from palm.sim.env import FruitTableEnv
+
+    render_env = FruitTableEnv(image_size=128, render_images=True)
+
+    driver, reference = PolicyDriver(SHIPPED), PALMPolicy.from_checkpoint(SHIPPED)
+    obs, info = render_env.reset(seed=5)
+    driver.reset(5, info["subtask_instruction"])
+    ep = reference.new_episode(info["subtask_instruction"], seed=5)
+    for _ in range(2):  # two Acts, `stride` actions each
+        expected = reference.step(ep, obs["images"], obs["state"]).actions
+        for k in range(driver.stride):
+            driver.observe(obs, info["subtask_instruction"])
+            np.testing.assert_array_equal(driver.action(), expected[k])
+            obs, _, _, _, info = render_env.step(driver.action())
+    render_env.close()
+
+
+def test_detour_policy_errors_name_the_flag(tmp_path, capsys):
+    base = ["--episodes", "1", "--detour-rate", "0.1"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--detour-policy", str(tmp_path)]) == 2
+    assert "--detour-policy: expected a checkpoint directory" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "b"), "--detour-policy", SHIPPED, "--image-size", "64"]) == 2
+    err = capsys.readouterr().err
+    assert "--detour-policy: " in err and "takes 128 px frames" in err and "64 px (--image-size)" in err
