@@ -284,3 +284,14 @@ def test_init_from_with_the_keypoint_cnn_trains_it_from_the_image_cache(expert_d
     assert meta["encoders"]["vision"]["kind"] == "trainable" and meta["config"]["vision"]["kind"] == "cnn_keypoints"
     served, _ = load_checkpoint(tmp_path / "cnn" / "ckpt")
     torch.testing.assert_close(served.vision.state_dict(), tr.model.vision.state_dict())
+
+
+def test_every_shipped_config_loads_and_the_cnn_stages_chain():
+    repo = Path(__file__).resolve().parents[2] / "configs"
+    loaded = {p.stem: load_train_config(str(p), []) for p in sorted(repo.glob("*.yaml"))}
+    assert len(loaded) >= 8
+    stages = ["fruit-tiny-cnn", "fruit-tiny-cnn-hidden-xy", "fruit-tiny-cnn-detours", "fruit-tiny-cnn-dagger"]
+    for earlier, later in zip(stages, stages[1:]):  # each stage starts from the one before it
+        assert Path(loaded[later].init_from).parent == Path(loaded[earlier].out), later
+    for name in stages[1:]:
+        assert loaded[name].model["hidden_pose"] == [0, 1] and loaded[name].model["vision"]["kind"] == "cnn_keypoints"
