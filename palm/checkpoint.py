@@ -205,10 +205,14 @@ def load_text_encoder(cfg: PALMConfig) -> TextEncoder:
 
 
 def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dtype = torch.bfloat16,
-                       with_heads: bool = False) -> Path:
+                       with_heads: bool = False, sample_noise_scale: float | None = None) -> Path:
     """A serving-only copy of a checkpoint: no optimizer state, smaller floats, and no training heads
-    unless `with_heads` (a copy to continue training from with `init_from=`)."""
+    unless `with_heads` (a copy to continue training from with `init_from=`). `sample_noise_scale`
+    sets the copy's `dit.sample_noise_scale`, what palm-serve samples with unless --noise-scale says."""
     model, meta = load_checkpoint(src, with_heads=with_heads)
+    if sample_noise_scale is not None:
+        dit = model.cfg.dit.model_copy(update={"sample_noise_scale": float(sample_noise_scale)})
+        model.cfg = PALMConfig.model_validate({**model.cfg.model_dump(), "dit": dit.model_dump()})
     return save_checkpoint(model, dst, load_text_encoder(model.cfg), train_config=meta.get("train"), model_name=meta["model_name"],
                            vision_source=None if meta["encoders"]["vision"]["kind"] == "file" else meta["encoders"]["vision"],
                            with_heads=with_heads, storage_dtype=storage_dtype)
@@ -224,9 +228,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--dtype", choices=["bf16", "fp16", "fp32"], default="bf16", help="storage dtype of the weights (default bf16)")
     ap.add_argument("--with-heads", action="store_true", help="keep the training-only affordance heads: a copy to continue "
                     "training from (palm-train ... init_from=DST), e.g. to carry a run to another machine")
+    ap.add_argument("--noise-scale", type=float, default=None, metavar="S",
+                    help="the copy's dit.sample_noise_scale (0 to 1), palm-serve's default sampling noise (default: the source's)")
     args = ap.parse_args(argv)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[args.dtype]
-    out = export_for_serving(args.src, args.dst, dtype, with_heads=args.with_heads)
+    out = export_for_serving(args.src, args.dst, dtype, with_heads=args.with_heads, sample_noise_scale=args.noise_scale)
     size = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out} ({size:.1f} MB)")
 

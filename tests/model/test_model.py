@@ -129,6 +129,11 @@ def test_bf16_export_serves_close_to_the_original(micro_cfg, tmp_path):
     obs = random_obs(micro_cfg, np.random.default_rng(0))
     ra, rb = a.step(ea, *obs), b.step(eb, *obs)
     assert np.abs(ra.actions - rb.actions).max() < 0.05 * (np.abs(ra.actions).max() + 1e-3) + 1e-3
+    noisy = export_for_serving(tmp_path / "train", tmp_path / "noisy", sample_noise_scale=0.25)
+    assert PALMPolicy.from_checkpoint(noisy).cfg.dit.sample_noise_scale == 0.25
+    assert a.cfg.dit.sample_noise_scale == micro_cfg.dit.sample_noise_scale  # the source is unchanged
+    with pytest.raises(ValueError, match="sample_noise_scale"):
+        export_for_serving(tmp_path / "train", tmp_path / "bad", sample_noise_scale=2.0)
 
 
 def test_tampered_vision_file_is_refused(micro_cfg, tmp_path):
