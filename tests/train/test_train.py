@@ -295,3 +295,16 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         assert Path(loaded[later].init_from).parent == Path(loaded[earlier].out), later
     for name in stages[1:]:
         assert loaded[name].model["hidden_pose"] == [0, 1] and loaded[name].model["vision"]["kind"] == "cnn_keypoints"
+
+
+@pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-detours"])
+def test_the_checkpoints_carried_in_training_load_and_answer(name):
+    from palm.policy import PALMPolicy
+    from palm.testing import random_obs
+
+    ckpt = Path(__file__).resolve().parents[2] / "training" / name
+    model, _ = load_checkpoint(ckpt, with_heads=True)  # a copy to continue training from
+    assert model.heads is not None
+    policy = PALMPolicy.from_checkpoint(ckpt)
+    answer = policy.step(policy.new_episode("pick up the pineapple", seed=0), *random_obs(policy.cfg, np.random.default_rng(0)))
+    assert answer.actions.shape == (policy.cfg.chunk, policy.cfg.action_dim) and np.isfinite(answer.actions).all()
