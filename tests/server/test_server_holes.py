@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 import zlib
+from pathlib import Path
 
 import grpc
 import msgpack
@@ -295,9 +296,9 @@ def _bad_checkpoint(tmp_path, policy_dir, edit):
     (lambda m: m.update(config="nonsense"), "config.json"),
 ])
 def test_10_bad_checkpoint_is_one_line_exit_2(tmp_path, edit, text):
-    from palm.checkpoint import default_checkpoint_dir
-
-    ckpt = _bad_checkpoint(tmp_path, default_checkpoint_dir(), edit)
+    # a checkpoint whose frozen encoder is a file beside it (the shipped default trains its CNN: no file)
+    frozen_vit = Path(__file__).resolve().parents[2] / "training" / "fruit-tiny-next"
+    ckpt = _bad_checkpoint(tmp_path, frozen_vit, edit)
     r = subprocess.run([sys.executable, "-m", "palm_server.cli", "--ckpt", str(ckpt), "--grpc-port", "0",
                         "--zmq-port", "0"], capture_output=True, text=True, timeout=120)
     lines = r.stderr.strip().splitlines()
