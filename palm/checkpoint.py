@@ -211,8 +211,7 @@ def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dt
     sets the copy's `dit.sample_noise_scale`, what palm-serve samples with unless --noise-scale says."""
     model, meta = load_checkpoint(src, with_heads=with_heads)
     if sample_noise_scale is not None:
-        dit = model.cfg.dit.model_copy(update={"sample_noise_scale": float(sample_noise_scale)})
-        model.cfg = PALMConfig.model_validate({**model.cfg.model_dump(), "dit": dit.model_dump()})
+        model.cfg = model.cfg.with_noise_scale(sample_noise_scale)
     return save_checkpoint(model, dst, load_text_encoder(model.cfg), train_config=meta.get("train"), model_name=meta["model_name"],
                            vision_source=None if meta["encoders"]["vision"]["kind"] == "file" else meta["encoders"]["vision"],
                            with_heads=with_heads, storage_dtype=storage_dtype)

@@ -229,6 +229,12 @@ class PALMConfig(_Strict):
             raise ValueError(f"affordance.map_size: {self.affordance.map_size} must be a multiple of the ViT patch grid {self.vision.grid}")
         return self
 
+    def with_noise_scale(self, scale: float) -> "PALMConfig":
+        """This config with `dit.sample_noise_scale` set to `scale` (0 to 1)."""
+        if not 0 <= scale <= 1:
+            raise ValueError(f"noise_scale: {scale} is outside [0, 1] (dit.sample_noise_scale)")
+        return self.model_copy(update={"dit": self.dit.model_copy(update={"sample_noise_scale": float(scale)})})
+
     # token bookkeeping --------------------------------------------------------------------
     @property
     def context_tokens(self) -> int:

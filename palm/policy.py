@@ -290,10 +290,7 @@ class PALMPolicy:
 
     def set_noise_scale(self, scale: float) -> None:
         """Scale of the DiT's starting noise from now on (`dit.sample_noise_scale`: 1 samples, 0 is deterministic)."""
-        if not 0 <= scale <= 1:
-            raise ValueError(f"noise_scale: {scale} is outside [0, 1]")
-        cfg = self.model.cfg
-        self.model.cfg = self.cfg = cfg.model_copy(update={"dit": cfg.dit.model_copy(update={"sample_noise_scale": float(scale)})})
+        self.model.cfg = self.cfg = self.model.cfg.with_noise_scale(scale)
 
     def _noise(self, ep: EpisodeState) -> torch.Tensor:
         g = torch.Generator().manual_seed((ep.seed * 1_000_003 + ep.step_index) % (2**63))

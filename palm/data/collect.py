@@ -182,7 +182,7 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
             actions.append(np.concatenate([np.zeros(6, np.float32), last[6:]]))
             break
         if driver is not None:
-            driver.observe(obs, env.subtask.instruction if env.subtask else "")
+            driver.observe(obs, info["subtask_instruction"])
         a = np.asarray(expert.act(), np.float32)
         actions.append(a)  # the expert's action, also on a detour's steps
         obs, _, terminated, truncated, info = env.step(detours.executed(a))
@@ -281,9 +281,12 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     if detour_max_steps < DETOUR_STEPS[0]:
         raise ValueError(f"--detour-max-steps: expected at least {DETOUR_STEPS[0]}, got {detour_max_steps}")
     if detour_policy is not None:
-        if not (Path(detour_policy) / "config.json").is_file():
-            raise ValueError(f"--detour-policy: expected a checkpoint directory (with config.json), got {detour_policy}")
-        size = json.loads((Path(detour_policy) / "config.json").read_text())["config"]["vision"]["image_size"]
+        from palm.checkpoint import read_meta
+
+        try:
+            size = read_meta(detour_policy)["config"]["vision"]["image_size"]
+        except (FileNotFoundError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"--detour-policy: expected a checkpoint directory, got {detour_policy} ({exc})") from None
         if size != image_size:
             raise ValueError(f"--detour-policy: {detour_policy} takes {size} px frames, the simulator would render "
                              f"{image_size} px (--image-size)")

@@ -72,6 +72,7 @@ class PALM(nn.Module):
         self.view_embed = nn.Parameter(torch.randn(n_cams, 1, d) * 0.02)
         self.text_proj = nn.Linear(cfg.text.dim, d)
         self.pose_proj = nn.Linear(cfg.pose_dim, d // 2)
+        self.register_buffer("hidden_pose", torch.tensor(cfg.hidden_pose, dtype=torch.long), persistent=False)
         self.gripper_proj = nn.Linear(2, d - d // 2)
         self.state_mlp = MLP(d, d, d)
 
@@ -135,7 +136,7 @@ class PALM(nn.Module):
         The `hidden_pose` entries are held at 0 (the dataset mean) whatever the state says."""
         pose = self.normalizer.normalize_pose(state[..., : self.cfg.pose_dim])
         if self.cfg.hidden_pose:
-            pose = pose.index_fill(-1, torch.tensor(self.cfg.hidden_pose, device=pose.device), 0.0)
+            pose = pose.index_fill(-1, self.hidden_pose, 0.0)
         grip = F.one_hot((state[..., self.cfg.pose_dim] > 0.5).long(), 2).to(pose.dtype)
         return self.state_mlp(torch.cat([self.pose_proj(pose), self.gripper_proj(grip)], dim=-1))
 
