@@ -29,7 +29,7 @@ import torch
 from pydantic import ValidationError
 from safetensors.torch import load_file, save_file
 
-from palm.config import PALMConfig
+from palm.config import PALMConfig, SwitchConfig
 from palm.model.palm import PALM
 from palm.model.text import TextEncoder, build_text_encoder
 from palm.model.vision import load_mae_into
@@ -205,13 +205,18 @@ def load_text_encoder(cfg: PALMConfig) -> TextEncoder:
 
 
 def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dtype = torch.bfloat16,
-                       with_heads: bool = False, sample_noise_scale: float | None = None) -> Path:
+                       with_heads: bool = False, sample_noise_scale: float | None = None,
+                       switch: dict[str, float | int | None] | None = None) -> Path:
     """A serving-only copy of a checkpoint: no optimizer state, smaller floats, and no training heads
     unless `with_heads` (a copy to continue training from with `init_from=`). `sample_noise_scale`
-    sets the copy's `dit.sample_noise_scale`, what palm-serve samples with unless --noise-scale says."""
+    sets the copy's `dit.sample_noise_scale`, what palm-serve samples with unless --noise-scale says;
+    `switch` sets fields of the copy's subtask switch rule (palm.config.SwitchConfig), palm-serve's
+    defaults for it."""
     model, meta = load_checkpoint(src, with_heads=with_heads)
     if sample_noise_scale is not None:
         model.cfg = model.cfg.with_noise_scale(sample_noise_scale)
+    if switch:
+        model.cfg = model.cfg.with_switch(**switch)
     return save_checkpoint(model, dst, load_text_encoder(model.cfg), train_config=meta.get("train"), model_name=meta["model_name"],
                            vision_source=None if meta["encoders"]["vision"]["kind"] == "file" else meta["encoders"]["vision"],
                            with_heads=with_heads, storage_dtype=storage_dtype)
@@ -229,9 +234,26 @@ def main(argv: list[str] | None = None) -> None:
                     "training from (palm-train ... init_from=DST), e.g. to carry a run to another machine")
     ap.add_argument("--noise-scale", type=float, default=None, metavar="S",
                     help="the copy's dit.sample_noise_scale (0 to 1), palm-serve's default sampling noise (default: the source's)")
+    rule = ap.add_argument_group("the subtask switch rule palm-serve applies by default (palm-serve's flags of the same "
+                                 "names override it; default: the source's)")
+    rule.add_argument("--progress-threshold", type=float, default=None, metavar="PHI", help="phi: progress that completes a subtask")
+    rule.add_argument("--progress-confirm-acts", type=int, default=None, metavar="N",
+                      help="consecutive Acts whose progress is >= phi that complete a subtask")
+    rule.add_argument("--min-subtask-steps", type=int, default=None, metavar="N",
+                      help="minimum dwell: Acts an episode spends in a subtask before it may advance")
     args = ap.parse_args(argv)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[args.dtype]
-    out = export_for_serving(args.src, args.dst, dtype, with_heads=args.with_heads, sample_noise_scale=args.noise_scale)
+    switch = {"progress_threshold": args.progress_threshold, "progress_confirm_acts": args.progress_confirm_acts,
+              "min_subtask_steps": args.min_subtask_steps}
+    if args.noise_scale is not None and not 0 <= args.noise_scale <= 1:
+        ap.error(f"--noise-scale: expected 0 to 1 (dit.sample_noise_scale), got {args.noise_scale}")
+    try:  # checked before the checkpoint is read, so the error names the flag
+        SwitchConfig(**{k: v for k, v in switch.items() if v is not None})
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        ap.error(f"--{str(err['loc'][-1]).replace('_', '-')}: {err['msg']}, got {err.get('input')!r}")
+    out = export_for_serving(args.src, args.dst, dtype, with_heads=args.with_heads,
+                             sample_noise_scale=args.noise_scale, switch=switch)
     size = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out} ({size:.1f} MB)")
 

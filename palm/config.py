@@ -183,6 +183,19 @@ class LossWeights(_Strict):
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
+class SwitchConfig(_Strict):
+    """The subtask switch rule palm-serve applies to this model's progress (palm_server/episodes.py
+    SubtaskTracker): a subtask completes when the predicted progress is >= `progress_threshold` on
+    `progress_confirm_acts` consecutive Acts, after at least `min_subtask_steps` Acts in it. These are
+    serving defaults carried by the checkpoint, because the best rule depends on how the model's
+    progress is calibrated (measured in closed loop: Avg. Len. against Switch Ahead); palm-serve's
+    flags of the same names override them."""
+
+    progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask (the paper's 0.9)")
+    progress_confirm_acts: int = Field(2, ge=1, le=100, description="consecutive Acts whose progress is >= phi that complete a subtask")
+    min_subtask_steps: int = Field(3, ge=1, le=1000, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
+
+
 class PALMConfig(_Strict):
     """Everything that fixes the architecture of one PALM model."""
 
@@ -206,6 +219,7 @@ class PALMConfig(_Strict):
     affordance: AffordanceConfig = Field(default_factory=AffordanceConfig)
     dit: DiTConfig = Field(default_factory=DiTConfig)
     loss: LossWeights = Field(default_factory=LossWeights)
+    switch: SwitchConfig = Field(default_factory=SwitchConfig, description="serving default of the subtask switch rule")
 
     @field_validator("cameras")
     @classmethod
@@ -234,6 +248,11 @@ class PALMConfig(_Strict):
         if not 0 <= scale <= 1:
             raise ValueError(f"noise_scale: {scale} is outside [0, 1] (dit.sample_noise_scale)")
         return self.model_copy(update={"dit": self.dit.model_copy(update={"sample_noise_scale": float(scale)})})
+
+    def with_switch(self, **rule: float | int | None) -> "PALMConfig":
+        """This config with the given `switch` fields set (None leaves a field as it is)."""
+        update = {k: v for k, v in rule.items() if v is not None}
+        return self.model_copy(update={"switch": SwitchConfig(**{**self.switch.model_dump(), **update})})
 
     # token bookkeeping --------------------------------------------------------------------
     @property

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from palm.checkpoint import load_checkpoint, load_text_encoder, weights_hash
-from palm.config import PALMConfig, preset
+from palm.config import PALMConfig, SwitchConfig, preset
 from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
 from palm.hardware import native_bf16
 from palm.model.palm import PALM
@@ -59,6 +59,8 @@ class PolicySpec:
     # the accepted range of each state dimension (empty: any finite value)
     state_min: tuple[float, ...] = ()
     state_max: tuple[float, ...] = ()
+    # the checkpoint's subtask switch rule (palm.config.SwitchConfig fields), palm-serve's defaults
+    switch: dict[str, float | int] = field(default_factory=lambda: SwitchConfig().model_dump())
 
 
 def state_range(model: PALM) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -148,7 +150,7 @@ class PALMPolicy:
             cameras=[(name, size, size) for name in c.cameras], state_dim=c.pose_dim + 1, action_dim=c.action_dim,
             chunk=c.chunk, history=c.history, control_hz=c.control_hz, max_stages=c.max_stages,
             predicts_progress=c.predict_progress, state_min=state_min, state_max=state_max,
-            history_stride=c.history_stride,
+            history_stride=c.history_stride, switch=c.switch.model_dump(),
         )
 
     # construction ---------------------------------------------------------------------------

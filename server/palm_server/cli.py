@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def add(group, name: str, **kw):
         field = f[name]
-        kw.setdefault("help", f"{field.description} (default: {field.default})")
+        # a field whose default is None says in its description where the value comes from instead
+        kw.setdefault("help", field.description if field.default is None else f"{field.description} (default: {field.default})")
         group.add_argument("--" + name.replace("_", "-"), dest=name, default=None, **kw)
 
     what = p.add_argument_group("model")

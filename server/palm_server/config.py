@@ -80,9 +80,13 @@ class ServerConfig(BaseModel):
     max_instruction_chars: int = Field(MAX_INSTRUCTION_CHARS, ge=1, description="longest instruction accepted")
     max_subtasks: int = Field(32, ge=1, description="most subtask instructions in one Reset")
     # subtask tracking
-    progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask")
-    min_subtask_steps: int = Field(3, ge=1, le=1000, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
-    progress_confirm_acts: int = Field(2, ge=1, le=100, description="consecutive Acts whose progress is >= phi that complete a subtask (one confident Act is not enough)")
+    # (None: the checkpoint's own rule, its config's `switch`, chosen for that model in closed loop)
+    progress_threshold: float | None = Field(None, ge=0, le=1, description="phi: progress that completes a subtask "
+                                             "(default: the checkpoint's switch.progress_threshold)")
+    min_subtask_steps: int | None = Field(None, ge=1, le=1000, description="minimum dwell: Acts an episode spends in a "
+                                          "subtask before it may advance (default: the checkpoint's switch.min_subtask_steps)")
+    progress_confirm_acts: int | None = Field(None, ge=1, le=100, description="consecutive Acts whose progress is >= phi "
+                                              "that complete a subtask (default: the checkpoint's switch.progress_confirm_acts)")
     # running as one replica of many
     replica_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_:-]{1,64}$", description="this replica's name, "
                                    "the prefix of the episode ids it makes (default: host name and port)")

@@ -84,6 +84,8 @@ class PolicyCore:
         self.shutting_down = False  # stopping: no new Resets or Acts at all (begin_shutdown, SIGTERM)
         self.state_min = np.asarray(self.spec.state_min or [-np.inf] * self.spec.state_dim, np.float64)
         self.state_max = np.asarray(self.spec.state_max or [np.inf] * self.spec.state_dim, np.float64)
+        # the switch rule: palm-serve's flag where given, else the checkpoint's own (its config's `switch`)
+        self.switch = {k: getattr(c, k) if getattr(c, k) is not None else v for k, v in self.spec.switch.items()}
         self.metadata = self._build_metadata()
 
     # ------------------------------------------------------------ lifecycle
@@ -159,11 +161,11 @@ class PolicyCore:
             "state_names": list(s.state_names), "action_names": list(s.action_names),
             "state_dim": int(s.state_dim), "action_dim": int(s.action_dim), "chunk": int(s.chunk),
             "history": int(s.history), "control_hz": float(s.control_hz),
-            "progress_threshold": float(c.progress_threshold), "max_stages": int(s.max_stages),
+            "progress_threshold": float(self.switch["progress_threshold"]), "max_stages": int(s.max_stages),
             "max_batch": int(c.max_batch), "max_message_bytes": int(c.max_message_bytes),
-            "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(c.min_subtask_steps),
+            "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(self.switch["min_subtask_steps"]),
             "state_min": [float(v) for v in self.state_min], "state_max": [float(v) for v in self.state_max],
-            "history_stride": int(s.history_stride), "progress_confirm_acts": int(c.progress_confirm_acts),
+            "history_stride": int(s.history_stride), "progress_confirm_acts": int(self.switch["progress_confirm_acts"]),
             "replica_id": self.replica_id,
         }
 
@@ -203,8 +205,9 @@ class PolicyCore:
             episode_id = self.store.reserve(request.get("episode_id"), credential)
         except PolicyError as err:
             return _failed(err)
-        tracker = SubtaskTracker(count, self.config.progress_threshold, self.config.min_subtask_steps, subtasks,
-                                 confirm_acts=self.config.progress_confirm_acts)
+        rule = self.switch
+        tracker = SubtaskTracker(count, rule["progress_threshold"], rule["min_subtask_steps"], subtasks,
+                                 confirm_acts=rule["progress_confirm_acts"])
         first = tracker.instruction(instruction)
         out: Future = Future()
 

@@ -134,6 +134,23 @@ def test_bf16_export_serves_close_to_the_original(micro_cfg, tmp_path):
     assert a.cfg.dit.sample_noise_scale == micro_cfg.dit.sample_noise_scale  # the source is unchanged
     with pytest.raises(ValueError, match="sample_noise_scale"):
         export_for_serving(tmp_path / "train", tmp_path / "bad", sample_noise_scale=2.0)
+    ruled = export_for_serving(tmp_path / "train", tmp_path / "ruled", switch={"progress_confirm_acts": 1, "min_subtask_steps": None})
+    assert PALMPolicy.from_checkpoint(ruled).spec.switch == {**a.spec.switch, "progress_confirm_acts": 1}
+    assert a.spec.switch == micro_cfg.switch.model_dump()  # the source keeps its rule
+
+
+def test_checkpoint_export_flags_name_a_bad_switch_value(micro_cfg, tmp_path, capsys):
+    from palm.checkpoint import main
+
+    save_checkpoint(PALM(micro_cfg), tmp_path / "train", HashTextEncoder(micro_cfg.text.dim))
+    for flag, value in (("--progress-confirm-acts", "0"), ("--progress-threshold", "1.5"), ("--noise-scale", "2")):
+        with pytest.raises(SystemExit):
+            main([str(tmp_path / "train"), str(tmp_path / "out"), flag, value])
+        assert f"error: {flag}:" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    main([str(tmp_path / "train"), str(tmp_path / "out"), "--progress-threshold", "0.8", "--min-subtask-steps", "4"])
+    rule = PALMPolicy.from_checkpoint(tmp_path / "out").spec.switch
+    assert (rule["progress_threshold"], rule["min_subtask_steps"]) == (0.8, 4)
 
 
 def test_tampered_vision_file_is_refused(micro_cfg, tmp_path):

@@ -20,7 +20,8 @@ def test_help_reads_like_documentation():
     for needle in ("--ckpt DIR", "--preset {tiny,paper}", "--random-init", "--grpc-port PORT", "--zmq-port PORT",
                    "--max-batch N", "--max-wait-ms MS", "--progress-threshold PHI", "--max-episodes N",
                    "--episode-ttl-s S", "--metrics-port PORT", "--config FILE", "--ws-port PORT",
-                   "(default: 0.9)", "(default: 50051)", "(default: 127.0.0.1)", "SIGTERM"):
+                   "(default: 32)", "(default: the checkpoint's switch.progress_threshold)", "(default: 50051)",
+                   "(default: 127.0.0.1)", "SIGTERM"):
         assert needle in text, needle
 
 

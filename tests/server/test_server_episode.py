@@ -124,6 +124,27 @@ def test_subtasks_switch_and_episode_done(policy, make_obs):
         assert ep2.last.subtask_instruction == ""
 
 
+def test_the_checkpoint_carries_its_switch_rule(policy, make_obs):
+    """palm-serve applies the checkpoint's own switch rule (its config's `switch`) unless a flag says otherwise."""
+    import copy
+    import dataclasses
+
+    rule = {"progress_threshold": 0.0, "progress_confirm_acts": 1, "min_subtask_steps": 1}
+    own = copy.copy(policy)
+    own.spec = dataclasses.replace(policy.spec, switch=rule)
+    subtasks = ["pick up the pineapple", "place it on the white plate"]
+    with running_server(own) as server:
+        client = PolicyClient.connect(server.urls["zmq"])
+        assert {k: client.metadata[k] for k in rule} == rule
+        ep = client.reset("put the pineapple away", subtasks=subtasks, seed=0)
+        assert [ep.act(*make_obs(i)).subtask_index for i in range(2)] == [1, 2]  # phi 0: every Act completes one
+    with running_server(own, progress_confirm_acts=2) as server:  # the flag wins over the checkpoint
+        client = PolicyClient.connect(server.urls["grpc"])
+        assert (client.metadata["progress_confirm_acts"], client.metadata["min_subtask_steps"]) == (2, 1)
+        ep = client.reset("put the pineapple away", subtasks=subtasks, seed=0)
+        assert [ep.act(*make_obs(i)).subtask_index for i in range(4)] == [0, 1, 1, 2]
+
+
 def test_metrics_endpoint(policy, make_obs):
     with running_server(policy, metrics_port=-1) as server:
         client = PolicyClient.connect(server.urls["zmq"])
