@@ -290,7 +290,8 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     repo = Path(__file__).resolve().parents[2] / "configs"
     loaded = {p.stem: load_train_config(str(p), []) for p in sorted(repo.glob("*.yaml"))}
     assert len(loaded) >= 8
-    stages = ["fruit-tiny-cnn", "fruit-tiny-cnn-hidden-xy", "fruit-tiny-cnn-detours", "fruit-tiny-cnn-dagger"]
+    stages = ["fruit-tiny-cnn", "fruit-tiny-cnn-hidden-xy", "fruit-tiny-cnn-detours", "fruit-tiny-cnn-dagger",
+              "fruit-tiny-cnn-dagger2"]
     for earlier, later in zip(stages, stages[1:]):  # each stage starts from the one before it
         assert Path(loaded[later].init_from).parent == Path(loaded[earlier].out), later
     for name in stages[1:]:
