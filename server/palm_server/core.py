@@ -95,6 +95,8 @@ class PolicyCore:
         self.batcher.call(self.policy.warmup).result()
         self.ready = True
         log.info("event=warmup ms=%.1f", (time.perf_counter() - t0) * 1000)
+        log.info("event=switch_rule %s (flags: %s)", " ".join(f"{k}={v}" for k, v in self.switch.items()),
+                 ",".join(k for k in self.switch if getattr(self.config, k) is not None) or "none, the checkpoint's")
 
     def begin_shutdown(self) -> None:
         """From now on every new Reset and Act is UNAVAILABLE; the accepted ones still finish."""

@@ -298,7 +298,7 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         assert loaded[name].model["hidden_pose"] == [0, 1] and loaded[name].model["vision"]["kind"] == "cnn_keypoints"
 
 
-@pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-detours"])
+@pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger"])
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
     from palm.policy import PALMPolicy
     from palm.testing import random_obs
