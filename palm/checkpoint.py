@@ -236,19 +236,16 @@ def main(argv: list[str] | None = None) -> None:
                     help="the copy's dit.sample_noise_scale (0 to 1), palm-serve's default sampling noise (default: the source's)")
     rule = ap.add_argument_group("the subtask switch rule palm-serve applies by default (palm-serve's flags of the same "
                                  "names override it; default: the source's)")
-    rule.add_argument("--progress-threshold", type=float, default=None, metavar="PHI", help="phi: progress that completes a subtask")
-    rule.add_argument("--progress-confirm-acts", type=int, default=None, metavar="N",
-                      help="consecutive Acts whose progress is >= phi that complete a subtask")
-    rule.add_argument("--min-subtask-steps", type=int, default=None, metavar="N",
-                      help="minimum dwell: Acts an episode spends in a subtask before it may advance")
+    for name, field in SwitchConfig.model_fields.items():  # one flag per field, named as palm-serve's
+        rule.add_argument("--" + name.replace("_", "-"), dest=name, type=field.annotation, default=None,
+                          metavar="PHI" if field.annotation is float else "N", help=field.description)
     args = ap.parse_args(argv)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[args.dtype]
-    switch = {"progress_threshold": args.progress_threshold, "progress_confirm_acts": args.progress_confirm_acts,
-              "min_subtask_steps": args.min_subtask_steps}
+    switch = {name: getattr(args, name) for name in SwitchConfig.model_fields if getattr(args, name) is not None}
     if args.noise_scale is not None and not 0 <= args.noise_scale <= 1:
         ap.error(f"--noise-scale: expected 0 to 1 (dit.sample_noise_scale), got {args.noise_scale}")
     try:  # checked before the checkpoint is read, so the error names the flag
-        SwitchConfig(**{k: v for k, v in switch.items() if v is not None})
+        SwitchConfig(**switch)
     except ValidationError as exc:
         err = exc.errors()[0]
         ap.error(f"--{str(err['loc'][-1]).replace('_', '-')}: {err['msg']}, got {err.get('input')!r}")

@@ -207,9 +207,8 @@ class PolicyCore:
             episode_id = self.store.reserve(request.get("episode_id"), credential)
         except PolicyError as err:
             return _failed(err)
-        rule = self.switch
-        tracker = SubtaskTracker(count, rule["progress_threshold"], rule["min_subtask_steps"], subtasks,
-                                 confirm_acts=rule["progress_confirm_acts"])
+        tracker = SubtaskTracker(count, self.switch["progress_threshold"], self.switch["min_subtask_steps"], subtasks,
+                                 confirm_acts=self.switch["progress_confirm_acts"])
         first = tracker.instruction(instruction)
         out: Future = Future()
 
