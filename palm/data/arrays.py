@@ -138,6 +138,22 @@ class TrainingArrays:
         self.has_labels = np.asarray(meta["has_labels"], bool)  # (E,)
         self.a = {k: np.load(self.dir / f"{k}.npy", mmap_mode="r") for k in (*STEP_ARRAYS, *TARGETS)}
         self.step_arrays = {k: np.asarray(self.a[k]) for k in STEP_ARRAYS}  # small: kept in memory
+        self.steps_into_subtask, self.previous_text = self._subtask_runs()
+
+    def _subtask_runs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per row (N,): the steps since its subtask began, and the text id of the subtask just before
+        it in the episode (-1 at an episode's first subtask, or where the one before is not stage - 1)."""
+        stage, text = self.step_arrays["stage"], self.step_arrays["subtask_text"]
+        n = len(stage)
+        rows = np.arange(n)
+        starts = np.zeros(n, bool)
+        starts[self.offsets[:-1][self.lengths > 0]] = True
+        starts[1:] |= stage[1:] != stage[:-1]
+        run_start = np.maximum.accumulate(np.where(starts, rows, 0))  # (N,) first row of each row's run
+        before = run_start - 1
+        episode_start = self.offsets[np.searchsorted(self.offsets, rows, side="right") - 1]
+        follows = (run_start > episode_start) & (stage[np.maximum(before, 0)] == stage - 1)
+        return rows - run_start, np.where(follows, text[np.maximum(before, 0)], -1)
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
@@ -205,8 +221,17 @@ class TrainingArrays:
         chunk: int,
         instruction_mode: InstructionMode = "subtask",
         targets: bool = True,
+        lag: np.ndarray | None = None,
+        lag_steps: int = 0,
     ) -> dict[str, Any]:
         """The windows ending at global steps `index` (b,), stacked: the sampler's contract, vectorized.
+
+        lag (b,) bool, with lag_steps: windows shown as the served policy sees a subtask's end. The
+        server switches the instruction only at the Act after the one whose progress crossed the
+        threshold, so the first steps of subtask k are served under instruction k-1. Where the newest
+        step is among the first `lag_steps` of its subtask (not the episode's first subtask), the
+        window's steps of that subtask carry instruction k-1 and progress 1 (k-1 is complete); the
+        actions stay the expert's, who goes on with subtask k.
 
         Returns numpy arrays: state (b, H, 7), valid (b, H), actions (b, H, n, 7), progress (b, H, n),
         stage (b, H), text_id (b, H) (index into `texts`), episode (b,), frame_index (b, H),
@@ -235,6 +260,16 @@ class TrainingArrays:
             if instruction_mode == "subtask"
             else np.repeat(self.task_text[e][:, None], H, axis=1)
         )
+        if lag is not None and lag_steps > 0 and instruction_mode == "subtask":
+            newest = rows[:, -1]
+            late = (
+                np.asarray(lag, bool)
+                & (self.steps_into_subtask[newest] < lag_steps)
+                & (self.previous_text[newest] >= 0)
+            )
+            same = late[:, None] & (stage == stage[:, -1:])  # (b, H) the window's steps of the newest subtask
+            text_id = np.where(same, self.previous_text[newest][:, None], text_id)
+            progress[same] = 1.0
         out: dict[str, Any] = {
             "state": A["state"][rows],
             "valid": raw >= 0,

@@ -346,15 +346,20 @@ class Trainer:
         return c.min_lr_ratio + (1 - c.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac))
 
     # batches ------------------------------------------------------------------------------------
-    def model_batch(self, rows: np.ndarray, with_heads: bool = True, still: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    def model_batch(
+        self, rows: np.ndarray, with_heads: bool = True, still: np.ndarray | None = None, lag: np.ndarray | None = None
+    ) -> dict[str, torch.Tensor]:
         """The windows ending at dataset rows `rows` (b,), as the model's batch (see `PALM.loss`).
 
         still (b,) bool: windows whose history is made still, as at an episode's first step (the
         padding repeats the newest frame, state and instruction); their past steps are not supervised.
+        lag (b,) bool: windows shown as served before the switch (`TrainingArrays.batch`, switch_lag_steps).
         """
         m = self.mcfg
         finetune = self.cfg.stage == "finetune"
-        raw = self.arrays.batch(rows, m.history, m.history_stride, m.chunk, self.cfg.instruction_mode)
+        raw = self.arrays.batch(
+            rows, m.history, m.history_stride, m.chunk, self.cfg.instruction_mode, lag=lag, lag_steps=self.cfg.switch_lag_steps
+        )
         if still is not None and still.any():
             for k in ("frame_index", "state", "text_id"):  # (b, T, ...): every past step becomes the newest
                 raw[k][still, :-1] = raw[k][still, -1:]
@@ -396,7 +401,10 @@ class Trainer:
                 still = None
                 if self.cfg.history_dropout > 0:  # seeded by the step: a resumed run draws the same windows
                     still = np.random.default_rng([self.cfg.seed, step]).random(len(positions)) < self.cfg.history_dropout
-                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0, still)
+                lag = None
+                if self.cfg.switch_lag_rate > 0:
+                    lag = np.random.default_rng([self.cfg.seed, step, 1]).random(len(positions)) < self.cfg.switch_lag_rate
+                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0, still, lag)
                 if pending is not None:
                     yield pending.result()
                 pending = job
@@ -488,7 +496,7 @@ class Trainer:
         """Avg. Len. of the checkpoint just saved on a few fixed seeds (palm-eval in its own process)."""
         out = self.out / "closed-loop" / f"step-{self.step:06d}"
         cmd = [sys.executable, "-m", "palm.eval.cli", "--ckpt", str(self.ckpt_dir), "--episodes", str(self.cfg.closed_loop_episodes),
-               "--seed", str(self.cfg.closed_loop_seed), "--out", str(out), "--quiet", "--plots", "0"]
+               "--workers", str(self.cfg.closed_loop_workers), "--seed", str(self.cfg.closed_loop_seed), "--out", str(out), "--quiet", "--plots", "0"]
         if self.cfg.instruction_mode == "task" or not self.mcfg.predict_progress:
             cmd.append("--no-progress")
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

@@ -61,3 +61,35 @@ def test_build_once_builds_in_one_process_and_takes_over_a_dead_builders_lock(tm
     build_once(done, lambda: (calls.append(1), done.write_text("ok")), poll_s=0.01)
     build_once(done, lambda: calls.append(2), poll_s=0.01)  # already built: nothing to do
     assert calls == [1] and done.read_text() == "ok" and not (tmp_path / "x.npy.lock").exists()
+
+
+def test_lag_windows_carry_the_previous_instruction_done_where_the_server_has_not_switched_yet(ds, tmp_path):
+    """Episodes of 10, 6 and 23 steps (rows 0-9, 10-15, 16-38), each with two subtasks: the second
+    starts at t = 5, 3 and 11 (rows 5, 13 and 27)."""
+    arrays = TrainingArrays(ds, tmp_path / "cache", map_size=8, max_points=4, progress=False)
+    pick, place = arrays.texts.index("pick the fruit"), arrays.texts.index("place the fruit")
+    index = np.array([5, 6, 7, 4, 13, 16, 27, 28])
+    lag = np.array([True, True, True, True, True, True, True, False])
+    plain = arrays.batch(index, history=7, stride=1, chunk=3, targets=False)
+    got = arrays.batch(index, history=7, stride=1, chunk=3, targets=False, lag=lag, lag_steps=2)
+    late = np.array(
+        [True, True, False, False, True, False, True, False]
+    )  # the first 2 steps of a second subtask, drawn
+    for row in range(len(index)):
+        first_subtask_steps = plain["text_id"][row] == pick
+        if late[row]:  # every step is served under "pick", and the steps past the switch count as done
+            assert (got["text_id"][row] == pick).all()
+            np.testing.assert_array_equal(got["progress"][row][~first_subtask_steps], 1.0)
+            np.testing.assert_array_equal(
+                got["progress"][row][first_subtask_steps], plain["progress"][row][first_subtask_steps]
+            )
+            assert (plain["text_id"][row][-1] == place) and (plain["progress"][row][-1] < 1).any()
+        else:
+            np.testing.assert_array_equal(got["text_id"][row], plain["text_id"][row])
+            np.testing.assert_array_equal(got["progress"][row], plain["progress"][row])
+    for k in ("state", "actions", "stage", "valid", "frame_index"):  # the expert's actions and the true stage stay
+        np.testing.assert_array_equal(got[k], plain[k], err_msg=k)
+    whole = arrays.batch(
+        index, history=7, stride=1, chunk=3, instruction_mode="task", targets=False, lag=lag, lag_steps=2
+    )
+    assert (whole["text_id"] == arrays.task_text[whole["episode"]][:, None]).all()  # no subtasks, nothing to lag

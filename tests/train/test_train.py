@@ -248,6 +248,22 @@ def test_history_dropout_makes_the_history_still_and_validation_reports_the_firs
     assert np.isfinite(tr.fit()[0]["total"])
 
 
+def test_switch_lag_windows_reach_the_model_under_the_previous_instruction(expert_dataset, tmp_path):
+    tr = Trainer(_config(expert_dataset, tmp_path / "lag", steps=2, switch_lag_rate=0.5, switch_lag_steps=3))
+    a = tr.arrays
+    starts = tr.train_rows[(a.steps_into_subtask[tr.train_rows] == 0) & (a.previous_text[tr.train_rows] >= 0)]
+    rows = np.array([starts[0], starts[0]])
+    plain = tr.model_batch(rows, with_heads=False)
+    late = tr.model_batch(rows, with_heads=False, lag=np.array([True, False]))
+    previous = tr.text_table[int(a.previous_text[rows[0]])]
+    assert torch.equal(late["text_emb"][0, -1], previous) and not torch.equal(plain["text_emb"][0, -1], previous)
+    assert (late["progress"][0, -1] == 1).all() and not (plain["progress"][0, -1] == 1).all()
+    for k in ("text_emb", "progress"):
+        assert torch.equal(late[k][1], plain[k][1]), k  # the window not drawn is untouched
+    assert torch.equal(late["actions"], plain["actions"])
+    assert np.isfinite(tr.fit()[0]["total"])
+
+
 def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
     Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
     source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
@@ -290,12 +306,24 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     repo = Path(__file__).resolve().parents[2] / "configs"
     loaded = {p.stem: load_train_config(str(p), []) for p in sorted(repo.glob("*.yaml"))}
     assert len(loaded) >= 8
-    stages = ["fruit-tiny-cnn", "fruit-tiny-cnn-hidden-xy", "fruit-tiny-cnn-detours", "fruit-tiny-cnn-dagger",
-              "fruit-tiny-cnn-dagger2"]
-    for earlier, later in zip(stages, stages[1:]):  # each stage starts from the one before it
-        assert Path(loaded[later].init_from).parent == Path(loaded[earlier].out), later
-    for name in stages[1:]:
-        assert loaded[name].model["hidden_pose"] == [0, 1] and loaded[name].model["vision"]["kind"] == "cnn_keypoints"
+    # each stage of the keypoint-CNN recipe starts from the one before it
+    before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger"}
+    for stage, earlier in before.items():
+        later = loaded[f"fruit-tiny-cnn-{stage}"]
+        assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
+        assert later.model["hidden_pose"] == [0, 1] and later.model["vision"]["kind"] == "cnn_keypoints"
+    # "PALM (no progress)": every stage but dagger2 again, in its own chain, the recipe otherwise unchanged
+    for stage in ["", *(f"-{s}" for s in before if s != "dagger2")]:
+        full, ablation = loaded[f"fruit-tiny-cnn{stage}"], loaded[f"fruit-tiny-cnn{stage}-no-progress"]
+        assert ablation.instruction_mode == "task" and ablation.model["predict_progress"] is False
+        assert ablation.out != full.out
+        if stage:
+            earlier = before[stage[1:]]
+            assert Path(ablation.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}-no-progress"].out), stage
+            assert Path(ablation.init_from).name == Path(full.init_from).name, stage  # best or ckpt, as the recipe
+        same = {"out", "init_from", "instruction_mode", "model"}
+        assert ablation.model_dump(exclude=same) == full.model_dump(exclude=same), stage
+        assert {k: v for k, v in ablation.model.items() if k != "predict_progress"} == full.model, stage
 
 
 @pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger"])
