@@ -312,8 +312,8 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         later = loaded[f"fruit-tiny-cnn-{stage}"]
         assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
         assert later.model["hidden_pose"] == [0, 1] and later.model["vision"]["kind"] == "cnn_keypoints"
-    # "PALM (no progress)": every stage but dagger2 again, in its own chain, the recipe otherwise unchanged
-    for stage in ["", *(f"-{s}" for s in before if s != "dagger2")]:
+    # "PALM (no progress)": every stage of the shipped recipe (not dagger2, lag) again, in its own chain
+    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag"))]:
         full, ablation = loaded[f"fruit-tiny-cnn{stage}"], loaded[f"fruit-tiny-cnn{stage}-no-progress"]
         assert ablation.instruction_mode == "task" and ablation.model["predict_progress"] is False
         assert ablation.out != full.out
@@ -324,6 +324,23 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         same = {"out", "init_from", "instruction_mode", "model"}
         assert ablation.model_dump(exclude=same) == full.model_dump(exclude=same), stage
         assert {k: v for k, v in ablation.model.items() if k != "predict_progress"} == full.model, stage
+
+
+@pytest.mark.parametrize("flags", [[], ["--no-progress"]])
+def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags):
+    repo = Path(__file__).resolve().parents[2]
+    script = subprocess.run(
+        ["bash", "scripts/cnn_recipe.sh", "--dry-run", *flags], cwd=repo, capture_output=True, text=True, check=True
+    )
+    lines = script.stdout.splitlines()
+    configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
+    assert len(configs) == 4 and all((repo / c).is_file() for c in configs)
+    assert all(c.endswith("-no-progress.yaml") == bool(flags) for c in configs)
+    for earlier, later in zip(configs, configs[1:]):  # each stage trains from the one the script ran before it
+        init = load_train_config(str(repo / later), []).init_from
+        assert Path(init).parent == Path(load_train_config(str(repo / earlier), []).out)
+    export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
+    assert "--noise-scale 1" in export and ("--progress-confirm-acts 1" in export) != bool(flags)
 
 
 @pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger"])

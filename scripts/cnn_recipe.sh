@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# The keypoint-CNN recipe of the shipped checkpoint, every step in order: the demonstrations, the
+# four training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
+# serving export. With --no-progress it trains the "PALM (no progress)" ablation instead: the same
+# data, stages, steps, batch and seeds in its own chain (configs/*-no-progress.yaml), no progress
+# target and the whole-task instruction.
+#
+# Run from the repository root. Safe to stop and re-run: a dataset with its dataset.json
+# (collected or merged) is kept, and palm-train resumes a stage from its last
+# checkpoint (a finished stage only reloads its caches). On this project's 2-core CPU the data take
+# about 1.5 h and the stages about 4 h (README, "The shipped checkpoint").
+#
+#   scripts/cnn_recipe.sh                 # data, then the four stages, then the export to runs/fruit-tiny-cnn-dagger/export
+#   scripts/cnn_recipe.sh --no-progress   # the ablation's stages (the data must be there: run the first form first,
+#                                         # or at least its data steps, which need the progress chain's stage 2)
+#   scripts/cnn_recipe.sh --dry-run       # print the commands only
+set -euo pipefail
+
+ablation=""
+dry=""
+for arg in "$@"; do
+  case "$arg" in
+    --no-progress) ablation="-no-progress" ;;
+    --dry-run) dry=1 ;;
+    -h | --help) sed -n '2,17p' "$0"; exit 0 ;;
+    *) echo "cnn_recipe.sh: unknown argument '$arg' (expected --no-progress, --dry-run)" >&2; exit 2 ;;
+  esac
+done
+[ -f configs/fruit-tiny-cnn.yaml ] || { echo "cnn_recipe.sh: run it from the repository root" >&2; exit 2; }
+
+run() {
+  echo "+ $*"
+  [ -n "$dry" ] || "$@"
+}
+
+VARIANTS='paper:0.8,random:0.2'
+collect() {  # collect OUT ARGS...: palm-collect unless OUT is complete
+  local out=$1
+  shift
+  if [ -f "$out/dataset.json" ]; then
+    echo "= $out is there"
+  elif [ -n "$ablation" ] && [ -z "$dry" ]; then
+    echo "cnn_recipe.sh: $out is missing; the ablation trains on the recipe's data: run scripts/cnn_recipe.sh first" >&2
+    exit 1
+  else
+    run palm-collect --variant "$VARIANTS" --compression lzf --out "$out" "$@"
+  fi
+}
+merge() {  # merge OUT SOURCES...: python -m palm.data.merge unless OUT is there (a merge takes a second: links)
+  local out=$1
+  shift
+  if [ -f "$out/dataset.json" ]; then echo "= $out is there"; else run python -m palm.data.merge --out "$out" "$@"; fi
+}
+stage() {  # stage NAME: one palm-train stage (resumes where it stopped)
+  run palm-train policy --config "configs/fruit-tiny-cnn$1$ablation.yaml"
+}
+
+collect data/fruit1000 --episodes 1000 --workers 2 --seed 1000
+collect data/fruit-recovery300 --episodes 300 --workers 2 --seed 5000 --miss-rate 0.6
+merge data/fruit-mixed data/fruit-recovery300 data/fruit1000
+stage ""
+stage -hidden-xy
+collect data/fruit-detour300 --episodes 300 --workers 2 --seed 30000 --detour-rate 0.1
+merge data/fruit-detour-mixed data/fruit-detour300 data/fruit-recovery300 data/fruit1000
+stage -detours
+collect data/fruit-dagger200 --episodes 200 --workers 1 --seed 40000 --detour-rate 0.1 --detour-max-steps 12 \
+  --detour-policy runs/fruit-tiny-cnn-hidden-xy/best
+merge data/fruit-dagger-mixed data/fruit-dagger200 data/fruit-detour300 \
+  data/fruit-recovery300 data/fruit1000
+stage -dagger
+# the serving export carries the rule it is served with: sampling noise 1 (README, "Sampling noise 1
+# unsticks it") and, with progress, the switch on one Act (README, "The switch rule was the wall")
+serving=(--noise-scale 1)
+[ -n "$ablation" ] || serving+=(--progress-confirm-acts 1)
+run python -m palm.checkpoint "runs/fruit-tiny-cnn-dagger$ablation/ckpt" "runs/fruit-tiny-cnn-dagger$ablation/export" "${serving[@]}"
+echo
+if [ -n "$ablation" ]; then
+  echo "evaluate: palm-eval --ckpt runs/fruit-tiny-cnn-dagger-no-progress/export --no-progress --episodes 100 --workers 2 --seed 0"
+else
+  echo "evaluate: palm-eval --ckpt runs/fruit-tiny-cnn-dagger/export --episodes 100 --workers 2 --seed 0"
+fi
