@@ -3,7 +3,8 @@
 # four training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
 # serving export. With --no-progress it trains the "PALM (no progress)" ablation instead: the same
 # data, stages, steps, batch and seeds in its own chain (configs/*-no-progress.yaml), no progress
-# target and the whole-task instruction.
+# target and the whole-task instruction; its DAgger episodes (seeds 40000 on, as the recipe's) are
+# driven by its own stage-2 policy, so it needs nothing of the recipe's runs.
 #
 # Run from the repository root. Safe to stop and re-run: a dataset with its dataset.json
 # (collected or merged) is kept, and palm-train resumes a stage from its last
@@ -11,8 +12,7 @@
 # about 1.5 h and the stages about 4 h (README, "The shipped checkpoint").
 #
 #   scripts/cnn_recipe.sh                 # data, then the four stages, then the export to runs/fruit-tiny-cnn-dagger/export
-#   scripts/cnn_recipe.sh --no-progress   # the ablation's stages (the data must be there: run the first form first,
-#                                         # or at least its data steps, which need the progress chain's stage 2)
+#   scripts/cnn_recipe.sh --no-progress   # the ablation (the expert data are shared with the first form)
 #   scripts/cnn_recipe.sh --dry-run       # print the commands only
 set -euo pipefail
 
@@ -39,9 +39,6 @@ collect() {  # collect OUT ARGS...: palm-collect unless OUT is complete
   shift
   if [ -f "$out/dataset.json" ]; then
     echo "= $out is there"
-  elif [ -n "$ablation" ] && [ -z "$dry" ]; then
-    echo "cnn_recipe.sh: $out is missing; the ablation trains on the recipe's data: run scripts/cnn_recipe.sh first" >&2
-    exit 1
   else
     run palm-collect --variant "$VARIANTS" --compression lzf --out "$out" "$@"
   fi
@@ -63,9 +60,9 @@ stage -hidden-xy
 collect data/fruit-detour300 --episodes 300 --workers 2 --seed 30000 --detour-rate 0.1
 merge data/fruit-detour-mixed data/fruit-detour300 data/fruit-recovery300 data/fruit1000
 stage -detours
-collect data/fruit-dagger200 --episodes 200 --workers 1 --seed 40000 --detour-rate 0.1 --detour-max-steps 12 \
-  --detour-policy runs/fruit-tiny-cnn-hidden-xy/best
-merge data/fruit-dagger-mixed data/fruit-dagger200 data/fruit-detour300 \
+collect "data/fruit-dagger200$ablation" --episodes 200 --workers 1 --seed 40000 --detour-rate 0.1 --detour-max-steps 12 \
+  --detour-policy "runs/fruit-tiny-cnn-hidden-xy$ablation/best"
+merge "data/fruit-dagger-mixed$ablation" "data/fruit-dagger200$ablation" data/fruit-detour300 \
   data/fruit-recovery300 data/fruit1000
 stage -dagger
 # the serving export carries the rule it is served with: sampling noise 1 (README, "Sampling noise 1

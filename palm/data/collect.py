@@ -161,7 +161,7 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
     span = DETOUR_STEPS if detour_max_steps is None else (DETOUR_STEPS[0], detour_max_steps + 1)
     detours = Detours(expert, detour_rate, driver, span)
     if driver is not None:
-        driver.reset(seed, info["subtask_instruction"])
+        driver.reset(seed, driver.instruction(info))
     cams = list(obs["images"])
     images: dict[str, list[np.ndarray]] = {c: [] for c in cams}
     states, actions, frames, sub_index = [], [], [], []
@@ -182,7 +182,7 @@ def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks
             actions.append(np.concatenate([np.zeros(6, np.float32), last[6:]]))
             break
         if driver is not None:
-            driver.observe(obs, info["subtask_instruction"])
+            driver.observe(obs, driver.instruction(info))
         a = np.asarray(expert.act(), np.float32)
         actions.append(a)  # the expert's action, also on a detour's steps
         obs, _, terminated, truncated, info = env.step(detours.executed(a))

@@ -5,7 +5,8 @@ The policy answers in-process (CPU, one torch thread per collect worker) as palm
 a client that Acts every `history_stride` steps: it sees every such step's frames and state,
 whether or not it is driving, so its history is the one it would have in closed loop. Its
 instruction is the simulator's current subtask (the switch is the simulator's, not the policy's
-progress), so the detours teach the motion, not the switching.
+progress), so the detours teach the motion, not the switching; a model without a progress channel
+(the "PALM (no progress)" ablation) is told the whole task, as `palm-eval --no-progress` serves it.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ class PolicyDriver:
         self.policy = PALMPolicy.from_checkpoint(ckpt)
         self.stride = self.policy.cfg.history_stride
         self.episode, self.chunk, self.t = None, None, 0
+
+    def instruction(self, info: dict) -> str:
+        """What the policy is told in the simulator's state `info` (the env's info dict)."""
+        return info["subtask_instruction"] if self.policy.cfg.predict_progress else info["instruction"]
 
     def reset(self, seed: int, instruction: str) -> None:
         self.episode, self.chunk, self.t = self.policy.new_episode(instruction, seed=seed), None, 0

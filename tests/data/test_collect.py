@@ -190,6 +190,24 @@ def test_the_policy_driver_acts_every_stride_as_a_client_would():
     render_env.close()
 
 
+def test_the_policy_driver_tells_a_model_without_progress_the_whole_task(tmp_path):
+    from palm.checkpoint import save_checkpoint
+    from palm.data.policy_driver import PolicyDriver
+    from palm.model.palm import PALM
+    from palm.sim.env import FruitTableEnv
+    from palm.testing import micro_config
+
+    cfg = micro_config()
+    cfg.predict_progress = False
+    ablation = PolicyDriver(str(save_checkpoint(PALM(cfg, with_heads=False), tmp_path / "ckpt")))
+    env = FruitTableEnv(image_size=32, render_images=False)
+    _, info = env.reset(seed=5)
+    env.close()
+    assert info["instruction"] != info["subtask_instruction"]
+    assert ablation.instruction(info) == info["instruction"]
+    assert PolicyDriver(SHIPPED).instruction(info) == info["subtask_instruction"]
+
+
 def test_detour_policy_errors_name_the_flag(tmp_path, capsys):
     base = ["--episodes", "1", "--detour-rate", "0.1"]
     assert main([*base, "--out", str(tmp_path / "a"), "--detour-policy", str(tmp_path)]) == 2

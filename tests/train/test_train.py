@@ -321,8 +321,10 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
             earlier = before[stage[1:]]
             assert Path(ablation.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}-no-progress"].out), stage
             assert Path(ablation.init_from).name == Path(full.init_from).name, stage  # best or ckpt, as the recipe
-        same = {"out", "init_from", "instruction_mode", "model"}
+        same = {"out", "init_from", "instruction_mode", "model", "data"}
         assert ablation.model_dump(exclude=same) == full.model_dump(exclude=same), stage
+        # the same data, but for the DAgger episodes, which the ablation's own policy drives
+        assert ablation.data == (full.data + "-no-progress" if stage == "-dagger" else full.data), stage
         assert {k: v for k, v in ablation.model.items() if k != "predict_progress"} == full.model, stage
 
 
@@ -339,6 +341,10 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags):
     for earlier, later in zip(configs, configs[1:]):  # each stage trains from the one the script ran before it
         init = load_train_config(str(repo / later), []).init_from
         assert Path(init).parent == Path(load_train_config(str(repo / earlier), []).out)
+    merged = [line.split("--out ")[1].split()[0] for line in lines if line.startswith("+ python -m palm.data.merge")]
+    assert load_train_config(str(repo / configs[3]), []).data == merged[-1]  # stage 4 trains on the DAgger mix
+    driver = next(line for line in lines if "--detour-policy" in line).split("--detour-policy ")[1]
+    assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
     assert "--noise-scale 1" in export and ("--progress-confirm-acts 1" in export) != bool(flags)
 
