@@ -8,7 +8,7 @@
 # closed loop (20 fixed seeds, both cores) measures what palm-serve will serve.
 # Measured (2026-12-18): Avg. Len. 1.18 on seeds 0-99 against stage 4's 1.35, Switch Ahead 53% against
 # 18%: the progress target 1 under the previous instruction taught the model to report a subtask done
-# early, so it is not in the recipe (README, "Switch-lag windows did not help").
+# early, so it is not in the recipe (docs/training-history.md, "Switch-lag windows did not help").
 # Data: stage 4's (data/fruit-dagger-mixed). Then: palm-train policy --config configs/fruit-tiny-cnn-lag.yaml
 extends: fruit-tiny-cnn-dagger.yaml
 out: runs/fruit-tiny-cnn-lag

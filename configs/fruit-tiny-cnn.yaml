@@ -3,7 +3,7 @@
 # instead of the frozen tiny ViT, and the one-step window of configs/fruit-tiny-h1.yaml.
 # Why: every frozen-ViT variant closes 20-30 cm from the fruit, its frame tokens keep little of the
 # layout (probe R2 0.34 against 0.70 for the ViT tokens they read), and a linear readout of the
-# backbone caps at reach cosine 0.68 (README, "The one-step window"). The CNN's keypoint token
+# backbone caps at reach cosine 0.68 (docs/training-history.md, "The one-step window"). The CNN's keypoint token
 # reaches the backbone directly (the CLS slot); its 8x8 map is what the resampler and the Local and
 # Dynamic heads read, and the Global head's object-feature target is the CNN's own (detached)
 # tokens of the frame at t+n. Everything but the encoder starts from training/fruit-tiny-next.

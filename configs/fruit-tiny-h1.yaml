@@ -5,7 +5,7 @@
 # closed loop the history is the policy's own motion, which the 7-step models continue (README,
 # "the copycat finding"). The window keeps the newest position's step embedding.
 # The DiT learns from 4 noise draws per target (dit.train_draws) and samples from zero noise
-# (dit.sample_noise_scale: 0, also what the checkpoint serves with). README "The one-step window".
+# (dit.sample_noise_scale: 0, also what the checkpoint serves with). docs/training-history.md, "The one-step window".
 # Then: palm-train policy --config configs/fruit-tiny-h1.yaml
 data: data/fruit-mixed
 out: runs/fruit-tiny-h1

@@ -65,8 +65,8 @@ collect "data/fruit-dagger200$ablation" --episodes 200 --workers 1 --seed 40000 
 merge "data/fruit-dagger-mixed$ablation" "data/fruit-dagger200$ablation" data/fruit-detour300 \
   data/fruit-recovery300 data/fruit1000
 stage -dagger
-# the serving export carries the rule it is served with: sampling noise 1 (README, "Sampling noise 1
-# unsticks it") and, with progress, the switch on one Act (README, "The switch rule was the wall")
+# the serving export carries the rule it is served with: sampling noise 1 (docs/training-history.md, "Sampling noise 1
+# unsticks it") and, with progress, the switch on one Act (README, "The switch rule was the wall after the pick")
 serving=(--noise-scale 1)
 [ -n "$ablation" ] || serving+=(--progress-confirm-acts 1)
 run python -m palm.checkpoint "runs/fruit-tiny-cnn-dagger$ablation/ckpt" "runs/fruit-tiny-cnn-dagger$ablation/export" "${serving[@]}"
