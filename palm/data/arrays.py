@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from palm.data.format import EpisodeDataset
-from palm.data.sampler import InstructionMode, WindowSampler
+from palm.data.sampler import InstructionMode, LagProgress, WindowSampler
 
 TARGETS = ("global_mask", "local_heatmap", "dynamic_mask", "spatial_points", "spatial_valid", "future_frame")
 TARGET_DTYPES = {
@@ -223,6 +223,7 @@ class TrainingArrays:
         targets: bool = True,
         lag: np.ndarray | None = None,
         lag_steps: int = 0,
+        lag_progress: LagProgress = "complete",
     ) -> dict[str, Any]:
         """The windows ending at global steps `index` (b,), stacked: the sampler's contract, vectorized.
 
@@ -230,13 +231,14 @@ class TrainingArrays:
         server switches the instruction only at the Act after the one whose progress crossed the
         threshold, so the first steps of subtask k are served under instruction k-1. Where the newest
         step is among the first `lag_steps` of its subtask (not the episode's first subtask), the
-        window's steps of that subtask carry instruction k-1 and progress 1 (k-1 is complete); the
+        window's steps of that subtask carry instruction k-1 and progress 1 (k-1 is complete), or,
+        with lag_progress "unsupervised", no progress target (progress_known False there); the
         actions stay the expert's, who goes on with subtask k.
 
         Returns numpy arrays: state (b, H, 7), valid (b, H), actions (b, H, n, 7), progress (b, H, n),
-        stage (b, H), text_id (b, H) (index into `texts`), episode (b,), frame_index (b, H),
-        future_index (b, H), has_labels (b,) and, with `targets`, each target at the newest step's
-        t+n as (b, 1, ...).
+        progress_known (b, H) (False: the step's progress is not a target), stage (b, H), text_id
+        (b, H) (index into `texts`), episode (b,), frame_index (b, H), future_index (b, H),
+        has_labels (b,) and, with `targets`, each target at the newest step's t+n as (b, 1, ...).
         """
         e, t = self.locate(index)
         H, n = int(history), int(chunk)
@@ -260,6 +262,7 @@ class TrainingArrays:
             if instruction_mode == "subtask"
             else np.repeat(self.task_text[e][:, None], H, axis=1)
         )
+        progress_known = np.ones(stage.shape, bool)  # (b, H)
         if lag is not None and lag_steps > 0 and instruction_mode == "subtask":
             newest = rows[:, -1]
             late = (
@@ -270,11 +273,14 @@ class TrainingArrays:
             same = late[:, None] & (stage == stage[:, -1:])  # (b, H) the window's steps of the newest subtask
             text_id = np.where(same, self.previous_text[newest][:, None], text_id)
             progress[same] = 1.0
+            if lag_progress == "unsupervised":
+                progress_known[same] = False
         out: dict[str, Any] = {
             "state": A["state"][rows],
             "valid": raw >= 0,
             "actions": actions,
             "progress": progress,
+            "progress_known": progress_known,
             "stage": stage,
             "text_id": text_id,
             "episode": e,

@@ -28,6 +28,8 @@ from palm.data.format import EpisodeDataset, EpisodeFile
 from palm.data.labels import normalize_points, resize_stack
 
 InstructionMode = Literal["subtask", "task"]
+# a switch-lag window's progress target past the switch: 1 (the previous subtask is done) or none
+LagProgress = Literal["complete", "unsupervised"]
 
 
 class WindowSampler:

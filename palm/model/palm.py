@@ -215,7 +215,8 @@ class PALM(nn.Module):
         """One training loss over every valid step of the window.
 
         batch: text_emb (b, T, Dt) or (b, Dt); state (b, T, 7); valid (b, T); actions (b, T, chunk, 7);
-        progress (b, T, chunk); stage (b, T); either images (b, T, C, H, W, 3) uint8 or
+        progress (b, T, chunk); optional progress_known (b, T) bool (False: no progress target at
+        that step, only its actions); stage (b, T); either images (b, T, C, H, W, 3) uint8 or
         vision_feats (b, T, C, 1 + P, Dv). Optional targets at t+n: global_mask, local_heatmap,
         dynamic_mask (b, T, C, S, S); spatial_points (b, T, C, Pt, 2) + spatial_valid;
         future_frame (b, T, C, S, S, 3) float in [0, 1]; future_vision_feats (b, T, C, 1 + P, Dv)
@@ -246,9 +247,17 @@ class PALM(nn.Module):
         k = self.cfg.dit.train_draws
         y = self.chunk_target(batch["actions"], batch["progress"]).flatten(0, 1)  # (b*T, chunk, y_dim)
         noisy, eps, td = self.diffusion.add_noise(y.repeat(k, 1, 1))  # (k*b*T, chunk, y_dim): k draws per target
+        weight = torch.ones_like(eps[:, :1])  # (k*b*T, 1, y_dim): the channels that are targets
+        if self.cfg.predict_progress and "progress_known" in batch:
+            # a step without a progress target (a switch-lag window's): its progress channel enters
+            # as pure noise, as at sampling's start, and is not scored, so only its actions train
+            unknown = ~batch["progress_known"].reshape(-1).bool().repeat(k)  # (k*b*T,)
+            noisy[..., -1] = torch.where(unknown[:, None], eps[..., -1], noisy[..., -1])
+            weight[unknown, 0, -1] = 0.0
         cond, tokens = self.dit_condition(out.action.flatten(0, 1), logits)
         eps_hat = self.dit(noisy.to(cond.dtype), td, cond.repeat(k, 1), tokens.repeat(k, 1, 1))
-        per_draw = ((eps_hat.float() - eps) ** 2).flatten(1).mean(1).view(k, -1)  # (k, b*T)
+        squared = (eps_hat.float() - eps) ** 2 * weight  # (k*b*T, chunk, y_dim)
+        per_draw = (squared.flatten(1).sum(1) / (weight.sum((1, 2)) * eps.shape[1])).view(k, -1)  # (k, b*T)
         action_loss = masked_mean(per_draw.mean(0))
         info["action"] = action_loss.item()
         total = w.action * action_loss + w.stage * stage_loss

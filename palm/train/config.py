@@ -9,6 +9,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 
+from palm.data.sampler import InstructionMode, LagProgress
 from palm.hardware import native_bf16
 
 
@@ -36,7 +37,7 @@ class TrainConfig(BaseModel):
     stage: Literal["pretrain", "finetune"] = Field("finetune", description="pretrain: future frame + actions + progress; finetune: four affordance heads + actions + progress")
     init_from: str | None = Field(None, description="checkpoint to initialise from (e.g. the pretrain stage's)")
     vision_weights: str | None = Field(None, description="frozen image encoder file: our tiny MAE encoder (safetensors) or the official mae_pretrain_vit_base.pth")
-    instruction_mode: Literal["subtask", "task"] = Field("subtask", description="condition on the subtask instruction (switched by the server) or the whole-task instruction")
+    instruction_mode: InstructionMode = Field("subtask", description="condition on the subtask instruction (switched by the server) or the whole-task instruction")
     steps: PositiveInt = Field(2000, description="optimizer steps in total")
     batch_size: PositiveInt = Field(32, description="windows per step per process")
     lr: PositiveFloat = Field(1e-3, description="peak learning rate (paper: 1e-4 pretrain, 1e-3 finetune)")
@@ -52,6 +53,7 @@ class TrainConfig(BaseModel):
     history_dropout: float = Field(0.0, ge=0, lt=1, description="share of training windows whose history is made still (every past step is the newest one, and only the newest is supervised), as at an episode's first step: the reach must then come from the frame, not from continuing the motion seen in the history")
     switch_lag_rate: float = Field(0.0, ge=0, le=1, description="share of the windows at a subtask's first switch_lag_steps steps shown as served before the switch: under the previous subtask's instruction, with progress 1 (complete), so the policy carries on, and says so, until the server switches")
     switch_lag_steps: int = Field(0, ge=0, description="how many steps into a subtask the server can still hold the previous instruction: up to one Act's chunk after the Act whose progress crossed the threshold, plus one chunk per extra confirming Act (0: no lag windows)")
+    switch_lag_progress: LagProgress = Field("complete", description="the progress target of a switch-lag window's steps past the switch: complete (1: the previous subtask is done, so the model says so until the server switches) or unsupervised (no progress target there: the windows teach the actions only; the shipped recipe's stage 6 with complete called subtasks done early)")
     heads_every: PositiveInt = Field(1, description="the expensive Local and Dynamic heads take part every N-th step (Global, Spatial, actions, progress and stage every step)")
     val_episodes: int = Field(0, ge=0, description="episodes held out (the dataset's last ones) for the open-loop validation figures")
     val_every: int = Field(0, ge=0, description="steps between open-loop validations on the held-out episodes (0: never); the best is kept in out/best")

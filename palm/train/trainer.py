@@ -358,7 +358,14 @@ class Trainer:
         m = self.mcfg
         finetune = self.cfg.stage == "finetune"
         raw = self.arrays.batch(
-            rows, m.history, m.history_stride, m.chunk, self.cfg.instruction_mode, lag=lag, lag_steps=self.cfg.switch_lag_steps
+            rows,
+            m.history,
+            m.history_stride,
+            m.chunk,
+            self.cfg.instruction_mode,
+            lag=lag,
+            lag_steps=self.cfg.switch_lag_steps,
+            lag_progress=self.cfg.switch_lag_progress,
         )
         if still is not None and still.any():
             for k in ("frame_index", "state", "text_id"):  # (b, T, ...): every past step becomes the newest
@@ -366,7 +373,10 @@ class Trainer:
             raw["valid"][still, :-1] = False
         b: dict[str, torch.Tensor] = {
             "text_emb": self.text_table[torch.from_numpy(raw["text_id"])],  # (b, T, Dt): each step's own instruction
-            **{k: torch.from_numpy(np.ascontiguousarray(raw[k])) for k in ("state", "valid", "actions", "progress", "stage")},
+            **{
+                k: torch.from_numpy(np.ascontiguousarray(raw[k]))
+                for k in ("state", "valid", "actions", "progress", "progress_known", "stage")
+            },
         }
         if self.features is not None:
             b["vision_feats"] = self.features.lookup(raw["episode"], raw["frame_index"])  # (b, T, C, 1+P, Dv)

@@ -89,6 +89,14 @@ def test_lag_windows_carry_the_previous_instruction_done_where_the_server_has_no
             np.testing.assert_array_equal(got["progress"][row], plain["progress"][row])
     for k in ("state", "actions", "stage", "valid", "frame_index"):  # the expert's actions and the true stage stay
         np.testing.assert_array_equal(got[k], plain[k], err_msg=k)
+    assert got["progress_known"].all() and plain["progress_known"].all()
+    free = arrays.batch(
+        index, history=7, stride=1, chunk=3, targets=False, lag=lag, lag_steps=2, lag_progress="unsupervised"
+    )
+    np.testing.assert_array_equal(free["text_id"], got["text_id"])
+    # without a progress target exactly where the lag moved the instruction past the switch
+    np.testing.assert_array_equal(~free["progress_known"], got["text_id"] != plain["text_id"])
+    assert (~free["progress_known"]).any()
     whole = arrays.batch(
         index, history=7, stride=1, chunk=3, instruction_mode="task", targets=False, lag=lag, lag_steps=2
     )

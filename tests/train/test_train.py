@@ -264,6 +264,30 @@ def test_switch_lag_windows_reach_the_model_under_the_previous_instruction(exper
     assert np.isfinite(tr.fit()[0]["total"])
 
 
+def test_a_step_without_a_progress_target_trains_its_actions_only(expert_dataset, tmp_path):
+    tr = Trainer(_config(expert_dataset, tmp_path / "free", steps=1, switch_lag_rate=1.0, switch_lag_steps=3,
+                         switch_lag_progress="unsupervised"))
+    assert np.isfinite(tr.fit()[0]["total"])
+    batch = tr.model_batch(tr.train_rows[:4], with_heads=False)
+    model = tr.model.eval()
+    with torch.no_grad():  # the DiT's output layer starts at zero (adaLN-zero): give its answer a dependence on y
+        for p in model.dit.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+
+    def loss(b):
+        torch.manual_seed(0)  # the same noise draws and timesteps
+        return model.loss(b)[0]
+
+    known = dict(batch, progress_known=torch.ones_like(batch["valid"]))
+    unknown = dict(batch, progress_known=torch.zeros_like(batch["valid"]))
+    moved = {**batch, "progress": 1 - batch["progress"]}
+    with torch.no_grad():
+        assert not torch.equal(loss(known), loss({**moved, "progress_known": known["progress_known"]}))
+        torch.testing.assert_close(loss(unknown), loss({**moved, "progress_known": unknown["progress_known"]}))
+        other = {**unknown, "actions": batch["actions"] + 0.5}
+        assert not torch.equal(loss(unknown), loss(other))  # the actions still count
+
+
 def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
     Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
     source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
@@ -307,13 +331,13 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     loaded = {p.stem: load_train_config(str(p), []) for p in sorted(repo.glob("*.yaml"))}
     assert len(loaded) >= 8
     # each stage of the keypoint-CNN recipe starts from the one before it
-    before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger"}
+    before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger", "lag-actions": "-dagger"}
     for stage, earlier in before.items():
         later = loaded[f"fruit-tiny-cnn-{stage}"]
         assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
         assert later.model["hidden_pose"] == [0, 1] and later.model["vision"]["kind"] == "cnn_keypoints"
     # "PALM (no progress)": every stage of the shipped recipe (not dagger2, lag) again, in its own chain
-    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag"))]:
+    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions"))]:
         full, ablation = loaded[f"fruit-tiny-cnn{stage}"], loaded[f"fruit-tiny-cnn{stage}-no-progress"]
         assert ablation.instruction_mode == "task" and ablation.model["predict_progress"] is False
         assert ablation.out != full.out
