@@ -183,6 +183,11 @@ class LossWeights(_Strict):
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
 
+# the bounds of the switch rule, shared with palm-serve's flags that override it (palm_server/config.py)
+MAX_PROGRESS_CONFIRM_ACTS = 100
+MAX_MIN_SUBTASK_STEPS = 1000
+
+
 class SwitchConfig(_Strict):
     """The subtask switch rule palm-serve applies to this model's progress (palm_server/episodes.py
     SubtaskTracker): a subtask completes when the predicted progress is >= `progress_threshold` on
@@ -192,8 +197,8 @@ class SwitchConfig(_Strict):
     flags of the same names override them."""
 
     progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask (the paper's 0.9)")
-    progress_confirm_acts: int = Field(2, ge=1, le=100, description="consecutive Acts whose progress is >= phi that complete a subtask")
-    min_subtask_steps: int = Field(3, ge=1, le=1000, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
+    progress_confirm_acts: int = Field(2, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi that complete a subtask")
+    min_subtask_steps: int = Field(3, ge=1, le=MAX_MIN_SUBTASK_STEPS, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
 
 
 class PALMConfig(_Strict):

@@ -9,6 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from palm.config import MAX_MIN_SUBTASK_STEPS, MAX_PROGRESS_CONFIRM_ACTS
 from palm_client.contract import ENCODER_RUNTIMES, MAX_BATCH, MAX_INSTRUCTION_CHARS, SERVING_DTYPES
 
 
@@ -83,9 +84,9 @@ class ServerConfig(BaseModel):
     # (None: the checkpoint's own rule, its config's `switch`, chosen for that model in closed loop)
     progress_threshold: float | None = Field(None, ge=0, le=1, description="phi: progress that completes a subtask "
                                              "(default: the checkpoint's switch.progress_threshold)")
-    min_subtask_steps: int | None = Field(None, ge=1, le=1000, description="minimum dwell: Acts an episode spends in a "
+    min_subtask_steps: int | None = Field(None, ge=1, le=MAX_MIN_SUBTASK_STEPS, description="minimum dwell: Acts an episode spends in a "
                                           "subtask before it may advance (default: the checkpoint's switch.min_subtask_steps)")
-    progress_confirm_acts: int | None = Field(None, ge=1, le=100, description="consecutive Acts whose progress is >= phi "
+    progress_confirm_acts: int | None = Field(None, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi "
                                               "that complete a subtask (default: the checkpoint's switch.progress_confirm_acts)")
     # running as one replica of many
     replica_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_:-]{1,64}$", description="this replica's name, "

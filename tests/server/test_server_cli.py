@@ -11,6 +11,7 @@ import pytest
 from palm_client.usage import UsageError
 
 from palm_client import PolicyClient, errors
+from palm_server import ServerConfig
 from palm_server.cli import build_parser, load_config
 from palm_client.serve_process import ServeProcess
 
@@ -38,6 +39,19 @@ def test_config_file_and_flags(tmp_path):
     bad.write_text("max_bacth: 4\n")
     with pytest.raises(Exception, match="max_bacth"):
         load_config(["--config", str(bad)])
+
+
+def test_switch_flags_accept_what_a_checkpoint_switch_rule_accepts():
+    """palm-serve's switch flags override the checkpoint's `switch`: both take the same bounds (palm.config)."""
+    from palm.config import SwitchConfig
+
+    for field in ("progress_threshold", "progress_confirm_acts", "min_subtask_steps"):
+        served, carried = ServerConfig.model_fields[field], SwitchConfig.model_fields[field]
+        assert served.metadata == carried.metadata, field
+    with pytest.raises(Exception, match="min_subtask_steps"):
+        ServerConfig(preset="tiny", random_init=True, min_subtask_steps=1001)
+    with pytest.raises(Exception, match="min_subtask_steps"):
+        SwitchConfig(min_subtask_steps=1001)
 
 
 def _run_cli(*args, timeout=120):
