@@ -28,7 +28,7 @@ import numpy as np
 
 from palm.data.annotators import LabelParams, labels_from_annotations
 from palm.data.format import INDEX_FILE, Episode, write_episode, write_index
-from palm.data.labels import MISS_PROGRESS, PROGRESS_ANCHORS, project_points, stage_progress
+from palm.data.labels import MISS_PROGRESS, PROGRESS_ANCHORS, project_points, stage_progress, subtask_anchors
 from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
 
 MISS_KEYFRAMES = ("miss_start", "miss_close", "miss_lift", "retry")
@@ -117,34 +117,6 @@ def pick_variant(spec: str, seed: int) -> str:
         return names[0]
     rng = np.random.default_rng([seed, 17])
     return str(names[rng.choice(len(names), p=weights / weights.sum())])
-
-
-def subtask_anchors(keyframes: list[dict], ends: list[int]) -> list[list[tuple[int, float]]]:
-    """The interior progress anchors `(step, value)` of each subtask from the expert's keyframes.
-
-    The successful attempt's last grasp contact or release gets its `PROGRESS_ANCHORS` value. A
-    deliberate miss that was seen to fail gets `MISS_PROGRESS` at its close and 0 at its retry, so
-    progress falls back when the hand comes up empty. Only keyframes strictly inside their
-    subtask count (`stage_progress` pins its first and last step to 0 and 1).
-    """
-    starts = [0] + [e + 1 for e in ends[:-1]]
-    anchors: list[list[tuple[int, float]]] = []
-    for s, (start, end) in enumerate(zip(starts, ends)):
-        kfs = [(int(k["step"]), k["kind"]) for k in keyframes if int(k["subtask"]) == s and start < int(k["step"]) < end]
-        points: dict[int, float] = {}
-        last_retry = -1
-        for step, kind in kfs:
-            if kind == "retry":
-                closes = [c for c, k in kfs if k == "miss_close" and last_retry < c < step]
-                if closes:
-                    points[closes[-1]] = MISS_PROGRESS
-                points[step] = 0.0
-                last_retry = step
-        functional = [(c, k) for c, k in kfs if k in PROGRESS_ANCHORS and c > last_retry]
-        if functional:  # the last one: a re-pick inside a place subtask anchors on its release
-            points[functional[-1][0]] = PROGRESS_ANCHORS[functional[-1][1]]
-        anchors.append(sorted(points.items()))
-    return anchors
 
 
 def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True,

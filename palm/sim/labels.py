@@ -10,7 +10,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from palm.data.labels import PROGRESS_ANCHORS  # the training labels' anchors
+from palm.data.labels import stage_progress, subtask_anchors  # the training labels' own path
 from palm.sim.scene import CONTAINER_BY_NAME, CONTAINERS, DISTRACTORS, FRUITS, PLATE_THICKNESS, BOWL_FLOOR
 
 POINTS_PER_BODY = 16
@@ -193,24 +193,19 @@ def stack_tracks(steps: list[dict], camera: str) -> tuple[np.ndarray, np.ndarray
 
 
 def progress_labels(subtask_index: np.ndarray, keyframes: list[dict]) -> np.ndarray:
-    """Per-step progress in [0, 1] within each subtask from keyframe anchors, linear in between.
+    """Per-step progress in [0, 1] within each subtask: the training labels of the same episode.
 
-    subtask_index (T,) is the subtask being worked on at each step; keyframes are dicts with
-    "step", "kind" ("grasp_contact" or "release") and "subtask" (as the expert records them).
-    Anchors: 0 at a subtask's first step, PROGRESS_ANCHORS[kind] at its last keyframe, 1 at its
-    last step.
+    subtask_index (T,) is the subtask being worked on at each step (0, 1, ... in order); keyframes
+    are dicts with "step", "kind" and "subtask", as the expert records them. The labels are
+    palm-collect's own (`palm.data.labels.subtask_anchors` and `stage_progress`): 0 at a subtask's
+    first step, PROGRESS_ANCHORS[kind] at its last grasp contact or release, 1 at its last step,
+    linear in between; a deliberate miss climbs to MISS_PROGRESS and falls back to 0 at its retry.
     """
     subtask_index = np.asarray(subtask_index)
-    progress = np.zeros(len(subtask_index), dtype=np.float32)
-    for s in np.unique(subtask_index):
-        steps = np.flatnonzero(subtask_index == s)
-        first, last = int(steps[0]), int(steps[-1])
-        xs, ys = [first], [0.0]
-        inside = [kf for kf in keyframes if kf["subtask"] == s and first < kf["step"] < last]
-        if inside:  # the last one: a retried grasp or a re-grasp before a release counts once
-            xs.append(int(inside[-1]["step"]))
-            ys.append(PROGRESS_ANCHORS[inside[-1]["kind"]])
-        xs.append(max(last, first + 1))
-        ys.append(1.0)
-        progress[steps] = np.interp(steps, xs, ys).astype(np.float32)
-    return np.clip(progress, 0.0, 1.0)
+    if subtask_index.ndim != 1 or len(subtask_index) == 0:
+        raise ValueError(f"subtask_index: expected a non-empty (T,) array, got shape {subtask_index.shape}")
+    if subtask_index[0] != 0 or np.any(np.diff(subtask_index) < 0) or np.any(np.diff(subtask_index) > 1):
+        raise ValueError("subtask_index: expected subtasks 0, 1, ... in order, each on at least one step")
+    ends = [int(np.flatnonzero(subtask_index == s)[-1]) for s in range(int(subtask_index[-1]) + 1)]
+    _, progress = stage_progress(len(subtask_index), ends, subtask_anchors(keyframes, ends), fallbacks=True)
+    return progress

@@ -165,8 +165,7 @@ def test_progress_falls_back_only_when_allowed():
 
 
 def test_a_failed_miss_anchors_progress_back_to_zero():
-    from palm.data.collect import MISS_PROGRESS, PROGRESS_ANCHORS, subtask_anchors
-    from palm.data.labels import stage_progress
+    from palm.data.labels import MISS_PROGRESS, PROGRESS_ANCHORS, stage_progress, subtask_anchors
 
     keyframes = [{"step": 0, "kind": "miss_start", "subtask": 0}, {"step": 4, "kind": "miss_close", "subtask": 0},
                  {"step": 6, "kind": "miss_lift", "subtask": 0}, {"step": 8, "kind": "retry", "subtask": 0},

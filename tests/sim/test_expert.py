@@ -1,5 +1,7 @@
 """The scripted expert through `palm-sim --policy expert` (no rendering: fast)."""
 
+import pytest
+
 from palm.eval import sim_cli
 
 
@@ -54,6 +56,27 @@ def test_progress_labels_from_anchors_with_a_retried_grasp():
     assert p[0] == 0 and abs(p[8] - 0.6) < 1e-6 and p[10] == 1.0
     assert abs(p[4] - 0.6 * 4 / 8) < 1e-6  # linear between the anchors
     assert p[11] == 0 and abs(p[13] - 0.7) < 1e-6 and p[15] == 1.0
+
+
+def test_progress_labels_of_a_miss_are_the_training_labels():
+    """What palm-eval plots for the expert is what palm-collect trains on: a seen miss climbs to
+    MISS_PROGRESS at its close and falls back to 0 at its retry."""
+    import numpy as np
+
+    from palm.data.labels import MISS_PROGRESS, stage_progress, subtask_anchors
+    from palm.sim import progress_labels
+
+    index = np.array([0] * 12 + [1] * 4)
+    keyframes = [{"step": 1, "kind": "miss_start", "subtask": 0}, {"step": 3, "kind": "miss_close", "subtask": 0},
+                 {"step": 5, "kind": "retry", "subtask": 0}, {"step": 9, "kind": "grasp_contact", "subtask": 0},
+                 {"step": 14, "kind": "release", "subtask": 1}]
+    p = progress_labels(index, keyframes)
+    assert abs(p[3] - MISS_PROGRESS) < 1e-6 and p[5] == 0 and abs(p[9] - 0.6) < 1e-6 and p[11] == 1
+    assert p[12] == 0 and abs(p[14] - 0.7) < 1e-6 and p[15] == 1
+    _, trained = stage_progress(16, [11, 15], subtask_anchors(keyframes, [11, 15]), fallbacks=True)
+    np.testing.assert_array_equal(p, trained)
+    with pytest.raises(ValueError, match="subtask_index"):
+        progress_labels([0, 0, 2, 2], keyframes)
 
 
 def test_a_deliberate_miss_closes_beside_the_fruit_and_is_retried(env):
