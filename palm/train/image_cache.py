@@ -4,23 +4,23 @@ A trainable encoder (`vision.kind: cnn_keypoints`) cannot use the frozen-feature
 the episode files per window is too slow for training (an HDF5 read and decompression per frame).
 This cache holds each frame area-downsampled to `vision.cnn_size` exactly as the encoder does it
 (`palm.model.cnn_encoder.area_downsample`), so a cached frame and a served one are the same pixels:
-(frames, C, s, s, 3) uint8, 2 x 12 KiB per frame at 64 px.
+(frames, C, s, s, 3) uint8, 2 x 12 KiB per frame at 64 px. A merged dataset copies the frames of
+the recordings another cache in the folder holds (`palm.train.frame_store.build_frame_store`).
 """
 
 from __future__ import annotations
 
-import os
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from palm.data.arrays import build_once
 from palm.data.format import EpisodeDataset
 from palm.model.cnn_encoder import area_downsample
-from palm.train.frame_store import episode_offsets, open_frame_store, read_rows
+from palm.train.frame_store import build_frame_store, episode_offsets, open_frame_store, read_rows
 
 
 class ImageCache:
@@ -35,20 +35,18 @@ class ImageCache:
         self.store = open_frame_store(path, self.offsets, ds, "image cache")
 
     def _build(self, ds: EpisodeDataset, cameras: list[str], size: int, path: Path) -> None:
-        tmp = path.with_suffix(".partial.npy")
-        store = np.lib.format.open_memmap(
-            tmp, mode="w+", dtype=np.uint8, shape=(int(self.offsets[-1]), len(cameras), size, size, 3)
-        )
-        for e in tqdm(range(len(ds)), desc=f"caching {size}px frames", unit="episode"):
+        def fill(e: int, rows: np.ndarray) -> None:  # rows (s, C, size, size, 3)
             f = ds.episode(e)
             steps = np.arange(f.num_steps)
             for c, cam in enumerate(cameras):
                 frames = torch.from_numpy(np.ascontiguousarray(f.images(cam, steps)))  # (s, H, W, 3)
-                store[self.offsets[e] : self.offsets[e + 1], c] = area_downsample(frames, size).numpy()
+                rows[:, c] = area_downsample(frames, size).numpy()
             ds.release(e)
-        store.flush()
-        del store
-        os.replace(tmp, path)
+
+        tag = json.dumps({"images_px": size, "cameras": cameras})
+        build_frame_store(
+            path, ds, self.offsets, (len(cameras), size, size, 3), np.uint8, tag, fill, f"caching {size}px frames"
+        )
 
     def lookup(self, episode: np.ndarray, frame_index: np.ndarray) -> torch.Tensor:
         """episode (b,), frame_index (b, T) -> uint8 frames (b, T, C, s, s, 3)."""

@@ -41,7 +41,7 @@ from palm.model.palm import PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
 from palm.train.config import TrainConfig, deep_merge, resolve_bf16
-from palm.train.frame_store import episode_offsets, open_frame_store, read_rows
+from palm.train.frame_store import build_frame_store, episode_offsets, open_frame_store, read_rows
 from palm.train.image_cache import ImageCache
 
 STATE_FILE = "train_state.pt"
@@ -134,69 +134,39 @@ class BatchPlan(torch.utils.data.Sampler):
 
 
 class FeatureCache:
-    """Frozen-encoder features of every frame of a dataset, computed once, memory-mapped from disk."""
+    """Frozen-encoder features of every frame of a dataset, computed once, memory-mapped from disk.
+    A merged dataset copies the features of the recordings another cache in the folder holds under
+    the same encoder (`palm.train.frame_store.build_frame_store`)."""
 
     def __init__(self, model: PALM, ds: EpisodeDataset, cameras: list[str], directory: Path, key: str, bf16: bool, rank: int = 0,
-                 source_key: Callable[[str], str] | None = None):
-        """`source_key(root)`: the cache key of another dataset; a merged dataset (palm.data.merge)
-        copies its episodes' features from its sources' caches in `directory` where they exist."""
+                 encoder: str = ""):
+        """`encoder`: what fixes the features besides the frames (the vision weights' hash and the
+        precision), so that only caches of the same encoder are copied from."""
         directory.mkdir(parents=True, exist_ok=True)
         self.offsets = episode_offsets(ds)
-        c, n, d = len(cameras), model.cfg.vision.num_patches + 1, model.cfg.vision.width
+        shape = (len(cameras), model.cfg.vision.num_patches + 1, model.cfg.vision.width)
         path = directory / f"features-{key}.npy"
         if rank == 0:  # once, by one process, even when two runs share the cache
-            sources = self._source_caches(ds, directory, source_key, (c, n, d)) if source_key else {}
-            build_once(path, lambda: self._build(model, ds, cameras, path, (c, n, d), bf16, sources))
+            tag = json.dumps({"features": encoder, "bf16": bf16, "cameras": cameras})
+            build_once(path, lambda: build_frame_store(path, ds, self.offsets, shape, np.float16, tag,
+                                                       self._filler(model, ds, cameras, bf16), "caching frozen features"))
         if dist.is_initialized():
             dist.barrier()
         self.store = open_frame_store(path, self.offsets, ds, "feature cache")
 
     @staticmethod
-    def _source_caches(ds: EpisodeDataset, directory: Path, source_key: Callable[[str], str],
-                       shape: tuple[int, int, int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """The complete caches of a merged dataset's sources: root -> (features, episode offsets)."""
-        found: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        for root in sorted({e["source"] for e in ds.entries if "source" in e and "source_index" in e}):
-            path = directory / f"features-{source_key(root)}.npy"
-            if not path.is_file():
-                continue
-            try:
-                offsets = episode_offsets(EpisodeDataset(root))
-            except (FileNotFoundError, ValueError):
-                continue
-            store = np.load(path, mmap_mode="r")
-            if store.shape == (offsets[-1], *shape):
-                found[root] = (store, offsets)
-        return found
-
-    def _build(self, model: PALM, ds: EpisodeDataset, cameras: list[str], path: Path, shape: tuple[int, int, int], bf16: bool,
-               sources: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
-        c, n, d = shape
-        tmp = path.with_suffix(".partial.npy")
-        store = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(int(self.offsets[-1]), c, n, d))
-        copied = 0
-        for e in tqdm(range(len(ds)), desc="caching frozen features", unit="episode"):
-            entry, lo, hi = ds.entries[e], int(self.offsets[e]), int(self.offsets[e + 1])
-            if entry.get("source") in sources:  # a merged episode whose source is cached: copy its rows
-                src, src_offsets = sources[entry["source"]]
-                i = int(entry["source_index"])
-                if src_offsets[i + 1] - src_offsets[i] == hi - lo:
-                    store[lo:hi] = src[src_offsets[i] : src_offsets[i + 1]]
-                    copied += 1
-                    continue
+    def _filler(model: PALM, ds: EpisodeDataset, cameras: list[str], bf16: bool) -> Callable[[int, np.ndarray], None]:
+        def fill(e: int, rows: np.ndarray) -> None:  # rows (s, C, 1 + P, Dv)
             f = ds.episode(e)
             for start in range(0, f.num_steps, 64):
                 steps = np.arange(start, min(start + 64, f.num_steps))
                 imgs = np.stack([f.images(cam, steps) for cam in cameras], axis=1)  # (s, C, H, W, 3)
                 with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     feats = model.vision_features(torch.from_numpy(imgs))
-                store[self.offsets[e] + steps] = feats.float().numpy().astype(np.float16)
+                rows[steps] = feats.float().numpy().astype(np.float16)
             ds.release(e)
-        if copied:
-            print(f"frozen features: {copied} of {len(ds)} episodes copied from their sources' caches")
-        store.flush()
-        del store
-        os.replace(tmp, path)
+
+        return fill
 
     def lookup(self, episode: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
         """episode (b,), frame_index (b, T) -> features (b, T, C, 1 + P, Dv) float32."""
@@ -302,7 +272,7 @@ class Trainer:
                 return hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:16]
 
             self.features = FeatureCache(self.model, self.ds, self.mcfg.cameras, cache_dir, cache_key(cfg.data), self.bf16,
-                                         self.rank, source_key=cache_key)
+                                         self.rank, encoder=vision)
         kept = self.out / BEST_DIR / "validation.json"
         self.best_score = json.loads(kept.read_text())["score"] if kept.is_file() else -math.inf  # survives a resume
 

@@ -211,11 +211,49 @@ def test_a_merged_dataset_copies_its_sources_cached_features(expert_dataset, tmp
     merge_datasets(tmp_path / "merged", [expert_dataset, expert_dataset])
     capsys.readouterr()
     merged = Trainer(_config(tmp_path / "merged", tmp_path / "b", steps=1, cache_dir=str(cache)))
-    assert "4 of 4 episodes copied from their sources' caches" in capsys.readouterr().out
+    assert "4 of 4 episodes copied from caches of the same recordings" in capsys.readouterr().out
     n = first.features.store.shape[0]
     assert merged.features.store.shape[0] == 2 * n
     np.testing.assert_array_equal(merged.features.store[:n], first.features.store)
     np.testing.assert_array_equal(merged.features.store[n:], first.features.store)
+
+
+def test_a_merged_dataset_copies_the_cached_frames_of_its_recordings_and_no_other(expert_dataset, tmp_path, capsys):
+    """The image cache of a merge copies the frames of every recording another cache holds (here: a
+    merge of the original and a copy of it), and encodes again what was re-recorded (the copy's files
+    rewritten with other frames) even though the path and the row count match."""
+    import shutil
+
+    from palm.data.merge import merge_datasets
+
+    cnn = {"history": 1, "vision": {"kind": "cnn_keypoints", "frozen": False, "cnn_size": 64, "cnn_channels": [8, 8, 8, 8], "keypoints": 4}}
+
+    def trainer(data, out):
+        return Trainer(_config(data, tmp_path / out, model=cnn, steps=1, cache_features=True, cache_dir=str(tmp_path / "cache")))
+
+    copy = tmp_path / "copy"
+    shutil.copytree(expert_dataset, copy)
+    first, second = trainer(expert_dataset, "a"), trainer(copy, "b")
+    np.testing.assert_array_equal(first.images.store, second.images.store)
+    merge_datasets(tmp_path / "merged", [expert_dataset, copy])
+    capsys.readouterr()
+    merged = trainer(tmp_path / "merged", "c")
+    assert "caching 64px frames: 4 of 4 episodes copied from caches of the same recordings" in capsys.readouterr().out
+    n = first.images.store.shape[0]
+    np.testing.assert_array_equal(merged.images.store, np.concatenate([first.images.store, second.images.store]))
+
+    import h5py
+
+    for path in sorted((copy / "episodes").iterdir()):  # the copy re-recorded: other frames in the same files
+        with h5py.File(path.resolve(), "r+") as f:
+            for camera in f["images"].values():
+                camera[...] = 255 - camera[...]
+    merge_datasets(tmp_path / "merged2", [expert_dataset, copy])
+    capsys.readouterr()
+    again = trainer(tmp_path / "merged2", "d")
+    assert "2 of 4 episodes copied" in capsys.readouterr().out
+    np.testing.assert_array_equal(again.images.store[:n], first.images.store)
+    assert not np.array_equal(again.images.store[n:], second.images.store)
 
 
 def test_a_stale_feature_cache_is_refused_with_what_to_do(expert_dataset, tmp_path):
