@@ -411,7 +411,7 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags):
     assert "--noise-scale 1" in export and ("--progress-confirm-acts 1" in export) != bool(flags)
 
 
-@pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger"])
+@pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger", "fruit-tiny-cnn-hidden-xy-no-progress"])
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
     from palm.policy import PALMPolicy
     from palm.testing import random_obs
