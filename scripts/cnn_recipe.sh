@@ -9,22 +9,36 @@
 # Run from the repository root. Safe to stop and re-run: a dataset with its dataset.json
 # (collected or merged) is kept, and palm-train resumes a stage from its last
 # checkpoint (a finished stage only reloads its caches). On this project's 2-core CPU the data take
-# about 1.5 h and the stages about 4 h (README, "The shipped checkpoint").
+# about 1.5 h and the stages about 4 h (README, "The shipped checkpoint"). --from-stage N goes on
+# after a stage whose weights are committed in training/ (a fresh machine keeps only git): stages
+# before N are not trained, and a skipped stage's run (best and ckpt) is copied from its committed
+# copy training/fruit-tiny-cnn<stage> when the run is not there; the data are collected as always.
 #
 #   scripts/cnn_recipe.sh                 # data, then the four stages, then the export to runs/fruit-tiny-cnn-dagger/export
 #   scripts/cnn_recipe.sh --no-progress   # the ablation (the expert data are shared with the first form)
+#   scripts/cnn_recipe.sh --no-progress --from-stage 3   # the ablation from its committed stage 2
 #   scripts/cnn_recipe.sh --dry-run       # print the commands only
 set -euo pipefail
 
 ablation=""
 dry=""
-for arg in "$@"; do
-  case "$arg" in
+from_stage=1
+while [ $# -gt 0 ]; do
+  case "$1" in
     --no-progress) ablation="-no-progress" ;;
     --dry-run) dry=1 ;;
-    -h | --help) sed -n '2,17p' "$0"; exit 0 ;;
-    *) echo "cnn_recipe.sh: unknown argument '$arg' (expected --no-progress, --dry-run)" >&2; exit 2 ;;
+    --from-stage)
+      from_stage=${2:-}
+      shift
+      case "$from_stage" in
+        [1-4]) ;;
+        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-4, got '$from_stage'" >&2; exit 2 ;;
+      esac
+      ;;
+    -h | --help) sed -n '2,22p' "$0"; exit 0 ;;
+    *) echo "cnn_recipe.sh: unknown argument '$1' (expected --no-progress, --from-stage N, --dry-run)" >&2; exit 2 ;;
   esac
+  shift
 done
 [ -f configs/fruit-tiny-cnn.yaml ] || { echo "cnn_recipe.sh: run it from the repository root" >&2; exit 2; }
 
@@ -48,8 +62,22 @@ merge() {  # merge OUT SOURCES...: python -m palm.data.merge unless OUT is there
   shift
   if [ -f "$out/dataset.json" ]; then echo "= $out is there"; else run python -m palm.data.merge --out "$out" "$@"; fi
 }
-stage() {  # stage NAME: one palm-train stage (resumes where it stopped)
-  run palm-train policy --config "configs/fruit-tiny-cnn$1$ablation.yaml"
+stage_number=0
+stage() {  # stage NAME: one palm-train stage (resumes where it stopped), or with --from-stage its committed run
+  stage_number=$((stage_number + 1))
+  local name="fruit-tiny-cnn$1$ablation"
+  if [ "$stage_number" -ge "$from_stage" ]; then
+    run palm-train policy --config "configs/$name.yaml"
+  elif [ -f "runs/$name/ckpt/config.json" ]; then
+    echo "= runs/$name is there (stage $stage_number)"
+  elif [ -d "training/$name" ]; then
+    run mkdir -p "runs/$name"
+    run cp -r "training/$name" "runs/$name/best"
+    run cp -r "training/$name" "runs/$name/ckpt"
+  elif [ "$stage_number" -eq $((from_stage - 1)) ]; then
+    echo "cnn_recipe.sh: --from-stage $from_stage needs stage $stage_number's weights: runs/$name/ckpt or the committed training/$name; neither is there" >&2
+    exit 2
+  fi
 }
 
 collect data/fruit1000 --episodes 1000 --workers 2 --seed 1000

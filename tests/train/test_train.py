@@ -411,6 +411,48 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags):
     assert "--noise-scale 1" in export and ("--progress-confirm-acts 1" in export) != bool(flags)
 
 
+def _recipe_in(tmp_path, committed):
+    """A copy of the recipe script beside the real configs, with only the named stage copies committed."""
+    repo = Path(__file__).resolve().parents[2]
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "cnn_recipe.sh").write_text((repo / "scripts" / "cnn_recipe.sh").read_text())
+    (tmp_path / "configs").symlink_to(repo / "configs")
+    for name in committed:
+        (tmp_path / "training" / name).mkdir(parents=True)
+    return lambda *flags: subprocess.run(
+        ["bash", "scripts/cnn_recipe.sh", "--dry-run", *flags], cwd=tmp_path, capture_output=True, text=True
+    )
+
+
+def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
+    recipe = _recipe_in(tmp_path, ["fruit-tiny-cnn-hidden-xy-no-progress"])
+    script = recipe("--no-progress", "--from-stage", "3")
+    assert script.returncode == 0, script.stderr
+    lines = script.stdout.splitlines()
+    configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
+    assert configs == ["configs/fruit-tiny-cnn-detours-no-progress.yaml", "configs/fruit-tiny-cnn-dagger-no-progress.yaml"]
+    copied = [line for line in lines if line.startswith("+ cp -r")]
+    assert copied == [
+        f"+ cp -r training/fruit-tiny-cnn-hidden-xy-no-progress runs/fruit-tiny-cnn-hidden-xy-no-progress/{kind}"
+        for kind in ("best", "ckpt")
+    ]
+    # the copy lands before stage 3 trains from it and before the DAgger episodes it drives
+    first_train = next(i for i, line in enumerate(lines) if line.startswith("+ palm-train"))
+    assert max(lines.index(line) for line in copied) < first_train
+    # the data are collected as always: the later merges read them
+    assert any("--out data/fruit1000" in line for line in lines)
+
+
+def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
+    recipe = _recipe_in(tmp_path, [])
+    script = recipe("--no-progress", "--from-stage", "3")
+    assert script.returncode == 2
+    assert "training/fruit-tiny-cnn-hidden-xy-no-progress" in script.stderr and "palm-train" not in script.stdout
+    for bad in (["--from-stage", "5"], ["--from-stage"]):
+        script = recipe(*bad)
+        assert script.returncode == 2 and "--from-stage expects a stage number 1-4" in script.stderr, bad
+
+
 @pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger", "fruit-tiny-cnn-hidden-xy-no-progress"])
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
     from palm.policy import PALMPolicy
