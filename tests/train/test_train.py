@@ -453,7 +453,10 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
         assert script.returncode == 2 and "--from-stage expects a stage number 1-4" in script.stderr, bad
 
 
-@pytest.mark.parametrize("name", ["fruit-tiny-next", "fruit-tiny-cnn-dagger", "fruit-tiny-cnn-hidden-xy-no-progress"])
+@pytest.mark.parametrize(
+    "name",
+    ["fruit-tiny-next", "fruit-tiny-cnn-dagger", "fruit-tiny-cnn-hidden-xy-no-progress", "fruit-tiny-cnn-detours-no-progress"],
+)
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
     from palm.policy import PALMPolicy
     from palm.testing import random_obs
