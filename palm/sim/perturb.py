@@ -39,6 +39,13 @@ LIGHT_PRESETS = {
     "warm": (1.0, (1.0, 0.72, 0.45)),
     "cool": (1.0, (0.55, 0.7, 1.0)),
 }
+
+
+class PerturbationSkipped(RuntimeError):
+    """A perturbation that cannot strike: no free spot on the table for its object, or no
+    distractor left to drop. apply_perturbation records it as skipped instead of failing."""
+
+
 SPEC_HELP = (
     "KIND[@STEP]: KIND is relocate, lighting or distractors; KIND alone strikes twice at seeded random steps "
     f"in [{PERTURB_WINDOW[0]}, {PERTURB_WINDOW[1]}) (the paper's protocol), KIND@STEP once at control step "
@@ -109,7 +116,7 @@ def free_spot(
         xy = np.clip(centre, low, high)
         if all(np.linalg.norm(xy - p) > d for p, d in keep_out):
             return xy
-    raise RuntimeError(f"no free spot of radius {radius:.3f} m on the table for the perturbation")
+    raise PerturbationSkipped(f"no free spot of radius {radius:.3f} m on the table for the perturbation")
 
 
 def relocate(
@@ -161,7 +168,7 @@ def add_distractors(env: Any, n: int | None = None) -> ScheduledEvent:
     target (anywhere on the table when there is no room near it; fewer if the table is full)."""
     parked = [dd for dd in DISTRACTORS if env.data.xpos[env.model.body(dd.name).id][2] < -0.1]
     if not parked:
-        raise RuntimeError("add_distractors: all distractors are already on the table")
+        raise PerturbationSkipped("add_distractors: all distractors are already on the table")
     n = int(env.rng.integers(1, len(parked) + 1)) if n is None else min(int(n), len(parked))
     target = env.subtask.obj if env.subtask else FRUITS[0].name
     near = env.data.xpos[env.index.body[target]][:2].copy()
@@ -171,16 +178,16 @@ def add_distractors(env: Any, n: int | None = None) -> ScheduledEvent:
             break
         try:  # near the target if there is room, else anywhere on the table, else skip it
             xy = free_spot(env, spec.footprint, exclude={spec.name}, near=near, spread=0.15)
-        except RuntimeError:
+        except PerturbationSkipped:
             try:
                 xy = free_spot(env, spec.footprint, exclude={spec.name})
-            except RuntimeError:
+            except PerturbationSkipped:
                 continue
         env._set_free_pose(spec.name, [xy[0], xy[1], spec.rest_height + 0.001], float(env.rng.uniform(-np.pi, np.pi)))
         mujoco.mj_forward(env.model, env.data)
         names.append(spec.name)
     if not names:
-        raise RuntimeError("add_distractors: no room on the table for any distractor")
+        raise PerturbationSkipped("add_distractors: no room on the table for any distractor")
     event = ScheduledEvent("distractors", env.step_count, {"objects": names})
     env.events.append(event)
     return event
@@ -217,9 +224,15 @@ def perturbation_schedule(specs: Iterable[Perturbation], seed: int) -> list[tupl
 
 def apply_perturbation(env: Any, kind: str, schedule: Sequence[tuple[int, str]], index: int) -> Any:
     """Event `index` of `schedule` on `env`; distractors are shared out so that each of the
-    episode's distractor events adds some. Returns the env's ScheduledEvent."""
-    if kind == "distractors":
-        remaining = sum(1 for _, k in schedule[index:] if k == "distractors")
-        parked = sum(1 for d in DISTRACTORS if env.data.xpos[env.model.body(d.name).id][2] < -0.1)
-        return add_distractors(env, n=max(1, -(-parked // remaining)))
-    return perturb(env, kind)
+    episode's distractor events adds some. Returns the env's ScheduledEvent. An event that finds
+    no room on the table (the robot and the objects can crowd it), or no distractor left to drop,
+    changes nothing and comes back
+    with `detail["skipped"]` saying why, so one crowded episode does not end an evaluation."""
+    try:
+        if kind == "distractors":
+            remaining = sum(1 for _, k in schedule[index:] if k == "distractors")
+            parked = sum(1 for d in DISTRACTORS if env.data.xpos[env.model.body(d.name).id][2] < -0.1)
+            return add_distractors(env, n=max(1, -(-parked // remaining)))
+        return perturb(env, kind)
+    except PerturbationSkipped as e:
+        return ScheduledEvent(kind, env.step_count, {"skipped": str(e)})

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from palm.sim.perturb import add_distractors, relocate, set_lighting
+from palm.sim import perturb as perturb_module
+from palm.sim.perturb import PerturbationSkipped, add_distractors, apply_perturbation, relocate, set_lighting
 from palm.sim.scene import DISTRACTORS, FRUITS
 from palm.eval import sim_cli
 
@@ -130,3 +131,25 @@ def test_one_perturbation_vocabulary_and_schedule():
     for bad in ("relocate@soon", "earthquake"):
         with pytest.raises(ValueError, match="KIND|kind must be one of"):
             Perturbation.parse(bad)
+
+
+@pytest.mark.parametrize("kind", ["relocate", "distractors"])
+def test_a_perturbation_with_no_room_on_the_table_is_skipped_not_fatal(scene, monkeypatch, kind):
+    # a crowded table: the placement area shrunk onto the white plate, where nothing else fits
+    plate = scene.data.xpos[scene.model.body("white_plate").id][:2].copy()
+    monkeypatch.setattr(perturb_module, "OBJECT_AREA_LOW", plate)
+    monkeypatch.setattr(perturb_module, "OBJECT_AREA_HIGH", plate)
+    before, events_before = _snapshot(scene), list(scene.events)
+    ev = apply_perturbation(scene, kind, [(10, kind)], 0)
+    assert ev.kind == kind and "no" in ev.detail["skipped"] and "on the table" in ev.detail["skipped"]
+    after = _snapshot(scene)
+    assert np.array_equal(after["qpos"], before["qpos"]) and scene.events == events_before
+    with pytest.raises(PerturbationSkipped):  # called directly, the perturbation still says it could not strike
+        perturb_module.perturb(scene, kind)
+
+
+def test_distractor_events_beyond_the_distractors_are_skipped(scene):
+    schedule = [(10 + i, "distractors") for i in range(len(DISTRACTORS) + 1)]
+    events = [apply_perturbation(scene, kind, schedule, i) for i, (_, kind) in enumerate(schedule)]
+    assert sum(len(e.detail.get("objects", [])) for e in events) == len(DISTRACTORS)
+    assert "already on the table" in events[-1].detail["skipped"]
