@@ -96,6 +96,7 @@ def markdown(summary: Mapping[str, Any]) -> str:
                 f"| {cond} | {g['closes']} | {g['per_episode']:.1f} | {g['median_cm']:.1f} cm | "
                 f"{100 * g['near']:.0f}% | {100 * g['held']:.0f}% |"
             )
+    lines += _skipped_perturbations(conds)
     lines += [
         "",
         "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
@@ -104,6 +105,22 @@ def markdown(summary: Mapping[str, Any]) -> str:
         f"(its tool-to-fruit distance in xy, and whether that fruit is held within {GRASP_HOLD_STEPS} steps).",
     ]
     return "\n".join(lines) + "\n"
+
+
+def _skipped_perturbations(conds: Mapping[str, Any], shown: int = 8) -> list[str]:
+    """A line per condition whose perturbation events could not all strike (palm.sim.perturb's
+    PerturbationSkipped: no room on the table, no distractor left), with the first few seeds."""
+    lines = []
+    for cond, c in conds.items():
+        events = [(e["seed"], p) for e in c["episodes_detail"] for p in e["perturbations"]]
+        skipped = [f"seed {seed} at step {p['step']}" for seed, p in events if "skipped" in p]
+        if skipped:
+            more = f" and {len(skipped) - shown} more" if len(skipped) > shown else ""
+            lines.append(
+                f"- {cond}: {len(skipped)} of {len(events)} perturbation events skipped, nothing changed "
+                f"(no room on the table or no distractor left): {', '.join(skipped[:shown])}{more}"
+            )
+    return ["", *lines] if lines else []
 
 
 def plot_progress(log: EpisodeLog, path: str | Path) -> Path:
@@ -128,6 +145,8 @@ def plot_progress(log: EpisodeLog, path: str | Path) -> Path:
     bx.set_xlabel("control step (10 Hz)")
     bx.legend(loc="upper left", fontsize=8)
     for e in log.events:
+        if "skipped" in e:  # it changed nothing
+            continue
         for a in (ax, bx):
             a.axvline(e["step"], color="tab:red", ls=":", lw=1)
     ax.set_title(

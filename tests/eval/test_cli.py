@@ -9,6 +9,7 @@ import pytest
 pytest.importorskip("mujoco")
 
 from palm.eval.cli import main
+from palm.eval.report import markdown
 from palm_client.serve_process import ServeProcess
 
 
@@ -26,6 +27,12 @@ def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
     assert "| none | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 6.00 |" in md
     assert (out / "chain.png").stat().st_size > 1000 and (out / "progress_relocate_seed0.png").is_file()
     assert "Avg. Len." in capsys.readouterr().out
+    assert "skipped" not in md
+    # an event that found no room on the table is listed under the tables, with its seed and step
+    res["conditions"]["relocate"]["episodes_detail"][1]["perturbations"][0] = {
+        "kind": "relocate", "step": 42, "skipped": "no free spot of radius 0.075 m on the table for the perturbation"}
+    assert "- relocate: 1 of 4 perturbation events skipped, nothing changed" in markdown(res)
+    assert "seed 1 at step 42" in markdown(res)
 
 
 @pytest.fixture(scope="module")
