@@ -391,11 +391,10 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
 
 
 @pytest.mark.parametrize("flags", [[], ["--no-progress"]])
-def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags):
+def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_path):
     repo = Path(__file__).resolve().parents[2]
-    script = subprocess.run(
-        ["bash", "scripts/cnn_recipe.sh", "--dry-run", *flags], cwd=repo, capture_output=True, text=True, check=True
-    )
+    script = _recipe_in(tmp_path, [])(*flags)  # on a copy: datasets and runs of this checkout would be skipped
+    assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
     assert len(configs) == 4 and all((repo / c).is_file() for c in configs)
@@ -455,7 +454,13 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
 
 @pytest.mark.parametrize(
     "name",
-    ["fruit-tiny-next", "fruit-tiny-cnn-dagger", "fruit-tiny-cnn-hidden-xy-no-progress", "fruit-tiny-cnn-detours-no-progress"],
+    [
+        "fruit-tiny-next",
+        "fruit-tiny-cnn-dagger",
+        "fruit-tiny-cnn-hidden-xy-no-progress",
+        "fruit-tiny-cnn-detours-no-progress",
+        "fruit-tiny-cnn-dagger-no-progress",
+    ],
 )
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
     from palm.policy import PALMPolicy
