@@ -226,8 +226,8 @@ def apply_perturbation(env: Any, kind: str, schedule: Sequence[tuple[int, str]],
     """Event `index` of `schedule` on `env`; distractors are shared out so that each of the
     episode's distractor events adds some. Returns the env's ScheduledEvent. An event that finds
     no room on the table (the robot and the objects can crowd it), or no distractor left to drop,
-    changes nothing and comes back
-    with `detail["skipped"]` saying why, so one crowded episode does not end an evaluation."""
+    changes nothing and comes back with `detail["skipped"]` saying why, so one crowded episode
+    does not end an evaluation."""
     try:
         if kind == "distractors":
             remaining = sum(1 for _, k in schedule[index:] if k == "distractors")

@@ -390,6 +390,19 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         assert {k: v for k, v in ablation.model.items() if k != "predict_progress"} == full.model, stage
 
 
+def _recipe_in(tmp_path, committed):
+    """A copy of the recipe script beside the real configs, with only the named stage copies committed."""
+    repo = Path(__file__).resolve().parents[2]
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "cnn_recipe.sh").write_text((repo / "scripts" / "cnn_recipe.sh").read_text())
+    (tmp_path / "configs").symlink_to(repo / "configs")
+    for name in committed:
+        (tmp_path / "training" / name).mkdir(parents=True)
+    return lambda *flags: subprocess.run(
+        ["bash", "scripts/cnn_recipe.sh", "--dry-run", *flags], cwd=tmp_path, capture_output=True, text=True
+    )
+
+
 @pytest.mark.parametrize("flags", [[], ["--no-progress"]])
 def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_path):
     repo = Path(__file__).resolve().parents[2]
@@ -408,19 +421,6 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
     assert "--noise-scale 1" in export and ("--progress-confirm-acts 1" in export) != bool(flags)
-
-
-def _recipe_in(tmp_path, committed):
-    """A copy of the recipe script beside the real configs, with only the named stage copies committed."""
-    repo = Path(__file__).resolve().parents[2]
-    (tmp_path / "scripts").mkdir()
-    (tmp_path / "scripts" / "cnn_recipe.sh").write_text((repo / "scripts" / "cnn_recipe.sh").read_text())
-    (tmp_path / "configs").symlink_to(repo / "configs")
-    for name in committed:
-        (tmp_path / "training" / name).mkdir(parents=True)
-    return lambda *flags: subprocess.run(
-        ["bash", "scripts/cnn_recipe.sh", "--dry-run", *flags], cwd=tmp_path, capture_output=True, text=True
-    )
 
 
 def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
