@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, field_validator, model_validator
 
 from palm_client.contract import CAMERA_NAMES, CONTROL_HZ
 
@@ -50,6 +50,19 @@ class VisionConfig(_Strict):
     )
     keypoints: PositiveInt = Field(32, description="cnn_keypoints: spatial-softmax keypoints (read at 1/4 of cnn_size)")
     random_shift: int = Field(4, ge=0, description="cnn_keypoints: random-shift augmentation in training, pixels at cnn_size")
+    random_lighting: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="cnn_keypoints: share of training frames shown under another light: each colour channel scaled "
+        "by one gain, log-uniform in lighting_gain, times a per-channel tint uniform in [lighting_tint, 1], then clipped",
+    )
+    lighting_gain: tuple[PositiveFloat, PositiveFloat] = Field(
+        (0.25, 1.8), description="cnn_keypoints: the range of random_lighting's gain (the simulator's presets span 0.25-1.8)"
+    )
+    lighting_tint: float = Field(
+        0.45, gt=0, le=1, description="cnn_keypoints: the deepest per-channel tint of random_lighting (the warm preset's blue)"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> "VisionConfig":

@@ -93,10 +93,11 @@ collect "data/fruit-dagger200$ablation" --episodes 200 --workers 1 --seed 40000 
 merge "data/fruit-dagger-mixed$ablation" "data/fruit-dagger200$ablation" data/fruit-detour300 \
   data/fruit-recovery300 data/fruit1000
 stage -dagger
-# the serving export carries the rule it is served with: sampling noise 1 (docs/training-history.md, "Sampling noise 1
-# unsticks it") and, with progress, the switch on one Act (README, "The switch rule was the wall after the pick")
-serving=(--noise-scale 1)
-[ -n "$ablation" ] || serving+=(--progress-confirm-acts 1)
+# the serving export carries what it is served with: sampling noise 0.5 (README, "Sampling noise 0.5 places more
+# fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act
+# (README, "The switch rule was the wall after the pick")
+serving=(--noise-scale 0.5)
+[ -n "$ablation" ] || serving+=(--progress-threshold 0.8 --progress-confirm-acts 1)
 run python -m palm.checkpoint "runs/fruit-tiny-cnn-dagger$ablation/ckpt" "runs/fruit-tiny-cnn-dagger$ablation/export" "${serving[@]}"
 echo
 if [ -n "$ablation" ]; then

@@ -1,11 +1,11 @@
 """The `cnn_keypoints` image encoder: a small CNN with spatial-softmax keypoints, trained end to end.
 
 The standard image pathway of image behaviour cloning (a conv stack at 64 px, random-shift
-augmentation, spatial-softmax keypoints), shaped like the ViT's output so the rest of PALM is
-unchanged: (b, 1 + P, Dv) tokens, where the first token is the keypoints' embedding (the CLS slot,
-which `PALM.frame_tokens` passes to the backbone beside the resampler's latents) and the P = g*g
-others are the 8x downsampled feature map with 2-D sin-cos positions (the "patch" tokens the
-resampler and the Local and Dynamic heads read).
+augmentation, optionally random lighting, spatial-softmax keypoints), shaped like the ViT's output
+so the rest of PALM is unchanged: (b, 1 + P, Dv) tokens, where the first token is the keypoints'
+embedding (the CLS slot, which `PALM.frame_tokens` passes to the backbone beside the resampler's
+latents) and the P = g*g others are the 8x downsampled feature map with 2-D sin-cos positions (the
+"patch" tokens the resampler and the Local and Dynamic heads read).
 
 Input: uint8 frames at `vision.image_size` (what clients send), area-downsampled to
 `vision.cnn_size` and rounded to uint8 (`area_downsample`, which the trainer's image cache uses
@@ -13,6 +13,8 @@ too, so training and serving see the same pixels).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -51,6 +53,18 @@ def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
     return crop.permute(0, 3, 1, 2)
 
 
+def random_lighting(x: torch.Tensor, rate: float, gain: tuple[float, float], tint: float) -> torch.Tensor:
+    """(n, 3, s, s) in [0, 1] -> the same, a `rate` share of the images relit: every channel times one
+    gain (log-uniform in `gain`) times its own tint (uniform in [tint, 1]), clipped to [0, 1]."""
+    n = x.shape[0]
+    lo, hi = math.log(gain[0]), math.log(gain[1])
+    level = torch.empty(n, 1, 1, 1, device=x.device).uniform_(lo, hi).exp_()  # (n, 1, 1, 1)
+    colour = torch.empty(n, 3, 1, 1, device=x.device).uniform_(tint, 1.0)  # (n, 3, 1, 1)
+    relit = torch.rand(n, 1, 1, 1, device=x.device) < rate
+    factor = torch.where(relit, level * colour, torch.ones_like(colour))
+    return (x * factor).clamp_(0.0, 1.0)
+
+
 def spatial_softmax(maps: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
     """(n, K, h, w) -> (n, K, 2): each channel's softmax-weighted mean (x, y) position in [-1, 1]."""
     n, k, h, w = maps.shape
@@ -87,8 +101,11 @@ class KeypointCNN(nn.Module):
         self.norm = nn.LayerNorm(cfg.width)
 
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
-        """uint8 (b, H, W, 3) -> float (b, 3, s, s) in [-0.5, 0.5], randomly shifted in training."""
-        x = area_downsample(images, self.cfg.cnn_size).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)  # (b, 3, s, s)
+        """uint8 (b, H, W, 3) -> float (b, 3, s, s) in [-0.5, 0.5], randomly relit and shifted in training."""
+        x = area_downsample(images, self.cfg.cnn_size).permute(0, 3, 1, 2).float().div_(255.0)  # (b, 3, s, s)
+        if self.training and self.cfg.random_lighting > 0:
+            x = random_lighting(x, self.cfg.random_lighting, self.cfg.lighting_gain, self.cfg.lighting_tint)
+        x = x.sub_(0.5)
         if self.training and self.cfg.random_shift > 0:
             x = random_shift(x, self.cfg.random_shift)
         return x

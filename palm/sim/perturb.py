@@ -31,6 +31,7 @@ from palm_client.contract import PERTURB_SEED_KEY
 PERTURBATIONS = ("relocate", "lighting", "distractors")
 PERTURB_EVENTS = 2  # the paper injects each perturbation twice per episode
 PERTURB_WINDOW = (10, 120)  # ... at random control steps in this range
+PARKED_BELOW_Z = -0.1  # a distractor lower than this is parked under the table (DISTRACTOR_PARK), not on it
 RELOCATE_CLEARANCE = 0.015  # a relocated fruit gets less room: the table is already set
 LIGHT_PRESETS = {
     "default": None,
@@ -104,10 +105,11 @@ def free_spot(
         for n, r in [(c.name, c.footprint) for c in CONTAINERS] + [(f.name, f.footprint) for f in FRUITS]
         if n not in exclude
     ]
+    parked = parked_distractors(env)
     keep_out += [
         (env.data.xpos[env.model.body(dd.name).id][:2], radius + dd.footprint + OBJECT_GAP)
         for dd in DISTRACTORS
-        if dd.name not in exclude and env.data.xpos[env.model.body(dd.name).id][2] > -0.1
+        if dd.name not in exclude and dd not in parked
     ]
     keep_out += list(avoid)
     low, high = OBJECT_AREA_LOW - [0.03, 0.03], OBJECT_AREA_HIGH + [0.0, 0.03]
@@ -163,10 +165,15 @@ def set_lighting(env: Any, preset: str = "random", intensity: float | None = Non
     return event
 
 
+def parked_distractors(env: Any) -> list:
+    """The distractors still parked below the table (`DISTRACTOR_PARK`), free to be dropped on it."""
+    return [dd for dd in DISTRACTORS if env.data.xpos[env.model.body(dd.name).id][2] < PARKED_BELOW_Z]
+
+
 def add_distractors(env: Any, n: int | None = None) -> ScheduledEvent:
     """Drop n (default: 1 to 3 at random) distractor objects onto the table near the current
     target (anywhere on the table when there is no room near it; fewer if the table is full)."""
-    parked = [dd for dd in DISTRACTORS if env.data.xpos[env.model.body(dd.name).id][2] < -0.1]
+    parked = parked_distractors(env)
     if not parked:
         raise PerturbationSkipped("add_distractors: all distractors are already on the table")
     n = int(env.rng.integers(1, len(parked) + 1)) if n is None else min(int(n), len(parked))
@@ -231,7 +238,7 @@ def apply_perturbation(env: Any, kind: str, schedule: Sequence[tuple[int, str]],
     try:
         if kind == "distractors":
             remaining = sum(1 for _, k in schedule[index:] if k == "distractors")
-            parked = sum(1 for d in DISTRACTORS if env.data.xpos[env.model.body(d.name).id][2] < -0.1)
+            parked = len(parked_distractors(env))
             return add_distractors(env, n=max(1, -(-parked // remaining)))
         return perturb(env, kind)
     except PerturbationSkipped as e:

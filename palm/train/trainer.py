@@ -5,7 +5,9 @@ function of (seed, step, rank), so a resumed run sees exactly the batches it wou
 Windows are gathered from the flat training arrays (`palm.data.arrays`) and the memory-mapped
 feature cache in a few vectorized reads, one batch ahead of the model. With `val_episodes` the
 dataset's last episodes are held out and scored open loop every `val_every` steps (reach
-direction, gripper timing, progress); the best checkpoint is kept in `out/best`.
+direction, gripper timing, progress); the best checkpoint is kept in `out/best`. With `ema_decay`
+every checkpoint holds a moving average of the weights (`palm.train.weight_average`), the live
+weights going on in the training state.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from palm.model.vision import load_mae_into
 from palm.train.config import TrainConfig, deep_merge, resolve_bf16
 from palm.train.frame_store import build_frame_store, episode_offsets, open_frame_store, read_rows
 from palm.train.image_cache import ImageCache
+from palm.train.weight_average import WeightAverage
 
 STATE_FILE = "train_state.pt"
 BEST_DIR = "best"
@@ -281,6 +284,7 @@ class Trainer:
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
                                      lr=cfg.lr, betas=tuple(cfg.betas))
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self.lr_factor)
+        self.ema = WeightAverage(self.model, cfg.ema_decay, cfg.ema_power) if cfg.ema_decay else None
         self.step = 0
         if (self.ckpt_dir / STATE_FILE).is_file():
             self._resume()
@@ -392,11 +396,18 @@ class Trainer:
                 yield pending.result()
 
     # checkpoints --------------------------------------------------------------------------------
+    @property
+    def served(self) -> PALM:
+        """The weights every checkpoint, validation and closed loop uses: the average with `ema_decay`, else the live ones."""
+        return self.ema.model if self.ema else self.model
+
     def save(self) -> Path:
         if self.rank != 0:
             return self.ckpt_dir
-        save_checkpoint(self.model, self.ckpt_dir, self.text, train_config=self.cfg.model_dump(), vision_source=self.vision_source)
+        save_checkpoint(self.served, self.ckpt_dir, self.text, train_config=self.cfg.model_dump(), vision_source=self.vision_source)
         state = {"step": self.step, "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(), "torch_rng": torch.get_rng_state()}
+        if self.ema:  # out/ckpt holds the average: the live weights go on from here
+            state["live_model"] = self.model.state_dict()
         tmp = self.ckpt_dir / (STATE_FILE + ".tmp")
         torch.save(state, tmp)
         os.replace(tmp, self.ckpt_dir / STATE_FILE)
@@ -404,8 +415,10 @@ class Trainer:
 
     def _resume(self) -> None:
         model, _ = load_checkpoint(self.ckpt_dir, with_heads=True)
-        self.model.load_state_dict(model.state_dict())
         state = torch.load(self.ckpt_dir / STATE_FILE, map_location="cpu", weights_only=True)
+        self.served.load_state_dict(model.state_dict())
+        if self.ema:  # a run that saved without an average goes on from its weights, the average starting there
+            self.model.load_state_dict(state.get("live_model", model.state_dict()))
         self.opt.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
@@ -452,7 +465,7 @@ class Trainer:
     def _predict(self, rows: np.ndarray) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The model's answers for the windows ending at `rows`, sampled from fixed noise, and the batch."""
         batch = self.model_batch(rows, with_heads=False)
-        m, was_training = self.model, self.model.training
+        m, was_training = self.served, self.served.training
         m.eval()
         with torch.no_grad(), torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             feats = batch["vision_feats"] if "vision_feats" in batch else m.vision_features(batch["images"].flatten(0, 1)).unflatten(0, batch["images"].shape[:2])
@@ -468,7 +481,7 @@ class Trainer:
             return False
         self.best_score = score
         best = self.out / BEST_DIR
-        save_checkpoint(self.model, best, self.text, train_config=self.cfg.model_dump(), vision_source=self.vision_source)
+        save_checkpoint(self.served, best, self.text, train_config=self.cfg.model_dump(), vision_source=self.vision_source)
         (best / "validation.json").write_text(json.dumps({"step": self.step, "score": score, **figures}, indent=1))
         return True
 
@@ -534,6 +547,8 @@ class Trainer:
         self.opt.step()
         self.sched.step()
         self.step += 1
+        if self.ema:
+            self.ema.update(self.model, self.step)
         info["lr"] = self.sched.get_last_lr()[0]
         if writer and (self.step % cfg.log_every == 0 or self.step == cfg.steps):
             for k, v in info.items():

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from palm.config import VisionConfig
-from palm.model.cnn_encoder import KeypointCNN, area_downsample, random_shift, spatial_softmax
+from palm.model.cnn_encoder import KeypointCNN, area_downsample, random_lighting, random_shift, spatial_softmax
 from palm.model.palm import PALM
 from palm.testing import micro_config, random_batch
 
@@ -32,6 +32,32 @@ def test_area_downsample_is_the_rounded_block_mean():
     assert area_downsample(small, 32) is small  # already at size
     with pytest.raises(ValueError, match="multiple of vision.cnn_size 32"):
         area_downsample(torch.zeros(1, 48, 48, 3, dtype=torch.uint8), 32)
+
+
+def test_random_lighting_scales_each_channel_within_the_range_and_clips():
+    torch.manual_seed(0)
+    x = torch.full((400, 3, 4, 4), 0.7)
+    relit = random_lighting(x, 1.0, (0.25, 1.8), 0.45)
+    factor = relit[:, :, 0, 0] / 0.7  # (n, 3): one gain per image and channel, the same over the image
+    assert torch.equal(relit, relit[:, :, :1, :1].expand_as(relit))
+    assert factor.min() >= 0.25 * 0.45 - 1e-6 and factor.max() <= 1 / 0.7 + 1e-6  # 1: the clip
+    assert (relit == 1.0).any() and (factor < 0.25).any()  # bright ones clipped, dim and tinted ones darker
+    assert not torch.equal(factor[:, 0], factor[:, 1])  # each channel its own tint
+    assert torch.equal(random_lighting(x, 0.0, (0.25, 1.8), 0.45), x)
+    some = random_lighting(x, 0.5, (0.25, 1.8), 0.45)
+    untouched = (some == 0.7).flatten(1).all(1).float().mean()
+    assert 0.35 < untouched < 0.65
+
+
+def test_random_lighting_applies_in_training_only():
+    cnn = KeypointCNN(_cnn_config(random_lighting=1.0, random_shift=0))
+    images = torch.randint(0, 256, (2, 64, 64, 3), dtype=torch.uint8)
+    cnn.eval()
+    assert torch.equal(cnn.preprocess(images), cnn.preprocess(images))
+    cnn.train()
+    assert not torch.equal(cnn.preprocess(images), cnn.preprocess(images))
+    with pytest.raises(ValueError, match="random_lighting"):
+        _cnn_config(random_lighting=1.5)
 
 
 def test_random_shift_moves_each_image_by_whole_pixels_within_the_pad():

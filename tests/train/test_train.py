@@ -420,7 +420,7 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     driver = next(line for line in lines if "--detour-policy" in line).split("--detour-policy ")[1]
     assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
-    assert "--noise-scale 1" in export and ("--progress-confirm-acts 1" in export) != bool(flags)
+    assert "--noise-scale 0.5" in export and ("--progress-threshold 0.8 --progress-confirm-acts 1" in export) != bool(flags)
 
 
 def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
@@ -460,6 +460,7 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
         "fruit-tiny-cnn-hidden-xy-no-progress",
         "fruit-tiny-cnn-detours-no-progress",
         "fruit-tiny-cnn-dagger-no-progress",
+        "fruit-tiny-cnn-lighting",
     ],
 )
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
