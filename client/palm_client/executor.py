@@ -8,7 +8,7 @@ action per control tick:
   again. The server adds one observation to the episode's history per Act, so this keeps the
   served history spaced as in training;
 - `replan="step"`: Act every tick and play the first action of the newest chunk (only for a model
-  trained with `history_stride` 1);
+  trained with `history_stride` 1 or on a window of one observation, Metadata.history 1);
 - `ensemble=True` (with replan="step"): average every chunk's prediction for the current tick,
   weighted w_i = exp(-ensemble_decay * i) with i = 0 for the oldest (ACT's temporal ensembling).
   With replan="chunk" chunks do not overlap, so ensembling changes nothing.
@@ -54,9 +54,12 @@ class ChunkExecutor:
         meta = getattr(getattr(episode, "client", None), "metadata", {}) or {}
         self.control_hz = float(control_hz or meta.get("control_hz") or CONTROL_HZ)
         self.stride = int(meta.get("history_stride") or meta.get("chunk") or 1)  # ticks per Act with replan="chunk"
-        if replan == "step" and self.stride > 1:
-            raise ValueError(f"replan: 'step' Acts every tick, but this model was trained on observations "
-                             f"{self.stride} ticks apart (Metadata.history_stride): use replan='chunk'")
+        # a window of one observation has no spacing to keep: such a model may be re-asked every tick
+        history = int(meta.get("history") or 0)  # 0: an older server that does not say
+        if replan == "step" and self.stride > 1 and history != 1:
+            raise ValueError(f"replan: 'step' Acts every tick, but this model was trained on {history or 'several'} "
+                             f"observations {self.stride} ticks apart (Metadata.history, history_stride): use "
+                             "replan='chunk'")
         self.tick = 0
         self.acts = 0
         self.last = None  # the newest ActResult

@@ -28,13 +28,15 @@ def client(policy):
 
 
 @contextlib.contextmanager
-def _client_of_a_model_with_stride(stride: int):
-    """A server whose model was trained with observations `stride` ticks apart (Metadata.history_stride)."""
+def _client_of_a_model_with_stride(stride: int, history: int | None = None):
+    """A server whose model was trained with observations `stride` ticks apart (Metadata.history_stride),
+    on windows of `history` observations (the preset's when None)."""
     from palm.config import preset
     from palm.policy import PALMPolicy
     from palm_server.testing import running_server
 
-    policy = PALMPolicy.random_init("tiny", seed=0, config=preset("tiny").model_copy(update={"history_stride": stride}))
+    update = {"history_stride": stride} if history is None else {"history_stride": stride, "history": history}
+    policy = PALMPolicy.random_init("tiny", seed=0, config=preset("tiny").model_copy(update=update))
     with running_server(policy, ws_port=0) as srv, PolicyClient.connect(srv.urls["zmq"]) as c:
         yield c
 
@@ -82,6 +84,16 @@ def test_step_replanning_is_refused_for_a_strided_model(client):
     assert client.metadata["history_stride"] == 3
     with pytest.raises(ValueError, match="history_stride"):
         ChunkExecutor(client.reset("put the grape in the white bowl", seed=2), replan="step")
+
+
+def test_step_replanning_is_allowed_for_a_one_observation_window_whatever_its_stride():
+    """With history 1 the window holds no spacing to keep (the shipped fruit-tiny: history 1, stride 3)."""
+    with _client_of_a_model_with_stride(3, history=1) as c:
+        assert (c.metadata["history"], c.metadata["history_stride"]) == (1, 3)
+        ex = ChunkExecutor(c.reset("put the grape in the white bowl", seed=2), replan="step")
+        played = [ex.step(*_obs(tick)) for tick in range(3)]
+        assert ex.acts == 3  # one Act per tick
+        np.testing.assert_array_equal(played[-1], ex.last.actions[0])
 
 
 def test_replan_every_step_plays_the_newest_first_action(client_stride1):
