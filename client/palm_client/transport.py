@@ -132,6 +132,10 @@ class ZmqClientTransport:
                 zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
                 | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
         self.sock.connect(self.endpoint)
+        self._poller = zmq.Poller()  # built once: the answer's wait is on every call's path
+        self._poller.register(self.sock, zmq.POLLIN)
+        if self._monitor is not None:
+            self._poller.register(self._monitor, zmq.POLLIN)
 
     def _check_handshake(self) -> None:
         """Raise Unauthenticated if the CURVE handshake was refused (the server does not allow this key)."""
@@ -167,13 +171,9 @@ class ZmqClientTransport:
         expected = self._expected_s.get(method) if self.spin_s and method else None
         if expected is not None and self._monitor is None:
             self._spin_until_ready(sent, expected, end)
-        poller = zmq.Poller()
-        poller.register(self.sock, zmq.POLLIN)
-        if self._monitor is not None:
-            poller.register(self._monitor, zmq.POLLIN)
         while True:
             left = None if end is None else max(0.0, end - time.monotonic())
-            ready = dict(poller.poll(None if left is None else int(left * 1000)))
+            ready = dict(self._poller.poll(None if left is None else int(left * 1000)))
             if self._monitor is not None and self._monitor in ready:
                 self._check_handshake()
                 continue

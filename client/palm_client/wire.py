@@ -14,6 +14,7 @@ core (and the client) the very same structure:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
@@ -29,27 +30,69 @@ _TYPE_NAMES = {**{t: "int" for t in _INTS}, **{t: "non-negative int" for t in _U
                _F.TYPE_BYTES: "bytes", _F.TYPE_ENUM: "enum name", _F.TYPE_MESSAGE: "map"}
 
 
+# ---------------------------------------------------------------- each message's fields, read once
+
+@dataclass(frozen=True)
+class _Field:
+    """What `to_dict` and `normalize` need of one field, read from its descriptor once (the
+    descriptor's properties are slow to read on every message)."""
+
+    name: str
+    type: int
+    repeated: bool
+    presence: bool
+    default: Any             # the proto3 default of a singular field without presence (immutable)
+    message: Descriptor | None
+    enum_names: Any          # the enum's values_by_name, or None
+    enum_numbers: Any        # the enum's values_by_number, or None
+
+
+_PLANS: dict[str, tuple[dict[str, _Field], tuple[_Field, ...]]] = {}
+
+
+def _plan(descriptor: Descriptor) -> tuple[dict[str, _Field], tuple[_Field, ...]]:
+    """(fields by name, fields in order) of a message type, built on first use."""
+    plan = _PLANS.get(descriptor.full_name)
+    if plan is None:
+        fields = []
+        for f in descriptor.fields:
+            enum = f.enum_type if f.type == _F.TYPE_ENUM else None
+            default = None if f.is_repeated or f.has_presence else _default(f)
+            fields.append(_Field(f.name, f.type, f.is_repeated, f.has_presence, default,
+                                 f.message_type if f.type == _F.TYPE_MESSAGE else None,
+                                 enum.values_by_name if enum else None, enum.values_by_number if enum else None))
+        plan = {f.name: f for f in fields}, tuple(fields)
+        _PLANS[descriptor.full_name] = plan
+    return plan
+
+
+def _default(field: FieldDescriptor):
+    if field.type == _F.TYPE_ENUM:
+        return field.enum_type.values_by_number[0].name
+    return field.default_value
+
+
 # ---------------------------------------------------------------- protobuf -> dict -> protobuf
 
 def to_dict(msg) -> dict[str, Any]:
     """A protobuf message as the transport-neutral dict."""
     out: dict[str, Any] = {}
-    for field in msg.DESCRIPTOR.fields:
+    for field in _plan(msg.DESCRIPTOR)[1]:
         value = getattr(msg, field.name)
-        if field.is_repeated:
+        if field.repeated:
             out[field.name] = [_scalar_out(field, v) for v in value]
-        elif field.has_presence and not msg.HasField(field.name):
+        elif field.presence and not msg.HasField(field.name):
             continue
         else:
             out[field.name] = _scalar_out(field, value)
     return out
 
 
-def _scalar_out(field: FieldDescriptor, value):
-    if field.type == _F.TYPE_MESSAGE:
+def _scalar_out(field: _Field, value):
+    if field.message is not None:
         return to_dict(value)
-    if field.type == _F.TYPE_ENUM:
-        return field.enum_type.values_by_number[value].name if value in field.enum_type.values_by_number else value
+    if field.enum_numbers is not None:
+        return field.enum_numbers[value].name if value in field.enum_numbers else value
     return value
 
 
@@ -91,41 +134,37 @@ def normalize(d: Any, descriptor: Descriptor, path: str) -> dict[str, Any]:
     """Check a msgpack-decoded map against a message descriptor; return it in `to_dict` form."""
     if not isinstance(d, dict):
         raise InvalidArgument(f"{path}: expected a map (message {descriptor.name}), got {type(d).__name__}")
-    fields = descriptor.fields_by_name
+    by_name, fields = _plan(descriptor)
     for key in d:
-        if key not in fields:
-            expected = ", ".join(fields)
+        if key not in by_name:
+            expected = ", ".join(by_name)
             raise InvalidArgument(f"{path}.{clipped(key)}: unknown field of {descriptor.name}; expected one of: "
                                   f"{expected}")
     out: dict[str, Any] = {}
-    for field in descriptor.fields:
-        fpath = f"{path}.{field.name}"
-        if field.name not in d or d[field.name] is None:
-            if field.is_repeated:
+    for field in fields:
+        value = d.get(field.name)
+        if value is None:
+            if field.repeated:
                 out[field.name] = []
-            elif not field.has_presence:
-                out[field.name] = _default(field)
+            elif not field.presence:
+                out[field.name] = field.default
             continue
-        value = d[field.name]
-        if field.is_repeated:
+        if field.repeated:
             if not isinstance(value, (list, tuple)):
-                raise InvalidArgument(f"{fpath}: expected a list of {_TYPE_NAMES[field.type]}, got {type(value).__name__}")
-            out[field.name] = [_check_scalar(field, v, f"{fpath}[{i}]") for i, v in enumerate(value)]
+                raise InvalidArgument(f"{path}.{field.name}: expected a list of {_TYPE_NAMES[field.type]}, got "
+                                      f"{type(value).__name__}")
+            out[field.name] = [_check_scalar(field, v, path, i) for i, v in enumerate(value)]
         else:
-            out[field.name] = _check_scalar(field, value, fpath)
+            out[field.name] = _check_scalar(field, value, path)
     return out
 
 
-def _default(field: FieldDescriptor):
-    if field.type == _F.TYPE_ENUM:
-        return field.enum_type.values_by_number[0].name
-    return field.default_value
-
-
-def _check_scalar(field: FieldDescriptor, value, path: str):
+def _check_scalar(field: _Field, value, parent: str, index: int | None = None):
+    """`value` of `field` (item `index` of a repeated one) checked; `parent`: the enclosing map's path
+    (the field's own path is only built for a nested message or an error)."""
     t = field.type
-    if t == _F.TYPE_MESSAGE:
-        return normalize(value, field.message_type, path)
+    if field.message is not None:
+        return normalize(value, field.message, _path(parent, field, index))
     ok = False
     if t in _INTS or t in _UINTS:
         ok = isinstance(value, int) and not isinstance(value, bool) and (t in _INTS or value >= 0)
@@ -139,13 +178,18 @@ def _check_scalar(field: FieldDescriptor, value, path: str):
     elif t == _F.TYPE_BYTES:
         ok = isinstance(value, (bytes, bytearray, memoryview))
         value = bytes(value) if ok and not isinstance(value, bytes) else value
-    elif t == _F.TYPE_ENUM:
-        names = field.enum_type.values_by_name
-        if isinstance(value, str) and value in names:
+    elif field.enum_names is not None:
+        if isinstance(value, str) and value in field.enum_names:
             return value
-        if isinstance(value, int) and not isinstance(value, bool) and value in field.enum_type.values_by_number:
-            return field.enum_type.values_by_number[value].name
-        raise InvalidArgument(f"{path}: expected one of {list(names)}, got {shown(value)}")
+        if isinstance(value, int) and not isinstance(value, bool) and value in field.enum_numbers:
+            return field.enum_numbers[value].name
+        raise InvalidArgument(f"{_path(parent, field, index)}: expected one of {list(field.enum_names)}, got "
+                              f"{shown(value)}")
     if not ok:
-        raise InvalidArgument(f"{path}: expected {_TYPE_NAMES[t]}, got {type(value).__name__} {shown(value)}")
+        raise InvalidArgument(f"{_path(parent, field, index)}: expected {_TYPE_NAMES[t]}, got {type(value).__name__} "
+                              f"{shown(value)}")
     return value
+
+
+def _path(parent: str, field: _Field, index: int | None) -> str:
+    return f"{parent}.{field.name}" if index is None else f"{parent}.{field.name}[{index}]"

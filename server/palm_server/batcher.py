@@ -6,6 +6,11 @@ passed since the first, whichever is sooner, and hands the batch to `run_batch` 
 `step_batch`). It never waits for more jobs than `capacity()` says can exist (the server passes the
 number of open episodes: each has at most one Act in flight), so a lone client pays no wait. Jobs whose deadline has passed are failed with DEADLINE_EXCEEDED before they cost
 model time. Other work (opening an episode, warm-up) goes through `call` and runs alone, in order.
+
+`after_answers(fn)` (from `run_batch`) keeps bookkeeping such as logs and metrics off the answers'
+path: the worker runs it once nothing has been queued for `AFTER_ANSWERS_DELAY_S`, or before the
+next batch. A thread holds the GIL until it blocks, so bookkeeping run right after an answer is
+set would hold back the transport thread that sends it.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ from palm_client.contract import MAX_BATCH
 from palm_client.errors import DeadlineExceeded, Internal, PolicyError, ResourceExhausted, Unavailable
 
 log = logging.getLogger("palm_server")
+
+AFTER_ANSWERS_DELAY_S = 0.002  # how long the worker leaves the GIL to the transports before its bookkeeping
 
 
 @dataclass
@@ -52,6 +59,7 @@ class MicroBatcher:
         self.on_drop = on_drop or (lambda job, err: None)
         self.capacity = capacity or (lambda: max_batch)
         self._queue: deque[Job | _Call] = deque()
+        self._after_answers: list[Callable[[], None]] = []  # the worker's own: only it appends and runs them
         self._cv = threading.Condition()
         self._closing = False
         self._thread = threading.Thread(target=self._loop, name="palm-model-worker", daemon=True)
@@ -82,6 +90,23 @@ class MicroBatcher:
             self._queue.append(item)
             self._cv.notify()
         return item.future
+
+    def after_answers(self, fn: Callable[[], None]) -> None:
+        """On the worker (from `run_batch`): run `fn` once the answers have had time to go out."""
+        self._after_answers.append(fn)
+
+    def _run_after_answers(self) -> None:
+        if not self._after_answers:
+            return
+        with self._cv:
+            if not self._queue and not self._closing:
+                self._cv.wait(AFTER_ANSWERS_DELAY_S)  # a new job ends the wait: its batch goes after these
+        fns, self._after_answers = self._after_answers, []
+        for fn in fns:
+            try:
+                fn()
+            except Exception:  # noqa: BLE001 - bookkeeping must not stop the worker
+                log.exception("bookkeeping after a batch failed")
 
     def close(self, timeout: float | None = None) -> None:
         """Finish everything queued, then stop the worker."""
@@ -151,3 +176,4 @@ class MicroBatcher:
                     if not job.future.done():
                         self.on_drop(job, err)
                         job.future.set_exception(err)
+            self._run_after_answers()

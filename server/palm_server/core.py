@@ -346,6 +346,7 @@ class PolicyCore:
                                          [w.state for w in works])
         if len(results) != len(works):
             raise Internal(f"policy.step_batch returned {len(results)} results for {len(works)} requests")
+        answered = []  # (episode, seq, subtask index, count, progress, timings, subtask_done) per answer
         for job, work, res, mark in zip(jobs, works, results, marks):
             ep = work.episode
             if not (np.isfinite(res.actions).all() and np.isfinite(res.progress).all()):
@@ -373,10 +374,16 @@ class PolicyCore:
                 "subtask_done": upd.subtask_done, "episode_done": upd.episode_done, "timings": timings,
             }
             self._finish(ep, job.future, response, None)
+            answered.append((ep.episode_id, work.seq, ep.tracker.index, ep.tracker.count, float(res.progress[0]),
+                             timings, upd.subtask_done))
+        self.batcher.after_answers(lambda: self._log_answers(answered, len(jobs)))
+
+    def _log_answers(self, answered: list[tuple], batch: int) -> None:
+        """The metrics and log lines of one batch's answers (on the worker, after they are sent)."""
+        for episode_id, seq, index, count, progress, timings, subtask_done in answered:
             self.metrics.observe_act({k[:-3]: v for k, v in timings.items() if k.endswith("_ms")})
-            log.info("event=act episode=%s seq=%d batch=%d subtask=%d/%d progress=%.3f total_ms=%.1f%s",
-                     ep.episode_id, work.seq, len(jobs), ep.tracker.index, ep.tracker.count, float(res.progress[0]),
-                     timings["total_ms"], " subtask_done" if upd.subtask_done else "")
+            log.info("event=act episode=%s seq=%d batch=%d subtask=%d/%d progress=%.3f total_ms=%.1f%s", episode_id,
+                     seq, batch, index, count, progress, timings["total_ms"], " subtask_done" if subtask_done else "")
         self.metrics.queue_depth.set(self.batcher.depth())
 
     def _clear_inflight(self, ep: Episode, fut: Future) -> None:

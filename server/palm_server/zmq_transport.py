@@ -6,11 +6,14 @@ Reply:    {"request_id": 7, "result": {<ActResponse fields>}}
 
 Replies carry the request's envelope back (DEALER: one frame; REQ: an empty delimiter frame, then
 the payload), so either client socket works. The README ("ZeroMQ wire format") is the full spec.
-One I/O thread owns the socket and parses messages. An Act whose images are all RAW is handed to
-the core right there (its decode is a bounds check and a view); JPEG/PNG Acts and the other calls
-go to a few decode threads (OpenCV releases the GIL). Answers reach the I/O thread through an
-inproc PUSH/PULL pair: each answering thread has its own PUSH socket, and the I/O thread polls the
-PULL beside the ROUTER, so one poll wakes it for a request or an answer.
+One I/O thread reads and parses messages. An Act whose images are all RAW is handed to the core
+right there (its decode is a bounds check and a view); JPEG/PNG Acts and the other calls go to a
+few decode threads (OpenCV releases the GIL). The thread that has an answer (the model worker for
+an Act) sends it on the ROUTER itself: no thread is woken to send it. A ZeroMQ socket may move
+between threads behind a full memory barrier, so every use of the ROUTER is under one lock, and the
+I/O thread waits outside it, on the socket's file descriptor (ZMQ_FD) and a wake-up pipe. ZMQ_FD
+is edge-triggered and any use of the socket may consume its edge: after each send the sender asks
+ZMQ_EVENTS and, when a request is waiting, wakes the I/O thread through the pipe.
 
 Bounds: at most MAX_FRAMES frames a message, envelope frames of at most MAX_ENVELOPE_FRAME_BYTES
 (a message beyond either is answered INVALID_ARGUMENT on the sender's identity alone, nothing
@@ -24,6 +27,8 @@ read and answered (UNAVAILABLE for new Resets and Acts), never left unanswered.
 from __future__ import annotations
 
 import logging
+import os
+import select
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -47,7 +52,7 @@ REQUESTS = {"GetMetadata": pb.GetMetadataRequest, "Reset": pb.ResetRequest, "Act
 _TOP_KEYS = {"method", "request_id", "params", "token"}
 MAX_FRAMES = 4                 # identity, an optional REQ delimiter, payload (and one spare)
 MAX_ENVELOPE_FRAME_BYTES = 256
-WAKE = b""  # a one-frame message on the answers socket: no answer, only a wake-up
+IDLE_CHECK_MS = 200  # the I/O thread looks at the socket this often even when nothing woke it
 
 
 def raw_images_only(params: dict) -> bool:
@@ -79,13 +84,11 @@ class ZmqTransport:
         else:
             self.sock.bind(f"tcp://{host}:{port}")
             self.port = port
-        self._answers_addr = f"inproc://palm-zmq-answers-{id(self):x}"
-        self._answers = self.ctx.socket(zmq.PULL)
-        self._answers.setsockopt(zmq.LINGER, 0)
-        self._answers.bind(self._answers_addr)
-        self._pushers = threading.local()  # each answering thread's own PUSH socket (ZeroMQ sockets are per thread)
-        self._all_pushers: list[zmq.Socket] = []
-        self._pushers_lock = threading.Lock()
+        self._sock_lock = threading.Lock()  # every use of self.sock, from any thread, holds it
+        self._closed = False                # under _sock_lock: the socket is closed, late answers are dropped
+        self._wake_r, self._wake_w = os.pipe()  # a byte on it: look at the socket now (stop(), or a send saw input)
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
         self._pending = 0
         self._pending_lock = threading.Lock()
         self._accepting = True
@@ -132,15 +135,16 @@ class ZmqTransport:
                     break
             time.sleep(0.01)
         self._running = False
-        self._push([WAKE])
+        self._wake()
         self._thread.join(grace + 1)
         self._pool.shutdown(wait=False)
-        if not self._thread.is_alive():  # never started, or done: the answers socket is nobody's now
-            self._answers.close(0)
-        with self._pushers_lock:
-            pushers, self._all_pushers = self._all_pushers, []
-        for sock in pushers:
-            sock.close(0)
+        self._close_socket()  # the loop closes it on its way out; this covers a loop that never started
+        if not self._thread.is_alive():
+            with self._sock_lock:  # senders wake the loop under this lock, and only while the socket is open
+                if self._wake_w >= 0:
+                    os.close(self._wake_r)
+                    os.close(self._wake_w)
+                    self._wake_r = self._wake_w = -1
         if self._zap is not None:
             self.auth.on_reload.remove(self._configure_zap)
             self._zap.stop()
@@ -148,54 +152,59 @@ class ZmqTransport:
 
     # ------------------------------------------------------------ the I/O thread
     def _loop(self) -> None:
-        poller = zmq.Poller()
-        poller.register(self.sock, zmq.POLLIN)
-        poller.register(self._answers, zmq.POLLIN)
+        waiter = select.poll()
+        with self._sock_lock:
+            fd = self.sock.getsockopt(zmq.FD)
+        waiter.register(fd, select.POLLIN)
+        waiter.register(self._wake_r, select.POLLIN)
         try:
             while self._running:
-                events = dict(poller.poll(200))
-                self._flush()
-                if self.sock in events and self._accepting:
-                    while True:
+                waiter.poll(IDLE_CHECK_MS)
+                self._drain_wake_pipe()
+                while self._running and self._accepting:  # every waiting request (the edge may hide several)
+                    with self._sock_lock:
+                        if self._closed:
+                            return
                         try:
                             frames = self.sock.recv_multipart(zmq.NOBLOCK, copy=False)
                         except zmq.Again:
                             break
-                        self._handle(frames)
-                    self._flush()
-            self._flush()
+                    self._handle(frames)
         finally:
-            self.sock.close(0)
-            self._answers.close(0)
+            self._close_socket()
 
-    def _flush(self) -> None:
-        """Send every answer the PULL holds (on the I/O thread, the ROUTER's only user)."""
-        while True:
-            try:
-                frames = self._answers.recv_multipart(zmq.NOBLOCK, copy=False)
-            except zmq.Again:
+    def _drain_wake_pipe(self) -> None:
+        try:
+            while os.read(self._wake_r, 4096):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    def _wake(self) -> None:
+        """Make the I/O thread look at the socket now (stop(), or a sender under _sock_lock)."""
+        try:
+            os.write(self._wake_w, b"w")
+        except (BlockingIOError, OSError):  # full: a wake-up is already pending; closed: nobody to wake
+            pass
+
+    def _close_socket(self) -> None:
+        with self._sock_lock:
+            if not self._closed:
+                self._closed = True
+                self.sock.close(0)
+
+    def _send(self, frames: list) -> None:
+        """Send one answer on the ROUTER from whichever thread has it."""
+        with self._sock_lock:
+            if self._closed:  # the transport was closed under a late answer: nobody to send it to
+                log.warning("event=zmq_answer_dropped reason=closed")
                 return
-            if len(frames) < 2:  # WAKE: stop() asks the loop to look at _running
-                continue
             try:
                 self.sock.send_multipart(frames, zmq.NOBLOCK, copy=False)
             except zmq.ZMQError as exc:  # the peer is gone: nothing to answer
                 log.warning("event=zmq_send_failed error=%r", exc)
-
-    def _push(self, frames: list) -> None:
-        """Hand frames to the I/O thread from any thread, through that thread's own PUSH socket."""
-        sock = getattr(self._pushers, "sock", None)
-        if sock is None:
-            sock = self.ctx.socket(zmq.PUSH)
-            sock.setsockopt(zmq.LINGER, 0)
-            sock.connect(self._answers_addr)
-            self._pushers.sock = sock
-            with self._pushers_lock:
-                self._all_pushers.append(sock)
-        try:
-            sock.send_multipart(frames, copy=False)
-        except zmq.ZMQError as exc:  # the transport was closed under a late answer: nobody to send it to
-            log.warning("event=zmq_answer_dropped error=%r", exc)
+            if self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:  # the send may have taken ZMQ_FD's edge
+                self._wake()
 
     def _reply(self, envelope: list[bytes], request_id, result: dict | None = None,
                error: PolicyError | None = None) -> None:
@@ -204,7 +213,7 @@ class ZmqTransport:
             body["error"] = {"code": error.code, "message": error.message}
         else:
             body["result"] = result
-        self._push([*envelope, msgpack.packb(body, use_bin_type=True)])
+        self._send([*envelope, msgpack.packb(body, use_bin_type=True)])
 
     def _handle(self, frames: list[zmq.Frame]) -> None:
         received = time.perf_counter()

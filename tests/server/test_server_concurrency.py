@@ -117,3 +117,33 @@ def test_lru_eviction_gives_not_found(policy, make_obs, transport):
             b.act(*make_obs(0))
         assert a.act(*make_obs(1)).seq == 1 and c.act(*make_obs(0)).seq == 0
         assert sorted(server.core.store.ids()) == sorted([a.episode_id, c.episode_id])
+
+
+def test_zmq_requests_arriving_while_answers_are_sent_are_never_stranded(policy, make_obs, monkeypatch):
+    """Answers leave from the model worker's thread while the I/O thread waits on the socket's
+    ZMQ_FD (edge-triggered) and the wake-up pipe. With the idle re-check pushed to a minute, any
+    request whose arrival neither wakes the I/O thread through the FD nor through the pipe stays
+    unanswered past its 20 s timeout. (The narrow race the pipe covers, a send taking the edge of a
+    request that arrives just before the I/O thread waits again, is not forced here.)"""
+    from palm_server import zmq_transport
+
+    monkeypatch.setattr(zmq_transport, "IDLE_CHECK_MS", 60_000)
+    with running_server(policy, max_batch=8, max_wait_ms=1, grpc_port=0, ws_port=0) as server:
+        failures: list[BaseException] = []
+
+        def run(i):
+            try:
+                with PolicyClient.connect(server.urls["zmq"], timeout_s=20) as client:
+                    ep = client.reset(f"put fruit number {i} away", seed=i)
+                    for step in range(N_STEPS):
+                        ep.act(*make_obs(step))
+                        assert client.health() == "SERVING"  # answered beside other episodes' Acts
+            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+                failures.append(exc)
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(N_CLIENTS)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(180)
+        assert not failures, failures[0]
