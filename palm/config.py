@@ -77,6 +77,9 @@ class VisionConfig(_Strict):
                 raise ValueError(f"vision.image_size: {self.image_size} must be a multiple of vision.cnn_size {self.cnn_size}")
             if len(self.cnn_channels) != 4:
                 raise ValueError(f"vision.cnn_channels: expected 4 channel counts, got {self.cnn_channels}")
+            low, high = self.lighting_gain
+            if low > high:
+                raise ValueError(f"vision.lighting_gain: expected [low, high] with low <= high, got [{low}, {high}]")
         elif self.image_size % self.patch_size != 0:
             raise ValueError(f"vision.image_size: {self.image_size} is not a multiple of vision.patch_size {self.patch_size}")
         return self

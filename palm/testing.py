@@ -57,3 +57,14 @@ def micro_model_for_images(image_size: int = 128) -> dict:
         affordance=AffordanceConfig(queries_per_group=1, decoder_width=32, decoder_depth=1, decoder_heads=2, map_size=16, num_candidates=4, dynamic_latent=4),
     )
     return cfg.model_dump(by_alias=True, exclude={"preset"})
+
+
+def micro_train_config(data, out, **overrides):
+    """A `TrainConfig` of a few steps of the micro model on the dataset at `data` (128 px frames),
+    checkpointing every 2 steps into `out`; `overrides` replace any field."""
+    from palm.train.config import TrainConfig
+
+    base = dict(data=str(data), out=str(out), model=micro_model_for_images(128), steps=4, batch_size=4,
+                warmup_steps=1, save_every=2, workers=0, log_every=1)
+    base.update(overrides)
+    return TrainConfig.model_validate(base)

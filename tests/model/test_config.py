@@ -44,3 +44,9 @@ def test_unknown_field_is_refused():
 def test_duplicate_cameras_refused():
     with pytest.raises(ValidationError, match="cameras"):
         PALMConfig(cameras=["base", "base"])
+
+
+def test_lighting_gain_range_must_be_ordered():
+    VisionConfig(kind="cnn_keypoints", frozen=False, image_size=128, lighting_gain=(0.5, 0.5))  # one gain: allowed
+    with pytest.raises(ValidationError, match=r"vision.lighting_gain: expected \[low, high\] with low <= high, got \[1.5, 0.5\]"):
+        VisionConfig(kind="cnn_keypoints", frozen=False, image_size=128, lighting_gain=(1.5, 0.5))

@@ -14,13 +14,10 @@ from palm.checkpoint import load_checkpoint
 from palm.model.cnn_encoder import area_downsample
 from palm.train.config import TrainConfig, load_train_config
 from palm.train.trainer import Trainer
-from palm.testing import micro_model_for_images
+from palm.testing import micro_model_for_images, micro_train_config
 
 
-def _config(data, out, **kw) -> TrainConfig:
-    base = dict(data=str(data), out=str(out), model=micro_model_for_images(128), steps=4, batch_size=4, warmup_steps=1, save_every=2, workers=0, log_every=1)
-    base.update(kw)
-    return TrainConfig.model_validate(base)
+_config = micro_train_config
 
 
 def test_config_file_and_overrides(tmp_path):

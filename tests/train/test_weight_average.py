@@ -6,26 +6,14 @@ from safetensors.torch import load_file
 from torch import nn
 
 from palm.checkpoint import load_checkpoint
-from palm.testing import micro_model_for_images
-from palm.train.config import TrainConfig
+from palm.testing import micro_train_config
 from palm.train.trainer import Trainer
 from palm.train.weight_average import WeightAverage
 
 
-def _config(data, out, **kw) -> TrainConfig:
-    base = dict(
-        data=str(data),
-        out=str(out),
-        model=micro_model_for_images(128),
-        steps=4,
-        batch_size=4,
-        warmup_steps=1,
-        save_every=2,
-        workers=0,
-        log_every=1,
-        ema_decay=0.9,
-    )
-    return TrainConfig.model_validate(base | kw)
+def _config(data, out, **kw):
+    """The micro training run, with a moving average of the weights (ema_decay 0.9)."""
+    return micro_train_config(data, out, **{"ema_decay": 0.9, **kw})
 
 
 def test_the_average_moves_by_one_minus_its_decay_and_leaves_frozen_weights_alone():
