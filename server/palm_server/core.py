@@ -346,7 +346,7 @@ class PolicyCore:
                                          [w.state for w in works])
         if len(results) != len(works):
             raise Internal(f"policy.step_batch returned {len(results)} results for {len(works)} requests")
-        answered = []  # (episode, seq, subtask index, count, progress, timings, subtask_done) per answer
+        answered = []  # (episode_id, seq, subtask index, count, progress, timings, subtask_done) per answer
         for job, work, res, mark in zip(jobs, works, results, marks):
             ep = work.episode
             if not (np.isfinite(res.actions).all() and np.isfinite(res.progress).all()):

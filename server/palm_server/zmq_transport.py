@@ -135,16 +135,12 @@ class ZmqTransport:
                     break
             time.sleep(0.01)
         self._running = False
-        self._wake()
+        with self._sock_lock:
+            self._wake()
         self._thread.join(grace + 1)
         self._pool.shutdown(wait=False)
-        self._close_socket()  # the loop closes it on its way out; this covers a loop that never started
-        if not self._thread.is_alive():
-            with self._sock_lock:  # senders wake the loop under this lock, and only while the socket is open
-                if self._wake_w >= 0:
-                    os.close(self._wake_r)
-                    os.close(self._wake_w)
-                    self._wake_r = self._wake_w = -1
+        if not self._thread.is_alive():  # the loop closes them on its way out; this covers one that never started
+            self._close_socket()
         if self._zap is not None:
             self.auth.on_reload.remove(self._configure_zap)
             self._zap.stop()
@@ -177,21 +173,26 @@ class ZmqTransport:
         try:
             while os.read(self._wake_r, 4096):
                 pass
-        except (BlockingIOError, OSError):
+        except BlockingIOError:  # empty
             pass
 
     def _wake(self) -> None:
-        """Make the I/O thread look at the socket now (stop(), or a sender under _sock_lock)."""
+        """Make the I/O thread look at the socket now. The caller holds _sock_lock: the pipe closes with the socket."""
+        if self._closed:
+            return
         try:
             os.write(self._wake_w, b"w")
-        except (BlockingIOError, OSError):  # full: a wake-up is already pending; closed: nobody to wake
+        except BlockingIOError:  # full: a wake-up is already pending
             pass
 
     def _close_socket(self) -> None:
+        """Close the ROUTER and the wake-up pipe, once (the loop's last act, or stop() for a loop that never ran)."""
         with self._sock_lock:
             if not self._closed:
                 self._closed = True
                 self.sock.close(0)
+                os.close(self._wake_r)
+                os.close(self._wake_w)
 
     def _send(self, frames: list) -> None:
         """Send one answer on the ROUTER from whichever thread has it."""
