@@ -6,12 +6,19 @@ eager torch, `torch.compile` (inductor) and OpenVINO on the paper preset's ViT-B
 "Serving precision and the encoder runtime"), it was the fastest on an AVX2 CPU, and the lightest
 of the two dedicated runtimes to install.
 
+`onnx-int8` quantizes that file's matmul weights to int8, one scale per output channel, with ONNX
+Runtime's dynamic quantization (activations are quantized per call, from their own range; no
+calibration data): int8 x int8 products, which AVX-512 VNNI (and AMX) CPUs run several times
+faster than fp32. The features move (README: the max difference and the actions' accuracy budget),
+so it is an option, not the default.
+
 The exported file is cached under `cache_dir` (default: a private per-user folder in the temp
 dir), named by a hash of the encoder's weights, its config and the exporter's versions, so a
 server restart re-uses it and a different encoder never picks up a stale file.
 
-    runtime = OnnxEncoder(model.vision)      # exports on the first use, later loads the cached file
-    tokens = runtime(images)                 # uint8 (b, C, H, W, 3) -> (b, C, 1 + P, Dv) float32
+    runtime = OnnxEncoder(model.vision)             # exports on the first use, later loads the cached file
+    runtime = OnnxEncoder(model.vision, int8=True)  # the same, its matmul weights in int8
+    tokens = runtime(images)                        # uint8 (b, C, H, W, 3) -> (b, C, 1 + P, Dv) float32
 """
 
 from __future__ import annotations
@@ -45,16 +52,16 @@ def check_encoder_runtime(runtime: str, device: str = "cpu") -> None:
     """Raise a one-line ValueError naming the field when `runtime` cannot run here."""
     if runtime not in ENCODER_RUNTIMES:
         raise ValueError(f"encoder_runtime: expected one of {list(ENCODER_RUNTIMES)}, got {str(runtime)[:40]!r}")
-    if runtime == "onnx":
+    if runtime != "torch":
         if not str(device).startswith("cpu"):
             raise ValueError(
-                f"encoder_runtime: 'onnx' runs the encoder on the CPU only, got device {device!r} "
+                f"encoder_runtime: {runtime!r} runs the encoder on the CPU only, got device {device!r} "
                 "(use --encoder-runtime torch on a GPU)"
             )
         missing = missing_onnx_packages()
         if missing:
             raise ValueError(
-                f"encoder_runtime: 'onnx' needs the packages {', '.join(missing)}, which are not "
+                f"encoder_runtime: {runtime!r} needs the packages {', '.join(missing)}, which are not "
                 f"installed ({ONNX_INSTALL_HINT}); or use --encoder-runtime torch"
             )
 
@@ -74,12 +81,14 @@ def _private_dir(path: Path) -> Path:
 
 
 def encoder_key(encoder: ViTEncoder) -> str:
-    """A hash of what the exported file depends on: weights, config, torch and onnx versions."""
+    """A hash of what the exported files depend on: weights, config, the torch, onnx and onnxruntime
+    versions (the last quantizes for onnx-int8)."""
     import onnx
+    import onnxruntime
 
     h = hashlib.sha256()
     h.update(encoder.cfg.model_dump_json().encode())
-    h.update(f"torch {torch.__version__} onnx {onnx.__version__}".encode())
+    h.update(f"torch {torch.__version__} onnx {onnx.__version__} onnxruntime {onnxruntime.__version__}".encode())
     for name, tensor in sorted(encoder.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
@@ -106,13 +115,33 @@ def export_onnx(encoder: ViTEncoder, path: Path) -> Path:
             external_data=False,
             verbose=False,
         )
+    return _publish(tmp, path, "encoder_export runtime=onnx", t0)
+
+
+def quantize_onnx(src: Path, path: Path) -> Path:
+    """`src`'s MatMul weights in int8 (per output channel, symmetric), activations quantized per
+    call (ONNX Runtime's dynamic quantization), written to `path` atomically."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    t0 = time.perf_counter()
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # it advises its pre-processing pass on the root logger, every time
+    try:
+        quantize_dynamic(
+            str(src), str(tmp), weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=["MatMul"]
+        )
+    finally:
+        root.setLevel(level)
+    return _publish(tmp, path, "encoder_quantize runtime=onnx-int8", t0)
+
+
+def _publish(tmp: Path, path: Path, event: str, t0: float) -> Path:
+    """Move the finished `tmp` to `path` in one step (a reader never sees half a file) and log it."""
     os.replace(tmp, path)
-    log.info(
-        "event=encoder_export runtime=onnx file=%s mb=%.0f seconds=%.1f",
-        path,
-        path.stat().st_size / 1e6,
-        time.perf_counter() - t0,
-    )
+    mb = path.stat().st_size / 1e6
+    log.info("event=%s file=%s mb=%.0f seconds=%.1f", event, path, mb, time.perf_counter() - t0)
     return path
 
 
@@ -123,16 +152,23 @@ def _fp32_copy(encoder: ViTEncoder) -> ViTEncoder:
 
 
 class OnnxEncoder:
-    """The frozen ViT through ONNX Runtime (CPU provider): uint8 images in, fp32 tokens out."""
+    """The frozen ViT through ONNX Runtime (CPU provider): uint8 images in, fp32 tokens out; with
+    `int8`, its matmul weights quantized to int8 (`quantize_onnx`)."""
 
-    def __init__(self, encoder: ViTEncoder, cache_dir: str | Path | None = None, threads: int | None = None):
-        check_encoder_runtime("onnx")
+    def __init__(
+        self, encoder: ViTEncoder, cache_dir: str | Path | None = None, threads: int | None = None, int8: bool = False
+    ):
+        check_encoder_runtime("onnx-int8" if int8 else "onnx")
         import onnxruntime as ort
 
         directory = _private_dir(Path(cache_dir) if cache_dir else default_cache_dir())
-        self.path = directory / f"vit-{encoder_key(encoder)}.onnx"
+        fp32_path = directory / f"vit-{encoder_key(encoder)}.onnx"
+        self.path = fp32_path.with_name(fp32_path.stem + "-int8.onnx") if int8 else fp32_path
         if not self.path.is_file():
-            export_onnx(encoder, self.path)
+            if not fp32_path.is_file():
+                export_onnx(encoder, fp32_path)
+            if int8:
+                quantize_onnx(fp32_path, self.path)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1

@@ -114,8 +114,9 @@ class PALMPolicy:
     def __init__(self, model: PALM, text_encoder: TextEncoder, device: str = "cpu", dtype: str = "fp32",
                  use_cache: bool = True, model_name: str | None = None, checkpoint_hash: str = "random-init",
                  encoder_runtime: str = "torch", encoder_cache: str | Path | None = None):
-        """`encoder_runtime`: "torch" (the model's own ViT) or "onnx" (the frozen ViT exported once to
-        `encoder_cache` and run by ONNX Runtime, fp32 on the CPU: palm.encoder_runtime)."""
+        """`encoder_runtime`: "torch" (the model's own ViT), "onnx" (the frozen ViT exported once to
+        `encoder_cache` and run by ONNX Runtime, fp32 on the CPU: palm.encoder_runtime) or "onnx-int8"
+        (the same with int8 matmul weights)."""
         if dtype not in DTYPES:
             raise ValueError(f"dtype: expected one of {list(DTYPES)}, got {str(dtype)[:40]!r}")
         if device.startswith("cuda") and not torch.cuda.is_available():
@@ -125,7 +126,11 @@ class PALMPolicy:
         check_encoder_runtime(encoder_runtime, device)
         self.cfg: PALMConfig = model.cfg
         # built from the fp32 encoder, before any precision change below
-        self.onnx_encoder = OnnxEncoder(model.vision, encoder_cache) if encoder_runtime == "onnx" else None
+        self.onnx_encoder = (
+            OnnxEncoder(model.vision, encoder_cache, int8=encoder_runtime == "onnx-int8")
+            if encoder_runtime != "torch"
+            else None
+        )
         self.encoder_runtime = encoder_runtime
         if dtype == "bf16":
             if not native_bf16(device):

@@ -29,10 +29,10 @@ MAX_INSTRUCTION_CHARS = 512  # longest instruction (palm-serve --max-instruction
 
 # Serving options (palm-serve --dtype / --encoder-runtime; palm.policy implements them, README
 # "Serving precision and the encoder runtime" gives their cost): fp32, bf16, int8 weights in the
-# backbone and the DiT (weight-only, or fbgemm's dynamic int8 on x86 CPUs); the frozen ViT in torch
-# or in ONNX Runtime (CPU)
+# backbone and the DiT (weight-only, or fbgemm's dynamic int8 on x86 CPUs); the frozen ViT in torch,
+# in ONNX Runtime (CPU, fp32) or in ONNX Runtime with int8 matmul weights (onnx-int8)
 SERVING_DTYPES = ("fp32", "bf16", "int8", "int8-dynamic")
-ENCODER_RUNTIMES = ("torch", "onnx")
+ENCODER_RUNTIMES = ("torch", "onnx", "onnx-int8")
 
 # palm-serve prints this line, then its URLs, once every transport is bound and the model is warm
 READY_PREFIX = "palm-serve: serving"

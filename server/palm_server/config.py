@@ -27,10 +27,11 @@ class ServerConfig(BaseModel):
     dtype: Literal[SERVING_DTYPES] = Field("fp32", description="inference precision: fp32, bf16, int8 (int8 weights "
                                           "in the backbone and the DiT), int8-dynamic (fbgemm int8, x86 CPU); "
                                           "README \"Serving precision and the encoder runtime\"")
-    encoder_runtime: Literal[ENCODER_RUNTIMES] = Field("torch", description="what runs the frozen ViT: torch, or onnx "
-                                                       "(exported once, ONNX Runtime on the CPU; needs "
-                                                       "palm-serving[onnx])")
-    encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx; "
+    encoder_runtime: Literal[ENCODER_RUNTIMES] = Field("torch", description="what runs the frozen ViT: torch, onnx "
+                                                       "(exported once, ONNX Runtime on the CPU) or onnx-int8 (the "
+                                                       "same with int8 matmul weights, activations quantized per "
+                                                       "call); the onnx ones need palm-serving[onnx]")
+    encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx / onnx-int8; "
                                       "unset: a private folder in the temp dir")
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")

@@ -3,6 +3,8 @@
 One fixed episode (12 Acts, fixed images and states):
 - the ONNX Runtime encoder, on the shipped tiny checkpoint: features within 1e-4, actions within
   1e-4 of the eager encoder;
+- its int8 version (onnx-int8), on the frozen MAE ViT of training/fruit-tiny-next: every token's
+  cosine with the eager one >= 0.999, features within 0.05, actions within 0.01, mean within 1e-3;
 - on the frozen-ViT 7-step model (training/fruit-tiny-next), int8 weights (weight-only) in the
   backbone and the DiT: actions within 0.05, mean within 0.01; fbgemm's dynamic int8: actions
   within 0.1, mean within 0.02. (The shipped keypoint-CNN model exceeds these: max 0.17 / 0.42.)
@@ -51,14 +53,19 @@ def episode(policy: PALMPolicy, acts: int = 12) -> np.ndarray:
     return np.stack(out)
 
 
+def camera_batch(policy: PALMPolicy) -> torch.Tensor:
+    """Fixed random frames, uint8 (3, 2, H, W, 3): batch 3 x 2 cameras (the exported batch size is not fixed)."""
+    size = policy.spec.cameras[0][1]
+    return torch.from_numpy(np.random.default_rng(0).integers(0, 256, (3, 2, size, size, 3), dtype=np.uint8))
+
+
 @needs_onnx
 def test_onnx_encoder_matches_eager_features_and_actions(shipped, tmp_path):
     fast = PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx", encoder_cache=tmp_path)
-    size = shipped.spec.cameras[0][1]
-    images = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (3, 2, size, size, 3), dtype=np.uint8))
+    images = camera_batch(shipped)
     with torch.inference_mode():
         eager = shipped.vision_features(images)
-    onnx = fast.vision_features(images)  # batch 3 x 2 cameras: the exported batch size is not fixed
+    onnx = fast.vision_features(images)
     assert onnx.shape == eager.shape and onnx.dtype == torch.float32
     assert (onnx - eager).abs().max().item() < 1e-4
     np.testing.assert_allclose(episode(fast), episode(shipped), atol=1e-4, rtol=0)
@@ -69,6 +76,24 @@ def test_onnx_encoder_matches_eager_features_and_actions(shipped, tmp_path):
     assert again.onnx_encoder.path == files[0]
 
 
+@needs_onnx
+def test_onnx_int8_encoder_stays_within_its_budget(frozen_vit, tmp_path):
+    fast = PALMPolicy(frozen_vit.model, frozen_vit.text_encoder, encoder_runtime="onnx-int8", encoder_cache=tmp_path)
+    images = camera_batch(frozen_vit)
+    with torch.inference_mode():
+        eager = frozen_vit.vision_features(images)
+        int8 = fast.vision_features(images)
+    assert int8.shape == eager.shape and int8.dtype == torch.float32
+    assert torch.nn.functional.cosine_similarity(int8, eager, dim=-1).min().item() >= 0.999
+    difference = (int8 - eager).abs().max().item()
+    assert 0 < difference < 0.05  # quantized: different, but not by much
+    actions = np.abs(episode(fast) - episode(frozen_vit))
+    assert actions.max() < 0.01 and actions.mean() < 1e-3
+    # the fp32 export and its int8 version, each cached for the next policy
+    assert sorted(f.name.endswith("-int8.onnx") for f in tmp_path.glob("vit-*.onnx")) == [False, True]
+    assert fast.onnx_encoder.path.name.endswith("-int8.onnx")
+
+
 def test_onnx_encoder_refused_when_its_packages_are_missing(shipped, monkeypatch):
     import palm.encoder_runtime as runtime
 
@@ -77,7 +102,9 @@ def test_onnx_encoder_refused_when_its_packages_are_missing(shipped, monkeypatch
         ValueError, match=r"^encoder_runtime: 'onnx' needs the packages onnxruntime.*palm-serving\[onnx\]"
     ):
         PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx")
-    with pytest.raises(ValueError, match=r"^encoder_runtime: expected one of \['torch', 'onnx'\]"):
+    with pytest.raises(ValueError, match=r"^encoder_runtime: 'onnx-int8' needs the packages onnxruntime"):
+        PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx-int8")
+    with pytest.raises(ValueError, match=r"^encoder_runtime: expected one of \['torch', 'onnx', 'onnx-int8'\]"):
         PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="tensorrt")
 
 
@@ -156,7 +183,9 @@ def test_palm_bench_variants_are_checked_before_any_work(capsys):
 
     assert parse_variant("int8-dynamic-uncached-onnx") == ("int8-dynamic", False, "onnx")
     assert parse_variant("fp32") == ("fp32", True, "torch")
+    assert parse_variant("int8-dynamic-onnx-int8") == ("int8-dynamic", True, "onnx-int8")
+    assert parse_variant("fp32-uncached-onnx") == ("fp32", False, "onnx")
     with pytest.raises(SystemExit) as stop:  # argparse's one-line usage error
         main(["--modes", "inproc", "--inproc-variants", "fp32,int4-onnx"])
     assert stop.value.code == 2
-    assert "DTYPE[-uncached][-onnx]" in capsys.readouterr().err
+    assert "DTYPE[-uncached][-onnx|-onnx-int8]" in capsys.readouterr().err

@@ -128,7 +128,7 @@ def _modes(text: str) -> list[str]:
 def _variants(text: str) -> list[str]:
     out = [v.strip() for v in text.split(",") if v.strip()]
     if not out:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of DTYPE[-uncached][-onnx], got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of DTYPE[-uncached][-onnx|-onnx-int8], got {text!r}")
     for v in out:
         try:
             runs.parse_variant(v)
@@ -146,16 +146,17 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--dtype", choices=SERVING_DTYPES, default="fp32",
                       help="served precision (default: fp32); README \"Serving precision and the encoder runtime\"")
     what.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="torch",
-                      help="what runs the served frozen ViT: torch or onnx (ONNX Runtime, CPU; default: torch)")
+                      help="what runs the served frozen ViT: torch, onnx (ONNX Runtime, CPU) or onnx-int8 (the same with "
+                           "int8 matmul weights; default: torch)")
     what.add_argument("--device", default="cpu", help="torch device for the server and inproc (default: cpu)")
     what.add_argument("--threads", type=int, default=None,
                       help="torch threads for the server and inproc (default: what palm-serve takes: the usable "
                            "cores, less one for the I/O threads from 3 cores up)")
     what.add_argument("--inproc-variants", type=_variants, default=None, metavar="LIST",
                       help="inproc configurations to time, stepped in turn (interleaved), each DTYPE[-uncached]"
-                           "[-onnx], e.g. fp32,int8,fp32-onnx,bf16-uncached (default: the served one); 'uncached' "
-                           "re-encodes all 7 frames every step (the baseline of the cache), 'onnx' runs the frozen "
-                           "ViT in ONNX Runtime")
+                           "[-onnx|-onnx-int8], e.g. fp32,int8,fp32-onnx,int8-dynamic-onnx-int8 (default: the served "
+                           "one); 'uncached' re-encodes all 7 frames every step (the baseline of the cache), 'onnx' "
+                           "runs the frozen ViT in ONNX Runtime, 'onnx-int8' with int8 matmul weights")
     srv = p.add_argument_group("server")
     srv.add_argument("--server", action="append", default=[], metavar="URL",
                      help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable), "

@@ -20,28 +20,33 @@ from palm_client import PolicyClient
 from palm_client.bench.openpi_peer import observation
 from palm_client.proto.palm.v1 import policy_pb2 as pb
 from palm_client import wire
-from palm_client.contract import SERVING_DTYPES
+from palm_client.contract import ENCODER_RUNTIMES, SERVING_DTYPES
 
 STAGES = ("queue", "decode", "encode", "backbone", "sampling", "total")
 PROMPT = "put the pineapple on the white plate"
 
 
 def parse_variant(name: str) -> tuple[str, bool, str]:
-    """An inproc variant DTYPE[-uncached][-onnx] -> (dtype, cached, encoder runtime), e.g.
-    "int8-dynamic-onnx" -> ("int8-dynamic", True, "onnx"); ValueError when it is not one."""
+    """An inproc variant DTYPE[-uncached][-RUNTIME] -> (dtype, cached, encoder runtime), e.g.
+    "int8-dynamic-onnx" -> ("int8-dynamic", True, "onnx"), "fp32-onnx-int8" -> ("fp32", True,
+    "onnx-int8"); ValueError when it is not one."""
     rest, cached, runtime = name, True, "torch"
-    if rest.endswith("-onnx"):
-        rest, runtime = rest.removesuffix("-onnx"), "onnx"
+    for candidate in sorted(ENCODER_RUNTIMES, key=len, reverse=True):  # "-onnx-int8" before "-onnx"
+        if candidate != "torch" and rest.endswith("-" + candidate):
+            rest, runtime = rest.removesuffix("-" + candidate), candidate
+            break
     if rest.endswith("-uncached"):
         rest, cached = rest.removesuffix("-uncached"), False
     if rest not in SERVING_DTYPES:
-        raise ValueError(f"expected DTYPE[-uncached][-onnx] with DTYPE one of {', '.join(SERVING_DTYPES)}, got {name!r}")
+        raise ValueError(
+            f"expected DTYPE[-uncached][-onnx|-onnx-int8] with DTYPE one of {', '.join(SERVING_DTYPES)}, got {name[:60]!r}"
+        )
     return rest, cached, runtime
 
 
 def variant_name(dtype: str, encoder_runtime: str = "torch") -> str:
     """The inproc variant of a served configuration (its dtype and encoder runtime)."""
-    return dtype + ("-onnx" if encoder_runtime == "onnx" else "")
+    return dtype + ("" if encoder_runtime == "torch" else "-" + encoder_runtime)
 PEER_SCRIPT = Path(__file__).with_name("openpi_peer.py")
 
 

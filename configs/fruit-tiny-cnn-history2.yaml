@@ -1,0 +1,27 @@
+# Stage 8 (an experiment, not in the recipe): stage 4 (configs/fruit-tiny-cnn-dagger.yaml) fine-tuned
+# with a window of two observations, 3 control steps apart (the newest and the one of the Act before),
+# instead of one. Why: at noise 0.5 the shipped checkpoint's Premature Stops (64%) are stalls with the
+# gripper closed at the bottom: the demonstrations wait there 3-6 steps before the lift, and a
+# one-observation window cannot tell how long it has been closed, so its chunk is the mean of "wait"
+# and "lift". With the Act before in view it can. Everything else is stage 4's: its data, batch, the
+# serving settings of the shipped checkpoint (noise 0.5, the rule 0.8 / 1 / 3).
+# Data: stage 4's mixture (with the DAgger200 the no-progress chain's hidden-xy policy drives, as
+# configs/fruit-tiny-cnn-lighting.yaml used: the shipped chain's stage-2 weights are not kept):
+#   python -m palm.data.merge --out data/fruit-dagger-mixed data/fruit-dagger200 data/fruit-detour300 \
+#     data/fruit-recovery300 data/fruit1000
+# Then: palm-train policy --config configs/fruit-tiny-cnn-history2.yaml
+extends: fruit-tiny-cnn-dagger.yaml
+out: runs/fruit-tiny-cnn-history2
+init_from: training/fruit-tiny-cnn-dagger
+model:
+  history: 2
+  dit:
+    sample_noise_scale: 0.5
+  switch:
+    progress_threshold: 0.8
+    progress_confirm_acts: 1
+steps: 400
+lr: 2.0e-4
+warmup_steps: 20
+val_every: 200
+closed_loop_every: 0
