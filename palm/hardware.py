@@ -9,13 +9,28 @@ def native_bf16(device: str) -> bool:
     """Whether `device` ("cpu", "cuda", "cuda:N") computes bf16 matmuls natively.
 
     A CPU without AMX or AVX-512 BF16 emulates bf16: on an AVX2 EPYC a bf16 matmul ran at about
-    1 GFLOP/s against 37-80 for fp32, so bf16 there is much slower, not faster."""
+    1 GFLOP/s against 37-80 for fp32, and on an AVX-512 Xeon without those (oneDNN says yes there:
+    it emulates bf16 with AVX-512BW) at 14-63 against 65-308, so bf16 there is slower, not faster.
+    The CPU's own flags decide where the kernel lists them (Linux); elsewhere oneDNN's check."""
     import torch
 
     if device.startswith("cuda"):
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    flags = cpu_flags()
+    if flags:
+        return bool({"avx512_bf16", "amx_bf16"} & flags)
     try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())  # oneDNN's own check: AVX-512 BF16 or AMX
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
-        flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
-        return "avx512_bf16" in flags or "amx_bf16" in flags
+        return False
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (Linux; empty elsewhere)."""
+    info = Path("/proc/cpuinfo")
+    if not info.is_file():
+        return set()
+    for line in info.read_text().splitlines():
+        if line.startswith("flags"):
+            return set(line.partition(":")[2].split())
+    return set()

@@ -33,6 +33,8 @@ from palm.model.layers import MLP
 from palm.model.normalizer import Normalizer
 from palm.model.resampler import PerceiverResampler
 
+EMBED_INIT_STD = 0.02  # std of the learned embeddings and query tokens at init
+
 
 @dataclass
 class WindowOutputs:
@@ -69,7 +71,7 @@ class PALM(nn.Module):
         self.resampler = PerceiverResampler(cfg.resampler, cfg.vision.width, cond_width=d)
         self.latent_proj = nn.Linear(cfg.resampler.width, d)
         self.cls_proj = nn.Linear(cfg.vision.width, d)
-        self.view_embed = nn.Parameter(torch.randn(n_cams, 1, d) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(n_cams, 1, d) * EMBED_INIT_STD)
         self.text_proj = nn.Linear(cfg.text.dim, d)
         self.pose_proj = nn.Linear(cfg.pose_dim, d // 2)
         self.register_buffer("hidden_pose", torch.tensor(cfg.hidden_pose, dtype=torch.long), persistent=False)
@@ -77,9 +79,9 @@ class PALM(nn.Module):
         self.state_mlp = MLP(d, d, d)
 
         # backbone ------------------------------------------------------------------------------
-        self.step_embed = nn.Parameter(torch.randn(cfg.history, d) * 0.02)
-        self.affordance_queries = nn.Parameter(torch.randn(cfg.affordance_tokens, d) * 0.02)
-        self.action_queries = nn.Parameter(torch.randn(cfg.action_query_tokens, d) * 0.02)
+        self.step_embed = nn.Parameter(torch.randn(cfg.history, d) * EMBED_INIT_STD)
+        self.affordance_queries = nn.Parameter(torch.randn(cfg.affordance_tokens, d) * EMBED_INIT_STD)
+        self.action_queries = nn.Parameter(torch.randn(cfg.action_query_tokens, d) * EMBED_INIT_STD)
         self.backbone = Backbone(cfg.backbone)
         self.register_buffer("attn_mask", structured_attention_mask(cfg.history, self.layout), persistent=False)
 

@@ -39,7 +39,7 @@ from palm.config import PALMConfig, preset
 from palm.data.arrays import TrainingArrays, build_once
 from palm.data.format import EpisodeDataset
 from palm.data.labels import miss_rows
-from palm.model.palm import PALM
+from palm.model.palm import EMBED_INIT_STD, PALM
 from palm.model.text import build_text_encoder
 from palm.model.vision import load_mae_into
 from palm.train.config import TrainConfig, deep_merge, resolve_bf16
@@ -73,8 +73,10 @@ def load_vision_weights(model: PALM, path: str) -> dict | None:
 def with_overrides(model: PALM, overrides: dict) -> PALM:
     """The model rebuilt with `overrides` of its config and its weights carried over (`init_from`
     with `model.*` overrides). Only two overrides may change a weight's shape: a shorter history keeps
-    the newest positions' step embeddings, the ones a full window gives its newest steps, and
-    `predict_progress: false` drops the DiT's progress channel. A new `vision.kind` (the same token
+    the newest positions' step embeddings, the ones a full window gives its newest steps; a longer one
+    keeps them as its newest and starts each older position as the oldest trained one plus the fresh
+    init's noise (std 0.02, seeded), so the older steps begin near what the model knows yet apart from
+    it; and `predict_progress: false` drops the DiT's progress channel. A new `vision.kind` (the same token
     shape) starts its encoder from scratch and carries everything else over."""
     cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
     new = PALM(cfg, with_heads=model.heads is not None)
@@ -82,10 +84,13 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     new_encoder = cfg.vision.kind != model.cfg.vision.kind  # e.g. the tiny ViT -> cnn_keypoints: it starts untrained
     if new_encoder:
         state = {k: v for k, v in state.items() if not k.startswith("vision.")}
+    trained = state["step_embed"]  # (T, D), oldest first
     if cfg.history > model.cfg.history:
-        raise ValueError(f"model.history: {cfg.history} exceeds the init_from checkpoint's {model.cfg.history}; "
-                         "a longer window has step embeddings no checkpoint position trained")
-    state["step_embed"] = state["step_embed"][model.cfg.history - cfg.history :]  # (T', D): the newest T' positions
+        extra = cfg.history - model.cfg.history
+        noise = torch.randn(extra, trained.shape[1], generator=torch.Generator().manual_seed(0)) * EMBED_INIT_STD
+        state["step_embed"] = torch.cat([trained[:1] + noise.to(trained.dtype), trained])  # (T + extra, D)
+    else:
+        state["step_embed"] = trained[model.cfg.history - cfg.history :]  # (T', D): the newest T' positions
     if model.cfg.predict_progress and not cfg.predict_progress:  # the "no progress" ablation: the DiT loses its progress channel
         a = cfg.action_dim
         state["dit.y_in.weight"] = state["dit.y_in.weight"][:, :a]  # (W, 7 + 1) -> (W, 7)

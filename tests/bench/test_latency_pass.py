@@ -81,3 +81,18 @@ def test_bf16_on_a_device_without_native_bf16_is_warned(caplog):
         PALMPolicy.random_init("tiny", device="cpu", dtype="fp32", seed=0)
     assert bf16_warned == (not native_bf16("cpu"))
     assert "event=slow_dtype" not in caplog.text
+
+
+def test_native_bf16_follows_the_cpu_flags_not_onednn_emulation(monkeypatch):
+    """AVX-512 without AVX512_BF16 or AMX: oneDNN runs bf16 (emulated, 4x slower than fp32 on such a
+    Xeon), so the flags decide; without /proc/cpuinfo, oneDNN's check."""
+    import palm.hardware as hardware
+
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: {"avx2", "avx512f", "avx512bw", "avx512_vnni"})
+    assert hardware.native_bf16("cpu") is False
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: {"avx512f", "avx512_bf16"})
+    assert hardware.native_bf16("cpu") is True
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: {"avx2", "amx_bf16", "amx_tile"})
+    assert hardware.native_bf16("cpu") is True
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: set())
+    assert hardware.native_bf16("cpu") is bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())

@@ -323,7 +323,7 @@ def test_a_step_without_a_progress_target_trains_its_actions_only(expert_dataset
         assert not torch.equal(loss(unknown), loss(other))  # the actions still count
 
 
-def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
+def test_init_from_with_a_shorter_or_longer_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
     Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
     source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
     short = Trainer(_config(expert_dataset, tmp_path / "short", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 1}, steps=1))
@@ -338,8 +338,12 @@ def test_init_from_with_a_shorter_history_or_no_progress_carries_the_weights_ove
     assert ablation.model.y_dim == source.cfg.action_dim and np.isfinite(ablation.fit()[0]["total"])
     with pytest.raises(ValueError, match=r"backbone\.|history"):
         Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
-    with pytest.raises(ValueError, match="model.history: 9 exceeds"):
-        Trainer(_config(expert_dataset, tmp_path / "long", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 9}))
+    longer = Trainer(_config(expert_dataset, tmp_path / "longer", init_from=str(tmp_path / "short" / "ckpt"), model={"history": 3}, steps=1))
+    embed = longer.model.step_embed.detach()  # (3, D): two new older positions, then the trained one
+    torch.testing.assert_close(embed[-1:], short.model.step_embed.detach())
+    assert not torch.equal(embed[0], embed[1])  # the older positions start apart from each other ...
+    assert (embed[:2] - embed[-1]).abs().max() < 0.2  # ... near the trained one (noise of std 0.02)
+    assert np.isfinite(longer.fit()[0]["total"])
 
 
 def test_init_from_with_the_keypoint_cnn_trains_it_from_the_image_cache(expert_dataset, tmp_path):
