@@ -10,6 +10,12 @@
 #   python -m palm.data.merge --out data/fruit-dagger-mixed data/fruit-dagger200 data/fruit-detour300 \
 #     data/fruit-recovery300 data/fruit1000
 # Then: palm-train policy --config configs/fruit-tiny-cnn-history2.yaml
+# Measured (2026-12-22, Intel Xeon AVX-512 without AMX, fp32, 2 threads; 400 steps x 256 in 22 min, 76-85
+# samples/s; weights with their heads in training/fruit-tiny-cnn-history2): held out at step 400 reach_cos
+# 0.865, reach_cos_start 0.913, reach_cos_first 0.860 (stage 4: 0.755 / 0.857 / 0.782). Closed loop on seeds
+# 0-99 (palm-eval --ckpt runs/fruit-tiny-cnn-history2/ckpt --episodes 100 --workers 2 --seed 0): Avg. Len. 1.88
+# against the shipped 1.94 (paired -0.06, SE 0.22): Repeat 49% (70), Premature Stop 56% (64), Skip 19% (25),
+# Switch Ahead 33% (23). Not shipped: a tie (docs/results/fruit-tiny-cnn-history2-noise0.5).
 extends: fruit-tiny-cnn-dagger.yaml
 out: runs/fruit-tiny-cnn-history2
 init_from: training/fruit-tiny-cnn-dagger

@@ -370,13 +370,14 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     loaded = {p.stem: load_train_config(str(p), []) for p in sorted(repo.glob("*.yaml"))}
     assert len(loaded) >= 8
     # each stage of the keypoint-CNN recipe starts from the one before it
-    before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger", "lag-actions": "-dagger"}
+    before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger", "lag-actions": "-dagger",
+              "history2-800": "-history2"}
     for stage, earlier in before.items():
         later = loaded[f"fruit-tiny-cnn-{stage}"]
         assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
         assert later.model["hidden_pose"] == [0, 1] and later.model["vision"]["kind"] == "cnn_keypoints"
     # "PALM (no progress)": every stage of the shipped recipe (not dagger2, lag) again, in its own chain
-    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions"))]:
+    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions", "history2-800"))]:
         full, ablation = loaded[f"fruit-tiny-cnn{stage}"], loaded[f"fruit-tiny-cnn{stage}-no-progress"]
         assert ablation.instruction_mode == "task" and ablation.model["predict_progress"] is False
         assert ablation.out != full.out
