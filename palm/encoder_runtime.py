@@ -9,15 +9,16 @@ of the two dedicated runtimes to install.
 `onnx-int8` quantizes that file's matmul weights to int8, one scale per output channel, with ONNX
 Runtime's dynamic quantization (activations are quantized per call, from their own range; no
 calibration data): int8 x int8 products, which AVX-512 VNNI (and AMX) CPUs run several times
-faster than fp32. The features move (README: the max difference and the actions' accuracy budget),
-so it is an option, not the default.
+faster than fp32. A CPU without VNNI gets 7-bit weights (`reduce_range`), as ONNX Runtime advises:
+its AVX2 kernel would saturate on 8-bit ones (`palm.hardware.native_int8_dot`). The features move
+(README: the max difference and the actions' accuracy budget), so it is an option, not the default.
 
 The exported file is cached under `cache_dir` (default: a private per-user folder in the temp
 dir), named by a hash of the encoder's weights, its config and the exporter's versions, so a
 server restart re-uses it and a different encoder never picks up a stale file.
 
-    runtime = OnnxEncoder(model.vision)             # exports on the first use, later loads the cached file
-    runtime = OnnxEncoder(model.vision, int8=True)  # the same, its matmul weights in int8
+    runtime = OnnxEncoder(model.vision)               # exports on the first use, later loads the cached file
+    runtime = OnnxEncoder(model.vision, "onnx-int8")  # the same, its matmul weights in int8
     tokens = runtime(images)                        # uint8 (b, C, H, W, 3) -> (b, C, 1 + P, Dv) float32
 """
 
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from palm.hardware import native_int8_dot
 from palm.model.cnn_encoder import make_image_encoder
 from palm.model.vision import ViTEncoder
 from palm_client.contract import ENCODER_RUNTIMES
@@ -118,9 +120,9 @@ def export_onnx(encoder: ViTEncoder, path: Path) -> Path:
     return _publish(tmp, path, "encoder_export runtime=onnx", t0)
 
 
-def quantize_onnx(src: Path, path: Path) -> Path:
-    """`src`'s MatMul weights in int8 (per output channel, symmetric), activations quantized per
-    call (ONNX Runtime's dynamic quantization), written to `path` atomically."""
+def quantize_onnx(src: Path, path: Path, reduce_range: bool) -> Path:
+    """`src`'s MatMul weights in int8 (per output channel, symmetric; 7 bits with `reduce_range`),
+    activations quantized per call (ONNX Runtime's dynamic quantization), written to `path` atomically."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     tmp = path.with_suffix(f".tmp{os.getpid()}")
@@ -130,7 +132,12 @@ def quantize_onnx(src: Path, path: Path) -> Path:
     root.setLevel(logging.ERROR)  # it advises its pre-processing pass on the root logger, every time
     try:
         quantize_dynamic(
-            str(src), str(tmp), weight_type=QuantType.QInt8, per_channel=True, op_types_to_quantize=["MatMul"]
+            str(src),
+            str(tmp),
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+            reduce_range=reduce_range,
+            op_types_to_quantize=["MatMul"],
         )
     finally:
         root.setLevel(level)
@@ -153,22 +160,30 @@ def _fp32_copy(encoder: ViTEncoder) -> ViTEncoder:
 
 class OnnxEncoder:
     """The frozen ViT through ONNX Runtime (CPU provider): uint8 images in, fp32 tokens out; with
-    `int8`, its matmul weights quantized to int8 (`quantize_onnx`)."""
+    runtime "onnx-int8", its matmul weights quantized to int8 (`quantize_onnx`)."""
 
     def __init__(
-        self, encoder: ViTEncoder, cache_dir: str | Path | None = None, threads: int | None = None, int8: bool = False
+        self,
+        encoder: ViTEncoder,
+        runtime: str = "onnx",
+        cache_dir: str | Path | None = None,
+        threads: int | None = None,
     ):
-        check_encoder_runtime("onnx-int8" if int8 else "onnx")
+        check_encoder_runtime(runtime)
+        if runtime not in ("onnx", "onnx-int8"):
+            raise ValueError(f"encoder_runtime: OnnxEncoder runs 'onnx' or 'onnx-int8', got {runtime!r}")
         import onnxruntime as ort
 
         directory = _private_dir(Path(cache_dir) if cache_dir else default_cache_dir())
         fp32_path = directory / f"vit-{encoder_key(encoder)}.onnx"
-        self.path = fp32_path.with_name(fp32_path.stem + "-int8.onnx") if int8 else fp32_path
+        reduce_range = not native_int8_dot()
+        suffix = "-int8r7.onnx" if reduce_range else "-int8.onnx"  # 7-bit weights where the CPU lacks VNNI
+        self.path = fp32_path.with_name(fp32_path.stem + suffix) if runtime == "onnx-int8" else fp32_path
         if not self.path.is_file():
             if not fp32_path.is_file():
                 export_onnx(encoder, fp32_path)
-            if int8:
-                quantize_onnx(fp32_path, self.path)
+            if runtime == "onnx-int8":
+                quantize_onnx(fp32_path, self.path, reduce_range)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1

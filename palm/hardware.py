@@ -34,3 +34,12 @@ def cpu_flags() -> set[str]:
         if line.startswith("flags"):
             return set(line.partition(":")[2].split())
     return set()
+
+
+def native_int8_dot() -> bool:
+    """Whether the CPU multiplies int8 by int8 into int32 in one instruction (AVX-512 VNNI, AVX-VNNI
+    or AMX). Without it ONNX Runtime's u8 x s8 kernel adds pairs of products in int16, which saturates
+    on 8-bit weights: on an AVX2 EPYC the int8 tiny ViT's features moved 0.081 from fp32 with 8-bit
+    weights and 0.029 with 7-bit ones, where an AVX-512 VNNI Xeon stays under 0.05 with 8-bit ones.
+    Unknown flags (not Linux) count as no."""
+    return bool({"avx512_vnni", "avx_vnni", "amx_int8"} & cpu_flags())

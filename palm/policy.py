@@ -127,7 +127,7 @@ class PALMPolicy:
         self.cfg: PALMConfig = model.cfg
         # built from the fp32 encoder, before any precision change below
         self.onnx_encoder = (
-            OnnxEncoder(model.vision, encoder_cache, int8=encoder_runtime == "onnx-int8")
+            OnnxEncoder(model.vision, encoder_runtime, encoder_cache)
             if encoder_runtime != "torch"
             else None
         )

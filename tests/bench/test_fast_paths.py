@@ -20,6 +20,7 @@ import torch
 
 from palm.checkpoint import default_checkpoint_dir
 from palm.encoder_runtime import missing_onnx_packages
+from palm.hardware import native_int8_dot
 from palm.model.quant import Int8WeightOnlyLinear, quantize_model
 from palm.policy import PALMPolicy
 
@@ -89,9 +90,10 @@ def test_onnx_int8_encoder_stays_within_its_budget(frozen_vit, tmp_path):
     assert 0 < difference < 0.05  # quantized: different, but not by much
     actions = np.abs(episode(fast) - episode(frozen_vit))
     assert actions.max() < 0.01 and actions.mean() < 1e-3
-    # the fp32 export and its int8 version, each cached for the next policy
-    assert sorted(f.name.endswith("-int8.onnx") for f in tmp_path.glob("vit-*.onnx")) == [False, True]
-    assert fast.onnx_encoder.path.name.endswith("-int8.onnx")
+    # the fp32 export and its int8 version (7-bit weights on a CPU without VNNI), each cached for the next policy
+    int8_suffix = "-int8.onnx" if native_int8_dot() else "-int8r7.onnx"
+    assert sorted(f.name.endswith(int8_suffix) for f in tmp_path.glob("vit-*.onnx")) == [False, True]
+    assert fast.onnx_encoder.path.name.endswith(int8_suffix)
 
 
 def test_onnx_encoder_refused_when_its_packages_are_missing(shipped, monkeypatch):

@@ -96,3 +96,20 @@ def test_native_bf16_follows_the_cpu_flags_not_onednn_emulation(monkeypatch):
     assert hardware.native_bf16("cpu") is True
     monkeypatch.setattr(hardware, "cpu_flags", lambda: set())
     assert hardware.native_bf16("cpu") is bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def test_native_int8_dot_follows_the_cpu_flags(monkeypatch):
+    """VNNI (AVX-512 or AVX) or AMX multiplies int8 into int32; AVX2 alone sums pairs in int16, so
+    the onnx-int8 encoder quantizes to 7 bits there (tests/bench/test_fast_paths.py holds its budget)."""
+    import palm.hardware as hardware
+
+    for flags, native in [
+        ({"avx2", "fma"}, False),
+        ({"avx2", "avx512f", "avx512bw"}, False),
+        ({"avx512f", "avx512_vnni"}, True),
+        ({"avx2", "avx_vnni"}, True),
+        ({"amx_int8", "amx_tile"}, True),
+        (set(), False),
+    ]:
+        monkeypatch.setattr(hardware, "cpu_flags", lambda flags=flags: flags)
+        assert hardware.native_int8_dot() is native, flags
