@@ -1,4 +1,4 @@
-# Stage 8b (an experiment, not in the recipe yet): configs/fruit-tiny-cnn-history2.yaml trained on for
+# Stage 6 of the keypoint-CNN recipe, the shipped checkpoint since 2026-12-22: configs/fruit-tiny-cnn-history2.yaml trained on for
 # 400 more steps at half its lr (a new schedule from its step-400 checkpoint), because its held-out figures
 # were still rising (step 200 -> 400: reach_cos 0.846 -> 0.865) while its closed loop tied the shipped model.
 # Measured (2026-12-22, Intel Xeon AVX-512 without AMX, fp32, 2 threads, 400 steps x 256 in 28 min beside a

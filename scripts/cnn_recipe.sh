@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The keypoint-CNN recipe of the shipped checkpoint, every step in order: the demonstrations, the
-# four training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
+# six training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
 # serving export. With --no-progress it trains the "PALM (no progress)" ablation instead: the same
 # data, stages, steps, batch and seeds in its own chain (configs/*-no-progress.yaml), no progress
 # target and the whole-task instruction; its DAgger episodes (seeds 40000 on, as the recipe's) are
@@ -9,14 +9,14 @@
 # Run from the repository root. Safe to stop and re-run: a dataset with its dataset.json
 # (collected or merged) is kept, and palm-train resumes a stage from its last
 # checkpoint (a finished stage only reloads its caches). On this project's 2-core CPU the data take
-# about 1.5 h and the stages about 4 h (README, "The shipped checkpoint"). --from-stage N goes on
+# about 1.5 h and the stages about 5 h (README, "The shipped checkpoint"). --from-stage N goes on
 # after a stage whose weights are committed in training/ (a fresh machine keeps only git): stages
 # before N are not trained, and a skipped stage's run (best and ckpt) is copied from its committed
 # copy training/fruit-tiny-cnn<stage> when the run is not there; the data are collected as always.
 #
-#   scripts/cnn_recipe.sh                 # data, then the four stages, then the export to runs/fruit-tiny-cnn-dagger/export
+#   scripts/cnn_recipe.sh                 # data, then the six stages, then the export to runs/fruit-tiny-cnn-history2-800/export
 #   scripts/cnn_recipe.sh --no-progress   # the ablation (the expert data are shared with the first form)
-#   scripts/cnn_recipe.sh --no-progress --from-stage 3   # the ablation from its committed stage 2
+#   scripts/cnn_recipe.sh --no-progress --from-stage 5   # the ablation from its committed stage 4
 #   scripts/cnn_recipe.sh --dry-run       # print the commands only
 set -euo pipefail
 
@@ -31,8 +31,8 @@ while [ $# -gt 0 ]; do
       from_stage=${2:-}
       shift
       case "$from_stage" in
-        [1-4]) ;;
-        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-4, got '$from_stage'" >&2; exit 2 ;;
+        [1-6]) ;;
+        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-6, got '$from_stage'" >&2; exit 2 ;;
       esac
       ;;
     -h | --help) sed -n '2,22p' "$0"; exit 0 ;;
@@ -93,15 +93,18 @@ collect "data/fruit-dagger200$ablation" --episodes 200 --workers 1 --seed 40000 
 merge "data/fruit-dagger-mixed$ablation" "data/fruit-dagger200$ablation" data/fruit-detour300 \
   data/fruit-recovery300 data/fruit1000
 stage -dagger
+stage -history2  # a window of two observations, 3 steps apart
+stage -history2-800
 # the serving export carries what it is served with: sampling noise 0.5 (README, "Sampling noise 0.5 places more
 # fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act
 # (README, "The switch rule was the wall after the pick")
 serving=(--noise-scale 0.5)
 [ -n "$ablation" ] || serving+=(--progress-threshold 0.8 --progress-confirm-acts 1)
-run python -m palm.checkpoint "runs/fruit-tiny-cnn-dagger$ablation/ckpt" "runs/fruit-tiny-cnn-dagger$ablation/export" "${serving[@]}"
+last="runs/fruit-tiny-cnn-history2-800$ablation"
+run python -m palm.checkpoint "$last/ckpt" "$last/export" "${serving[@]}"
 echo
 if [ -n "$ablation" ]; then
-  echo "evaluate: palm-eval --ckpt runs/fruit-tiny-cnn-dagger-no-progress/export --no-progress --episodes 100 --workers 2 --seed 0"
+  echo "evaluate: palm-eval --ckpt $last/export --no-progress --episodes 100 --workers 2 --seed 0"
 else
-  echo "evaluate: palm-eval --ckpt runs/fruit-tiny-cnn-dagger/export --episodes 100 --workers 2 --seed 0"
+  echo "evaluate: palm-eval --ckpt $last/export --episodes 100 --workers 2 --seed 0"
 fi

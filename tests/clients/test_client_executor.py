@@ -87,7 +87,7 @@ def test_step_replanning_is_refused_for_a_strided_model(client):
 
 
 def test_step_replanning_is_allowed_for_a_one_observation_window_whatever_its_stride():
-    """With history 1 the window holds no spacing to keep (the shipped fruit-tiny: history 1, stride 3)."""
+    """With history 1 the window holds no spacing to keep (configs/fruit-tiny-cnn-dagger.yaml: history 1, stride 3)."""
     with _client_of_a_model_with_stride(3, history=1) as c:
         assert (c.metadata["history"], c.metadata["history_stride"]) == (1, 3)
         ex = ChunkExecutor(c.reset("put the grape in the white bowl", seed=2), replan="step")

@@ -371,13 +371,13 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     assert len(loaded) >= 8
     # each stage of the keypoint-CNN recipe starts from the one before it
     before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger", "lag-actions": "-dagger",
-              "history2-800": "-history2"}
+              "history2": "-dagger", "history2-800": "-history2"}
     for stage, earlier in before.items():
         later = loaded[f"fruit-tiny-cnn-{stage}"]
         assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
         assert later.model["hidden_pose"] == [0, 1] and later.model["vision"]["kind"] == "cnn_keypoints"
     # "PALM (no progress)": every stage of the shipped recipe (not dagger2, lag) again, in its own chain
-    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions", "history2-800"))]:
+    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions"))]:
         full, ablation = loaded[f"fruit-tiny-cnn{stage}"], loaded[f"fruit-tiny-cnn{stage}-no-progress"]
         assert ablation.instruction_mode == "task" and ablation.model["predict_progress"] is False
         assert ablation.out != full.out
@@ -388,7 +388,8 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         same = {"out", "init_from", "instruction_mode", "model", "data"}
         assert ablation.model_dump(exclude=same) == full.model_dump(exclude=same), stage
         # the same data, but for the DAgger episodes, which the ablation's own policy drives
-        assert ablation.data == (full.data + "-no-progress" if stage == "-dagger" else full.data), stage
+        own_dagger = stage in ("-dagger", "-history2", "-history2-800")
+        assert ablation.data == (full.data + "-no-progress" if own_dagger else full.data), stage
         assert {k: v for k, v in ablation.model.items() if k != "predict_progress"} == full.model, stage
 
 
@@ -412,17 +413,19 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    assert len(configs) == 4 and all((repo / c).is_file() for c in configs)
+    assert len(configs) == 6 and all((repo / c).is_file() for c in configs)
     assert all(c.endswith("-no-progress.yaml") == bool(flags) for c in configs)
     for earlier, later in zip(configs, configs[1:]):  # each stage trains from the one the script ran before it
         init = load_train_config(str(repo / later), []).init_from
         assert Path(init).parent == Path(load_train_config(str(repo / earlier), []).out)
     merged = [line.split("--out ")[1].split()[0] for line in lines if line.startswith("+ python -m palm.data.merge")]
-    assert load_train_config(str(repo / configs[3]), []).data == merged[-1]  # stage 4 trains on the DAgger mix
+    # stage 4 trains on the DAgger mix, and so do stages 5 and 6 (the two-observation window)
+    assert [load_train_config(str(repo / c), []).data for c in configs[3:]] == [merged[-1]] * 3
     driver = next(line for line in lines if "--detour-policy" in line).split("--detour-policy ")[1]
     assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
     assert "--noise-scale 0.5" in export and ("--progress-threshold 0.8 --progress-confirm-acts 1" in export) != bool(flags)
+    assert export.split()[4] == f"{load_train_config(str(repo / configs[-1]), []).out}/ckpt"  # the last stage's
 
 
 def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
@@ -431,7 +434,7 @@ def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    assert configs == ["configs/fruit-tiny-cnn-detours-no-progress.yaml", "configs/fruit-tiny-cnn-dagger-no-progress.yaml"]
+    assert configs == [f"configs/fruit-tiny-cnn-{stage}-no-progress.yaml" for stage in ("detours", "dagger", "history2", "history2-800")]
     copied = [line for line in lines if line.startswith("+ cp -r")]
     assert copied == [
         f"+ cp -r training/fruit-tiny-cnn-hidden-xy-no-progress runs/fruit-tiny-cnn-hidden-xy-no-progress/{kind}"
@@ -449,9 +452,9 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
     script = recipe("--no-progress", "--from-stage", "3")
     assert script.returncode == 2
     assert "training/fruit-tiny-cnn-hidden-xy-no-progress" in script.stderr and "palm-train" not in script.stdout
-    for bad in (["--from-stage", "5"], ["--from-stage"]):
+    for bad in (["--from-stage", "7"], ["--from-stage"]):
         script = recipe(*bad)
-        assert script.returncode == 2 and "--from-stage expects a stage number 1-4" in script.stderr, bad
+        assert script.returncode == 2 and "--from-stage expects a stage number 1-6" in script.stderr, bad
 
 
 @pytest.mark.parametrize(
@@ -463,6 +466,8 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
         "fruit-tiny-cnn-detours-no-progress",
         "fruit-tiny-cnn-dagger-no-progress",
         "fruit-tiny-cnn-lighting",
+        "fruit-tiny-cnn-history2",
+        "fruit-tiny-cnn-history2-800",
     ],
 )
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
