@@ -3,6 +3,10 @@
 # batch, lr and seed, the whole-task instruction and no progress target.
 # Then, after configs/fruit-tiny-cnn-history2-no-progress.yaml:
 #   palm-train policy --config configs/fruit-tiny-cnn-history2-800-no-progress.yaml
+# Trained 2026-12-22 (AMD EPYC AVX2, fp32, 2 threads; 400 steps in 41 min, beside an evaluation for half of it):
+# held out at step 400 reach_cos 0.828, reach_cos_start 0.781, reach_cos_first 0.757 (with progress: 0.888 / 0.925 /
+# 0.878). Weights with their heads in training/fruit-tiny-cnn-history2-800-no-progress; its closed loop is not measured
+# yet: palm-eval --ckpt training/fruit-tiny-cnn-history2-800-no-progress --no-progress --episodes 100 --workers 2 --seed 0
 extends: fruit-tiny-cnn-history2-800.yaml
 data: data/fruit-dagger-mixed-no-progress
 out: runs/fruit-tiny-cnn-history2-800-no-progress
