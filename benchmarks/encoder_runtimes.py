@@ -28,7 +28,6 @@ import torch
 
 from palm.config import preset
 from palm.encoder_runtime import export_onnx, quantize_onnx
-from palm.hardware import native_int8_dot
 from palm.model.vision import ViTEncoder
 
 
@@ -70,7 +69,7 @@ def main() -> None:
             calls["onnx"] = lambda: session.run(None, {"images": flat})[0]
         if "onnx-int8" in wanted:
             t0 = time.perf_counter()
-            int8_path = quantize_onnx(path, path.with_name("vit-int8.onnx"), reduce_range=not native_int8_dot())
+            int8_path = quantize_onnx(path, path.with_name("vit-int8.onnx"))
             setup["onnx-int8 quantize"] = time.perf_counter() - t0
             session_int8 = ort.InferenceSession(str(int8_path), so, providers=["CPUExecutionProvider"])
             calls["onnx-int8"] = lambda: session_int8.run(None, {"images": flat})[0]

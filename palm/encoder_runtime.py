@@ -120,10 +120,14 @@ def export_onnx(encoder: ViTEncoder, path: Path) -> Path:
     return _publish(tmp, path, "encoder_export runtime=onnx", t0)
 
 
-def quantize_onnx(src: Path, path: Path, reduce_range: bool) -> Path:
-    """`src`'s MatMul weights in int8 (per output channel, symmetric; 7 bits with `reduce_range`),
-    activations quantized per call (ONNX Runtime's dynamic quantization), written to `path` atomically."""
+def quantize_onnx(src: Path, path: Path, reduce_range: bool | None = None) -> Path:
+    """`src`'s MatMul weights in int8 (per output channel, symmetric; 7 bits with `reduce_range`,
+    by default where the CPU lacks VNNI), activations quantized per call (ONNX Runtime's dynamic
+    quantization), written to `path` atomically."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    if reduce_range is None:
+        reduce_range = not native_int8_dot()
 
     tmp = path.with_suffix(f".tmp{os.getpid()}")
     t0 = time.perf_counter()

@@ -66,6 +66,7 @@ stage_number=0
 stage() {  # stage NAME: one palm-train stage (resumes where it stopped), or with --from-stage its committed run
   stage_number=$((stage_number + 1))
   local name="fruit-tiny-cnn$1$ablation"
+  last="runs/$name"  # the export reads the last stage's run
   if [ "$stage_number" -ge "$from_stage" ]; then
     run palm-train policy --config "configs/$name.yaml"
   elif [ -f "runs/$name/ckpt/config.json" ]; then
@@ -100,7 +101,6 @@ stage -history2-800
 # (README, "The switch rule was the wall after the pick")
 serving=(--noise-scale 0.5)
 [ -n "$ablation" ] || serving+=(--progress-threshold 0.8 --progress-confirm-acts 1)
-last="runs/fruit-tiny-cnn-history2-800$ablation"
 run python -m palm.checkpoint "$last/ckpt" "$last/export" "${serving[@]}"
 echo
 if [ -n "$ablation" ]; then
