@@ -29,7 +29,7 @@ import torch
 from pydantic import ValidationError
 from safetensors.torch import load_file, save_file
 
-from palm.config import PALMConfig, SwitchConfig
+from palm.config import MAX_SAMPLE_DRAWS, PALMConfig, SwitchConfig
 from palm.model.palm import PALM
 from palm.model.text import TextEncoder, build_text_encoder
 from palm.model.vision import load_mae_into
@@ -206,15 +206,18 @@ def load_text_encoder(cfg: PALMConfig) -> TextEncoder:
 
 def export_for_serving(src: str | Path, dst: str | Path, storage_dtype: torch.dtype = torch.bfloat16,
                        with_heads: bool = False, sample_noise_scale: float | None = None,
-                       switch: dict[str, float | int | None] | None = None) -> Path:
+                       switch: dict[str, float | int | None] | None = None, sample_draws: int | None = None) -> Path:
     """A serving-only copy of a checkpoint: no optimizer state, smaller floats, and no training heads
     unless `with_heads` (a copy to continue training from with `init_from=`). `sample_noise_scale`
-    sets the copy's `dit.sample_noise_scale`, what palm-serve samples with unless --noise-scale says;
+    sets the copy's `dit.sample_noise_scale`, what palm-serve samples with unless --noise-scale says,
+    and `sample_draws` its `dit.sample_draws` (--sample-draws);
     `switch` sets fields of the copy's subtask switch rule (palm.config.SwitchConfig), palm-serve's
     defaults for it."""
     model, meta = load_checkpoint(src, with_heads=with_heads)
     if sample_noise_scale is not None:
         model.cfg = model.cfg.with_noise_scale(sample_noise_scale)
+    if sample_draws is not None:
+        model.cfg = model.cfg.with_sample_draws(sample_draws)
     if switch:
         model.cfg = model.cfg.with_switch(**switch)
     return save_checkpoint(model, dst, load_text_encoder(model.cfg), train_config=meta.get("train"), model_name=meta["model_name"],
@@ -234,6 +237,9 @@ def main(argv: list[str] | None = None) -> None:
                     "training from (palm-train ... init_from=DST), e.g. to carry a run to another machine")
     ap.add_argument("--noise-scale", type=float, default=None, metavar="S",
                     help="the copy's dit.sample_noise_scale (0 to 1), palm-serve's default sampling noise (default: the source's)")
+    ap.add_argument("--sample-draws", type=int, default=None, metavar="N",
+                    help=f"the copy's dit.sample_draws (1 to {MAX_SAMPLE_DRAWS}): chunks sampled per Act, the medoid "
+                    "served (default: the source's)")
     rule = ap.add_argument_group("the subtask switch rule palm-serve applies by default (palm-serve's flags of the same "
                                  "names override it; default: the source's)")
     for name, field in SwitchConfig.model_fields.items():  # one flag per field, named as palm-serve's
@@ -244,13 +250,15 @@ def main(argv: list[str] | None = None) -> None:
     switch = {name: getattr(args, name) for name in SwitchConfig.model_fields if getattr(args, name) is not None}
     if args.noise_scale is not None and not 0 <= args.noise_scale <= 1:
         ap.error(f"--noise-scale: expected 0 to 1 (dit.sample_noise_scale), got {args.noise_scale}")
+    if args.sample_draws is not None and not 1 <= args.sample_draws <= MAX_SAMPLE_DRAWS:
+        ap.error(f"--sample-draws: expected 1 to {MAX_SAMPLE_DRAWS} (dit.sample_draws), got {args.sample_draws}")
     try:  # checked before the checkpoint is read, so the error names the flag
         SwitchConfig(**switch)
     except ValidationError as exc:
         err = exc.errors()[0]
         ap.error(f"--{str(err['loc'][-1]).replace('_', '-')}: {err['msg']}, got {err.get('input')!r}")
     out = export_for_serving(args.src, args.dst, dtype, with_heads=args.with_heads,
-                             sample_noise_scale=args.noise_scale, switch=switch)
+                             sample_noise_scale=args.noise_scale, switch=switch, sample_draws=args.sample_draws)
     size = sum(f.stat().st_size for f in out.iterdir()) / 1e6
     print(f"wrote {out} ({size:.1f} MB)")
 

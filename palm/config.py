@@ -16,6 +16,7 @@ from palm_client.contract import CAMERA_NAMES, CONTROL_HZ
 
 CNN_STRIDES = (2, 2, 1, 2)  # the cnn_keypoints encoder's 4 conv layers; the keypoints read the map after the third
 CNN_STRIDE = math.prod(CNN_STRIDES)  # its output map is 1/8 of its input side
+MAX_SAMPLE_DRAWS = 32  # chunks one Act may sample (dit.sample_draws): each costs a DiT pass over the ten DDIM steps
 
 
 class _Strict(BaseModel):
@@ -176,6 +177,7 @@ class DiTConfig(_Strict):
     schedule: Literal["squaredcos_cap_v2"] = Field("squaredcos_cap_v2", description="cosine noise schedule")
     train_draws: PositiveInt = Field(1, le=64, description="noise draws per action target in training (each its own timestep and noise): the DiT learns from K draws per backbone pass, at the DiT's cost only")
     sample_noise_scale: float = Field(1.0, ge=0, le=1, description="scale of the starting noise of DDIM sampling at inference: 1 draws from the learned distribution, 0 starts every chunk from the prior's mean (deterministic, closer to the mean action; README \"Sampling noise\")")
+    sample_draws: PositiveInt = Field(1, le=MAX_SAMPLE_DRAWS, description="chunks sampled per Act at inference, each from its own noise; above 1 the served chunk is their medoid (the draw nearest the others), which keeps to the densest mode instead of averaging modes as noise 0 does (README \"Medoid of draws\")")
 
     @model_validator(mode="after")
     def _check(self) -> "DiTConfig":
@@ -269,6 +271,12 @@ class PALMConfig(_Strict):
         if not 0 <= scale <= 1:
             raise ValueError(f"noise_scale: {scale} is outside [0, 1] (dit.sample_noise_scale)")
         return self.model_copy(update={"dit": self.dit.model_copy(update={"sample_noise_scale": float(scale)})})
+
+    def with_sample_draws(self, draws: int) -> "PALMConfig":
+        """This config with `dit.sample_draws` set to `draws` (1 to MAX_SAMPLE_DRAWS)."""
+        if not 1 <= draws <= MAX_SAMPLE_DRAWS:
+            raise ValueError(f"sample_draws: {draws} is outside [1, {MAX_SAMPLE_DRAWS}] (dit.sample_draws)")
+        return self.model_copy(update={"dit": self.dit.model_copy(update={"sample_draws": int(draws)})})
 
     def with_switch(self, **rule: float | int | None) -> "PALMConfig":
         """This config with the given `switch` fields set (None leaves a field as it is)."""

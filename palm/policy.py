@@ -299,9 +299,15 @@ class PALMPolicy:
         """Scale of the DiT's starting noise from now on (`dit.sample_noise_scale`: 1 samples, 0 is deterministic)."""
         self.model.cfg = self.cfg = self.model.cfg.with_noise_scale(scale)
 
+    def set_sample_draws(self, draws: int) -> None:
+        """Chunks sampled per Act from now on (`dit.sample_draws`: above 1 the medoid is served)."""
+        self.model.cfg = self.cfg = self.model.cfg.with_sample_draws(draws)
+
     def _noise(self, ep: EpisodeState) -> torch.Tensor:
+        """The starting noise of an episode's next Act: (chunk, y_dim), or (draws, chunk, y_dim) for dit.sample_draws > 1."""
         g = torch.Generator().manual_seed((ep.seed * 1_000_003 + ep.step_index) % (2**63))
-        return torch.randn(self.cfg.chunk, self.model.y_dim, generator=g)
+        draws = self.cfg.dit.sample_draws
+        return torch.randn(draws, self.cfg.chunk, self.model.y_dim, generator=g).squeeze(0)  # one draw: the same numbers as before
 
     @staticmethod
     def _window(items: deque, length: int) -> list:
@@ -342,7 +348,7 @@ class PALMPolicy:
             out = m.run_window(text_tok, state_tok, frame_tok)
             self._sync()
             t2 = time.perf_counter()
-            noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim)
+            noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim) or (B, draws, chunk, y_dim)
             pred = m.sample_chunk(out, noise)
         pred = {k: v.detach().float().cpu().numpy() for k, v in pred.items()}
         t3 = time.perf_counter()

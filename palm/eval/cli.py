@@ -265,7 +265,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "image_size": size,
             "workers": args.workers,
             "wall_s": round(time.perf_counter() - t0, 1),
-            "command": sys.argv,
+            "command": getattr(args, "command", [PROG, *sys.argv[1:]]),
         }
         summary = write_report(out, logs, meta, args.plots)
     finally:
@@ -278,6 +278,7 @@ def evaluate(args: argparse.Namespace) -> dict:
 
 def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    args.command = [PROG, *(sys.argv[1:] if argv is None else argv)]  # what results.md says made it
     summary = evaluate(args)
     print(markdown(summary))
     print(f"wrote {Path(args.out) / 'results.json'}, results.md and {len(summary['files'])} PNGs")

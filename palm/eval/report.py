@@ -59,7 +59,9 @@ def markdown(summary: Mapping[str, Any]) -> str:
     conds = summary["conditions"]
     K = max(len(c["in_a_row"]) for c in conds.values())
     name = summary.get("policy_name", "policy")
-    lines = [f"## {name}: {summary.get('episodes')} episodes per condition, seeds {summary.get('seed')}..", ""]
+    n, seed = summary.get("episodes"), summary.get("seed")
+    seeds = f"seeds {seed}-{seed + n - 1}" if isinstance(n, int) and isinstance(seed, int) else f"seeds from {seed}"
+    lines = [f"## {name}: {n} episodes per condition, {seeds}", ""]
     lines += [
         "| Condition | " + " | ".join(str(k) for k in range(1, K + 1)) + " | Avg. Len. |",
         "|---|" + "---|" * K + "---|",
@@ -96,6 +98,16 @@ def markdown(summary: Mapping[str, Any]) -> str:
                 f"| {cond} | {g['closes']} | {g['per_episode']:.1f} | {g['median_cm']:.1f} cm | "
                 f"{100 * g['near']:.0f}% | {100 * g['held']:.0f}% |"
             )
+    lines += [
+        "",
+        "Episodes by subtasks completed in a row:",
+        "",
+        "| Condition | " + " | ".join(str(k) for k in range(K + 1)) + " |",
+        "|---|" + "---|" * (K + 1),
+    ]
+    for cond, c in conds.items():
+        counts = np.bincount([e["completed"] for e in c["episodes_detail"]], minlength=K + 1)
+        lines.append(f"| {cond} | " + " | ".join(str(int(x)) for x in counts[: K + 1]) + " |")
     lines += _skipped_perturbations(conds)
     lines += [
         "",
@@ -104,6 +116,10 @@ def markdown(summary: Mapping[str, Any]) -> str:
         "not one of the paper's modes. The grasp table counts every close of the gripper during a pick subtask "
         f"(its tool-to-fruit distance in xy, and whether that fruit is held within {GRASP_HOLD_STEPS} steps).",
     ]
+    if summary.get("command"):
+        wall = f" ({summary['wall_s'] / 60:.0f} min)" if summary.get("wall_s") else ""
+        command = [Path(summary["command"][0]).name, *summary["command"][1:]]  # palm-eval, not its install path
+        lines += ["", f"Made by `{' '.join(command)}`{wall}."]
     return "\n".join(lines) + "\n"
 
 

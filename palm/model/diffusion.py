@@ -36,3 +36,12 @@ class ChunkDiffusion:
             eps = eps_model(y, tt).float()
             y = self.sampler.step(eps, int(t), y).prev_sample
         return y
+
+
+def medoid_draw(y: torch.Tensor) -> torch.Tensor:
+    """y (b, draws, chunk, d) -> (b, chunk, d): per window the draw with the least summed distance to the
+    others. A sampled chunk can land anywhere in the learned distribution, and the mean of several (or
+    noise 0) falls between its modes; the medoid is a draw itself, in the densest part of them."""
+    flat = y.flatten(2).float()  # (b, draws, chunk*d)
+    best = torch.cdist(flat, flat).sum(-1).argmin(-1)  # (b,)
+    return y[torch.arange(y.shape[0], device=y.device), best]

@@ -27,7 +27,7 @@ from palm.config import PALMConfig
 from palm.model.affordance import AffordanceHeads
 from palm.model.backbone import GROUPS, Backbone, StepLayout, structured_attention_mask
 from palm.model.cnn_encoder import make_image_encoder
-from palm.model.diffusion import ChunkDiffusion
+from palm.model.diffusion import ChunkDiffusion, medoid_draw
 from palm.model.dit import DiT
 from palm.model.layers import MLP
 from palm.model.normalizer import Normalizer
@@ -186,15 +186,21 @@ class PALM(nn.Module):
     # inference
     # ------------------------------------------------------------------------------------------
     def sample_chunk(self, out: WindowOutputs, noise: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Decode the newest step of each window. noise (b, chunk, y_dim), scaled by `dit.sample_noise_scale`
+        """Decode the newest step of each window. noise (b, chunk, y_dim), or (b, draws, chunk, y_dim) to
+        sample `draws` chunks per window and keep their medoid; scaled by `dit.sample_noise_scale`
         -> unnormalized actions etc."""
         aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)
-        noise = noise * self.cfg.dit.sample_noise_scale
+        draws = noise.shape[1] if noise.dim() == 4 else 1
+        noise = noise.reshape(-1, *noise.shape[-2:]) * self.cfg.dit.sample_noise_scale  # (b*draws, chunk, y_dim)
         logits = self.stage_logits(aff)
         cond, tokens = self.dit_condition(act, logits)
+        if draws > 1:
+            cond, tokens = cond.repeat_interleave(draws, 0), tokens.repeat_interleave(draws, 0)  # (b*draws, ...)
         mods = iter(self.dit.modulations(cond, [int(t) for t in self.diffusion.sampler.timesteps]))
         # sample() calls the model once per timestep, in that order: each call takes the next step's modulations
-        y = self.diffusion.sample(noise, lambda y, t: self.dit(y.to(cond.dtype), t, cond, tokens, next(mods)))  # (b, chunk, y_dim)
+        y = self.diffusion.sample(noise, lambda y, t: self.dit(y.to(cond.dtype), t, cond, tokens, next(mods)))  # (b*draws, chunk, y_dim)
+        if draws > 1:
+            y = medoid_draw(y.unflatten(0, (-1, draws)))  # (b, draws, chunk, y_dim) -> (b, chunk, y_dim)
         actions = self.normalizer.unnormalize_action(y[..., : self.cfg.action_dim])
         if self.cfg.predict_progress:
             progress = ((y[..., self.cfg.action_dim] + 1) / 2).clamp(0, 1)

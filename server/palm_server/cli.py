@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "vision_weights", metavar="FILE")
     add(what, "text_dir", metavar="DIR")
     add(what, "noise_scale", type=float, metavar="S")
+    add(what, "sample_draws", type=int, metavar="N")
     add(what, "threads", type=int, metavar="N")
     net = p.add_argument_group("transports")
     add(net, "host")
@@ -162,6 +163,8 @@ def load_policy(cfg: ServerConfig):
         policy = PALMPolicy.from_checkpoint(default_checkpoint_dir(), device=cfg.device, dtype=cfg.dtype, **runtime)
     if cfg.noise_scale is not None:
         policy.set_noise_scale(cfg.noise_scale)
+    if cfg.sample_draws is not None:
+        policy.set_sample_draws(cfg.sample_draws)
     return policy
 
 

@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from palm.config import MAX_MIN_SUBTASK_STEPS, MAX_PROGRESS_CONFIRM_ACTS
+from palm.config import MAX_MIN_SUBTASK_STEPS, MAX_PROGRESS_CONFIRM_ACTS, MAX_SAMPLE_DRAWS
 from palm_client.contract import ENCODER_RUNTIMES, MAX_BATCH, MAX_INSTRUCTION_CHARS, SERVING_DTYPES
 
 
@@ -39,6 +39,8 @@ class ServerConfig(BaseModel):
     noise_scale: float | None = Field(None, ge=0, le=1, description="scale of the DiT's starting noise: 1 samples the "
                                       "learned action distribution, 0 starts every chunk from the prior's mean "
                                       "(deterministic); default: the checkpoint's dit.sample_noise_scale")
+    sample_draws: int | None = Field(None, ge=1, le=MAX_SAMPLE_DRAWS, description="chunks sampled per Act; above 1 "
+                                     "the medoid of the draws is served; default: the checkpoint's dit.sample_draws")
     threads: int | None = Field(None, ge=1, le=1024, description="torch threads of the model (default: "
                                 "OMP_NUM_THREADS if set, else the usable cores, less one for the I/O threads "
                                 "from 3 cores up)")

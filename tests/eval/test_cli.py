@@ -25,6 +25,9 @@ def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
     assert [e["seed"] for e in res["conditions"]["relocate"]["episodes_detail"]] == [0, 1]  # in seed order
     md = (out / "results.md").read_text()
     assert "| none | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 100.0% | 6.00 |" in md
+    assert "2 episodes per condition, seeds 0-1" in md
+    assert "| relocate | 0 | 0 | 0 | 0 | 0 | 0 | 2 |" in md  # episodes by subtasks completed in a row
+    assert "Made by `palm-eval --policy expert --episodes 2 --perturb relocate" in md
     assert (out / "chain.png").stat().st_size > 1000 and (out / "progress_relocate_seed0.png").is_file()
     assert "Avg. Len." in capsys.readouterr().out
     assert "skipped" not in md

@@ -143,7 +143,7 @@ def test_checkpoint_export_flags_name_a_bad_switch_value(micro_cfg, tmp_path, ca
     from palm.checkpoint import main
 
     save_checkpoint(PALM(micro_cfg), tmp_path / "train", HashTextEncoder(micro_cfg.text.dim))
-    for flag, value in (("--progress-confirm-acts", "0"), ("--progress-threshold", "1.5"), ("--noise-scale", "2")):
+    for flag, value in (("--progress-confirm-acts", "0"), ("--progress-threshold", "1.5"), ("--noise-scale", "2"), ("--sample-draws", "0")):
         with pytest.raises(SystemExit):
             main([str(tmp_path / "train"), str(tmp_path / "out"), flag, value])
         assert f"error: {flag}:" in capsys.readouterr().err
@@ -231,6 +231,46 @@ def test_zero_noise_scale_samples_the_same_chunk_from_any_noise(micro_cfg, tmp_p
     model = PALM(micro_cfg.model_copy(update={"dit": micro_cfg.dit.model_copy(update={"sample_noise_scale": 0.0})}))
     save_checkpoint(model, tmp_path / "ckpt", HashTextEncoder(micro_cfg.text.dim))
     assert PALMPolicy.from_checkpoint(tmp_path / "ckpt").cfg.dit.sample_noise_scale == 0.0
+
+
+def test_medoid_draw_keeps_the_draw_nearest_the_others():
+    from palm.model.diffusion import medoid_draw
+
+    # window 0: four draws near 0 and an outlier at 5; window 1: the middle one of a line
+    y = torch.tensor([[0.1, 0.0, -0.2, 5.0, 0.05], [3.0, 1.0, 2.0, 0.0, 4.0]])[..., None, None].expand(2, 5, 3, 2)  # (b, draws, chunk, d)
+    picked = medoid_draw(y)  # (b, chunk, d)
+    torch.testing.assert_close(picked, torch.stack([y[0, 4], y[1, 2]]))
+    # the mean of the draws is not one of them: the medoid is
+    assert not any(torch.equal(y[0].mean(0), d) for d in y[0])
+
+
+def test_sample_draws_serve_the_medoid_of_the_draws_of_the_seeded_noise(micro_cfg, tmp_path):
+    from palm.checkpoint import export_for_serving
+
+    pol = _policy(micro_cfg)
+    obs = random_obs(micro_cfg, np.random.default_rng(4))
+    ep = pol.new_episode("x", 3)
+    seeded = torch.Generator().manual_seed(3 * 1_000_003)  # the episode's first Act
+    torch.testing.assert_close(pol._noise(ep), torch.randn(micro_cfg.chunk, pol.model.y_dim, generator=seeded), rtol=0, atol=0)
+    pol.set_sample_draws(6)
+    noise = pol._noise(ep)  # (draws, chunk, y_dim): the episode's seeded draws
+    assert noise.shape == (6, micro_cfg.chunk, pol.model.y_dim)
+    served = pol.step(ep, *obs).actions
+    np.testing.assert_array_equal(pol.step(pol.new_episode("x", 3), *obs).actions, served)  # a rerun serves the same
+    # the served chunk is one of the six the DiT samples from those noises one at a time
+    pol.set_sample_draws(1)
+    singles = []
+    for d in noise:
+        pol._noise = lambda ep, d=d: d
+        singles.append(pol.step(pol.new_episode("x", 3), *obs).actions)
+    assert min(np.abs(served - s).max() for s in singles) < 1e-5
+    assert max(np.abs(served - s).max() for s in singles) > 1e-3  # and the draws differ
+    with pytest.raises(ValueError, match="sample_draws: 0 is outside"):
+        pol.set_sample_draws(0)
+    # the export carries it, as it does the noise scale
+    save_checkpoint(PALM(micro_cfg), tmp_path / "train", HashTextEncoder(micro_cfg.text.dim))
+    drawn = export_for_serving(tmp_path / "train", tmp_path / "drawn", sample_draws=8)
+    assert PALMPolicy.from_checkpoint(drawn).cfg.dit.sample_draws == 8
 
 
 def test_train_draws_give_the_dit_k_noisy_copies_of_every_target(micro_cfg):

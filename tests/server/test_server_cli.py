@@ -167,3 +167,6 @@ def test_noise_scale_flag_reaches_the_served_policy():
     assert load_policy(load_config([*served, "--noise-scale", "0"])).cfg.dit.sample_noise_scale == 0.0
     with pytest.raises(UsageError, match="--noise-scale: input should be less than or equal to 1, got 1.5"):
         load_config(["--noise-scale", "1.5"])
+    assert load_policy(load_config([*served, "--sample-draws", "4"])).cfg.dit.sample_draws == 4
+    with pytest.raises(UsageError, match="--sample-draws: input should be greater than or equal to 1, got 0"):
+        load_config(["--sample-draws", "0"])
