@@ -177,7 +177,7 @@ class DiTConfig(_Strict):
     schedule: Literal["squaredcos_cap_v2"] = Field("squaredcos_cap_v2", description="cosine noise schedule")
     train_draws: PositiveInt = Field(1, le=64, description="noise draws per action target in training (each its own timestep and noise): the DiT learns from K draws per backbone pass, at the DiT's cost only")
     sample_noise_scale: float = Field(1.0, ge=0, le=1, description="scale of the starting noise of DDIM sampling at inference: 1 draws from the learned distribution, 0 starts every chunk from the prior's mean (deterministic, closer to the mean action; README \"Sampling noise\")")
-    sample_draws: PositiveInt = Field(1, le=MAX_SAMPLE_DRAWS, description="chunks sampled per Act at inference, each from its own noise; above 1 the served chunk is their medoid (the draw nearest the others), which keeps to the densest mode instead of averaging modes as noise 0 does (README \"Medoid of draws\")")
+    sample_draws: PositiveInt = Field(1, le=MAX_SAMPLE_DRAWS, description="chunks sampled per Act at inference, each from its own noise; above 1 the served chunk is their medoid (the draw nearest the others), which keeps to the densest mode instead of averaging modes as noise 0 does (README \"Sampling noise 0.5 places more fruit\")")
 
     @model_validator(mode="after")
     def _check(self) -> "DiTConfig":

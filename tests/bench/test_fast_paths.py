@@ -7,7 +7,9 @@ One fixed episode (12 Acts, fixed images and states):
   cosine with the eager one >= 0.999, features within 0.05, actions within 0.01, mean within 1e-3;
 - on the frozen-ViT 7-step model (training/fruit-tiny-next), int8 weights (weight-only) in the
   backbone and the DiT: actions within 0.05, mean within 0.01; fbgemm's dynamic int8: actions
-  within 0.1, mean within 0.02. (The shipped keypoint-CNN model exceeds these: max 0.17 / 0.42.)
+  within 0.1, mean within 0.02. (The shipped keypoint-CNN model, v4, exceeds the max bounds: 0.26 /
+  0.91 over 100 Acts, where one gripper value crosses over; its closed loop keeps Avg. Len., README
+  "Serving precision and the encoder runtime".)
 (Measured max differences are in the README, "Serving precision and the encoder runtime"; these
 bounds leave a few times that.) No timing here: palm-bench measures speed.
 """
