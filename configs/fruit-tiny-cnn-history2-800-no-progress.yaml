@@ -7,7 +7,8 @@
 # held out at step 400 reach_cos 0.828, reach_cos_start 0.781, reach_cos_first 0.757 (with progress: 0.888 / 0.925 /
 # 0.878). Weights with their heads in training/fruit-tiny-cnn-history2-800-no-progress. Closed loop on seeds 0-99
 # (palm-eval --ckpt training/fruit-tiny-cnn-history2-800-no-progress --no-progress --episodes 100 --workers 2 --seed 0,
-# 2026-12-23): Avg. Len. 1.33 against v4's 1.96 (paired -0.63, SE 0.24), docs/results/fruit-tiny-cnn-history2-800-no-progress.
+# 2026-12-23): Avg. Len. 1.33 against v4's 1.96 (paired -0.63, SE 0.24), docs/results/fruit-tiny-cnn-history2-800-no-progress;
+# seeds 100-199 (--seed 100): 1.10 against 2.25 (paired -1.15, SE 0.22).
 extends: fruit-tiny-cnn-history2-800.yaml
 data: data/fruit-dagger-mixed-no-progress
 out: runs/fruit-tiny-cnn-history2-800-no-progress
