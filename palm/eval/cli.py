@@ -265,7 +265,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "image_size": size,
             "workers": args.workers,
             "wall_s": round(time.perf_counter() - t0, 1),
-            "command": getattr(args, "command", [PROG, *sys.argv[1:]]),
+            "command": getattr(args, "command", None),  # set by the CLI; unknown when evaluate() is called directly
         }
         summary = write_report(out, logs, meta, args.plots)
     finally:
