@@ -82,7 +82,8 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | "
             f"{'-' if mae is None else f'{mae:.3f}'} |"
         )
-    if any(c.get("grasps", {}).get("closes") for c in conds.values()):
+    grasp_table = any(c.get("grasps", {}).get("closes") for c in conds.values())
+    if grasp_table:
         lines += [
             "",
             "| Condition | gripper closes in picks | per episode | median distance to the fruit "
@@ -109,13 +110,17 @@ def markdown(summary: Mapping[str, Any]) -> str:
         counts = np.bincount([e["completed"] for e in c["episodes_detail"]], minlength=K + 1)
         lines.append(f"| {cond} | " + " | ".join(str(int(x)) for x in counts[: K + 1]) + " |")
     lines += _skipped_perturbations(conds)
-    lines += [
-        "",
+    legend = (
         "Rates are the fraction of episodes with at least one event (rules in palm/eval/metrics.py); "
         "Switch Ahead (the server's subtask ahead of the simulator's for 10 steps) is a diagnostic, "
-        "not one of the paper's modes. The grasp table counts every close of the gripper during a pick subtask "
-        f"(its tool-to-fruit distance in xy, and whether that fruit is held within {GRASP_HOLD_STEPS} steps).",
-    ]
+        "not one of the paper's modes."
+    )
+    if grasp_table:
+        legend += (
+            " The grasp table counts every close of the gripper during a pick subtask "
+            f"(its tool-to-fruit distance in xy, and whether that fruit is held within {GRASP_HOLD_STEPS} steps)."
+        )
+    lines += ["", legend]
     if summary.get("command"):
         wall = f" ({summary['wall_s'] / 60:.0f} min)" if summary.get("wall_s") else ""
         command = [Path(summary["command"][0]).name, *summary["command"][1:]]  # palm-eval, not its install path

@@ -36,6 +36,11 @@ def test_expert_completes_everything_with_no_failures(tmp_path, capsys):
         "kind": "relocate", "step": 42, "skipped": "no free spot of radius 0.075 m on the table for the perturbation"}
     assert "- relocate: 1 of 4 perturbation events skipped, nothing changed" in markdown(res)
     assert "seed 1 at step 42" in markdown(res)
+    # the grasp table's legend goes with the table: a run without a close of the gripper has neither
+    assert "The grasp table counts" in md
+    for c in res["conditions"].values():
+        c["grasps"] = {"closes": 0}
+    assert "gripper closes in picks" not in markdown(res) and "The grasp table counts" not in markdown(res)
 
 
 @pytest.fixture(scope="module")
