@@ -2,9 +2,10 @@
 
     MUJOCO_GL=egl python scripts/closed_loop_trace.py --ckpt runs/fruit-tiny-cnn/best --episodes 8
 
-Starts palm-serve on the checkpoint (loopback, a free port), runs seeds 0..N-1 for `--max-steps`
+Starts palm-serve on the checkpoint (loopback, a free port), runs seeds 0..N-1 (or `--seeds`) for `--max-steps`
 steps through the same roll-out as palm-eval, and prints per episode the distance (cm) to the
-first subtask's fruit at a few steps, its minimum, the tool height, the gripper closes, and the
+first subtask's fruit at a few steps, its minimum, the tool height, the gripper closes, the steps at
+which the server moved to the next subtask (with the highest progress of the Acts before), and the
 final distance to every fruit of a pick subtask (which fruit the arm ended beside).
 """
 
@@ -29,21 +30,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", required=True, help="checkpoint directory to serve")
     ap.add_argument("--episodes", type=int, default=8, help="seeds 0..N-1")
+    ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], help="these seeds instead (e.g. 6,9,14)")
     ap.add_argument("--max-steps", type=int, default=120, help="steps per episode")
     args = ap.parse_args()
     log = Path(tempfile.mkdtemp(prefix="palm-trace-")) / "server.log"
     with ServeProcess(["--ckpt", args.ckpt], log) as server, PolicyClient.connect(server.url) as client:
         env = FruitTableEnv(image_size=IMAGE_SIZE, render_images=True)
-        for seed in range(args.episodes):
+        for seed in args.seeds or range(args.episodes):
             lg = run_episode(env, seed, EpisodeOptions(max_steps=args.max_steps), client)
             dist = np.linalg.norm(lg.tcp[:, :2] - lg.target_xy, axis=1) * 100  # (steps,) cm
             trace = " ".join(f"{t}:{dist[t]:.1f}cm/z{lg.tcp[t, 2] * 100:.0f}" for t in TRACE_STEPS if t < len(dist))
             picks = [o for o, k in zip(lg.subtask_objects, lg.subtask_kinds) if k == "pick"]
             final = {o: round(float(np.linalg.norm(env.body_pose(o)[0][:2] - lg.tcp[-1, :2])) * 100, 1) for o in picks}
             closes = int((np.diff(lg.gripper) > 0).sum())
+            switches = [int(t) + 1 for t in np.flatnonzero(np.diff(lg.server_subtask) > 0)]  # steps the server moved on
+            before = [float(np.nanmax(lg.pred_progress[max(0, t - 6) : t])) for t in switches]  # progress that switched
             print(
                 f"seed {seed}: target {lg.subtask_objects[0]}, min {dist.min():.1f} cm at step {int(dist.argmin())}; "
-                f"{trace}; closes {closes}; final cm to each fruit {final}",
+                f"{trace}; lowest z {lg.tcp[:, 2].min() * 100:.0f} cm; closes {closes}; "
+                f"server switches at {switches[:6]} (progress {[round(p, 2) for p in before[:6]]}); "
+                f"final cm to each fruit {final}",
                 flush=True,
             )
 
