@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from palm.sim.arm import wrap_angle
-from palm.sim.env import FruitTableEnv
+from palm.sim.env import YAW_LIMIT, FruitTableEnv
 from palm.sim.scene import CONTAINER_BY_NAME, FRUIT_BY_NAME
 from palm.sim.task import is_grasped
 from palm_client.contract import EXPERT_SEED_OFFSET
@@ -30,18 +30,20 @@ DETOUR_STEPS = (2, 7)  # control steps a detour lasts: [low, high)
 DETOUR_PHASES = ("approach", "transit")  # free-space motion at hover height, the gripper's state fixed
 REACHED = 0.006  # metres
 YAW_REACHED = 0.06  # radians
+MAX_TURN = 0.2  # radians of yaw per control step, the expert's own turns and a turning detour's
 MISS_DISTANCE = (0.035, 0.06)  # metres between the fruit and a deliberate miss's grasp point
 
 
 class ScriptedExpert:
     """expert = ScriptedExpert(env, seed); action = expert.act() after every env.reset / env.step."""
 
-    def __init__(self, env: FruitTableEnv, seed: int = 0, miss_rate: float = 0.0):
+    def __init__(self, env: FruitTableEnv, seed: int = 0, miss_rate: float = 0.0, nearest_yaw: bool = False):
         if not 0.0 <= miss_rate <= 1.0:
             raise ValueError(f"miss_rate: expected a probability in [0, 1], got {miss_rate}")
         self.env = env
         self.seed = seed
         self.miss_rate = float(miss_rate)
+        self.nearest_yaw = bool(nearest_yaw)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -86,11 +88,16 @@ class ScriptedExpert:
         axis = self.env.object_axis(fruit)
         yaw = np.arctan2(axis[1], axis[0])  # the fingers close across the axis: tool x along it
         yaw = float(wrap_angle(2 * yaw)) / 2  # the gripper is symmetric: yaw modulo pi, in [-pi/2, pi/2)
-        return yaw + self._yaw_noise
+        goal = yaw + self._yaw_noise
+        if self.nearest_yaw:  # the equivalent nearest the tool's yaw (within its limit): the state sets the turn
+            now = float(self.env.target_rpy[2])
+            reachable = [g for g in (goal - np.pi, goal, goal + np.pi) if abs(g) <= YAW_LIMIT]
+            goal = min(reachable, key=lambda g: abs(g - now))
+        return goal
 
     def _yaw_delta(self, yaw_goal: float) -> tuple[float, float]:
-        err = float(yaw_goal - self.env.target_rpy[2])  # no wrap: yaw goals stay in [-pi/2, pi/2]
-        return float(np.clip(err, -0.2, 0.2)), abs(err)
+        err = float(yaw_goal - self.env.target_rpy[2])  # no wrap: yaw goals stay within the tool's +-YAW_LIMIT
+        return float(np.clip(err, -MAX_TURN, MAX_TURN)), abs(err)
 
     def _keyframe(self, kind: str) -> None:
         self.keyframes.append({"step": self.env.step_count, "kind": kind, "subtask": self._subtask})
@@ -220,19 +227,21 @@ class Detours:
     """Corrective demonstrations (DART / DAgger-style): during the expert's free-space motion a
     detour begins with probability `rate` per step and, for `steps` steps, something other than the
     expert drives the arm: by default a move sideways in a random horizontal direction at the
-    expert's speed, or `driver.action()` (e.g. a trained policy: `palm.data.policy_driver`). The
-    recorded action stays the expert's own, which points back to its goal from wherever the detour
-    took the arm: the states a policy drifts into, labelled with the way back.
+    expert's speed (with `turn`, the tool also turns at a random yaw rate up to `MAX_TURN`), or
+    `driver.action()` (e.g. a trained policy: `palm.data.policy_driver`). The recorded action stays
+    the expert's own, which points back to its goal from wherever the detour took the arm: the
+    states a policy drifts into, labelled with the way back.
 
     executed = detours.executed(action) after every `expert.act()`; `detours.steps` counts the
     steps that were not the expert's."""
 
-    def __init__(self, expert: "ScriptedExpert", rate: float, driver=None, steps: tuple[int, int] = DETOUR_STEPS):
+    def __init__(self, expert: "ScriptedExpert", rate: float, driver=None, steps: tuple[int, int] = DETOUR_STEPS,
+                 turn: bool = False):
         if not 0.0 <= rate <= 1.0:
             raise ValueError(f"--detour-rate: expected a probability in [0, 1], got {rate}")
-        self.expert, self.rate, self.driver, self.span = expert, float(rate), driver, steps
+        self.expert, self.rate, self.driver, self.span, self.turn = expert, float(rate), driver, steps, bool(turn)
         self.rng = np.random.default_rng([expert.seed + EXPERT_SEED_OFFSET, 2])  # its own stream: the rest is unchanged
-        self.left, self.move, self.steps = 0, np.zeros(3), 0
+        self.left, self.move, self.yaw_rate, self.steps = 0, np.zeros(3), 0.0, 0
 
     def executed(self, action: np.ndarray) -> np.ndarray:
         """The action to send to the simulator for the expert's `action` (7,)."""
@@ -240,6 +249,8 @@ class Detours:
             angle = self.rng.uniform(0, 2 * np.pi)
             self.left = int(self.rng.integers(*self.span))
             self.move = self.expert.speed * np.array([np.cos(angle), np.sin(angle), 0.0])
+            if self.turn:  # drawn only then: the detours of a collection without turns are unchanged
+                self.yaw_rate = float(self.rng.uniform(-MAX_TURN, MAX_TURN))
         if self.left == 0:
             return action
         self.left -= 1
@@ -247,14 +258,18 @@ class Detours:
         if self.driver is not None:
             return np.asarray(self.driver.action(), np.float32)
         out = np.array(action, np.float32, copy=True)
-        out[:3] = self.move  # sideways at hover height; the rotation and the gripper stay the expert's
+        out[:3] = self.move  # sideways at hover height; the gripper stays the expert's
+        if self.turn:
+            out[5] = self.yaw_rate  # (dx, dy, dz, droll, dpitch, dyaw, gripper): roll and pitch stay the expert's
         return out
 
 
-def run_expert_episode(env: FruitTableEnv, seed: int, on_step=None, miss_rate: float = 0.0) -> dict:
+def run_expert_episode(
+    env: FruitTableEnv, seed: int, on_step=None, miss_rate: float = 0.0, nearest_yaw: bool = False
+) -> dict:
     """Roll out one expert episode; on_step(obs, action, info) is called after every step."""
     obs, info = env.reset(seed=seed)
-    expert = ScriptedExpert(env, seed, miss_rate)
+    expert = ScriptedExpert(env, seed, miss_rate, nearest_yaw)
     done = False
     while not done:
         action = expert.act()

@@ -154,6 +154,54 @@ def test_a_detour_drives_sideways_only_in_free_space_and_leaves_the_expert_uncha
     assert np.array_equal(off.executed(a), a) and off.steps == 0
 
 
+def test_nearest_yaw_turns_to_the_grasp_yaw_nearest_the_tool(env):
+    import numpy as np
+
+    from palm.sim import ScriptedExpert
+    from palm.sim.env import YAW_LIMIT
+
+    env.reset(seed=5, options={"variant": "paper"})
+    pos, _ = env.body_pose("pineapple")
+    env.set_object_pose("pineapple", pos, 1.5)  # lying near the +-pi/2 flip of the fixed goal
+    axis = env.object_axis("pineapple")
+    fixed = ScriptedExpert(env, 5)._grasp_yaw("pineapple")  # before the first act: no yaw noise yet
+    assert -np.pi / 2 <= fixed < np.pi / 2
+    nearest = ScriptedExpert(env, 5, nearest_yaw=True)
+    for tool in (-2.0, -0.3, 0.4, 2.5, YAW_LIMIT):
+        env.target_rpy[2] = tool
+        goal = nearest._grasp_yaw("pineapple")
+        assert abs(goal) <= YAW_LIMIT and abs(np.sin(goal - fixed)) < 1e-9  # the same grasp, modulo pi
+        assert abs(np.cos(goal) * axis[0] + np.sin(goal) * axis[1]) > 0.99  # tool x along the capsule's axis
+        others = [g for g in (fixed - np.pi, fixed, fixed + np.pi) if abs(g) <= YAW_LIMIT]
+        assert abs(goal - tool) == min(abs(g - tool) for g in others)
+    env.target_rpy[2] = 0.0
+    assert nearest._grasp_yaw("pineapple") == fixed  # from the start yaw both agree
+
+
+def test_the_nearest_yaw_expert_with_turning_detours_completes_its_episodes(env):
+    import numpy as np
+
+    from palm.sim import ScriptedExpert
+    from palm.sim.expert import MAX_TURN, Detours
+
+    for seed in range(6):
+        env.reset(seed=seed, options={"variant": "paper"})
+        expert = ScriptedExpert(env, seed, nearest_yaw=True)
+        detours = Detours(expert, rate=0.1, turn=True)
+        done, info, turned = False, {}, 0
+        while not done:
+            action = expert.act()
+            executed = detours.executed(action)
+            if not np.array_equal(executed, action):
+                assert abs(executed[5]) <= MAX_TURN and np.array_equal(executed[3:5], action[3:5])
+                assert executed[6] == action[6]  # the gripper stays the expert's
+                turned += executed[5] != action[5]
+            _, _, terminated, truncated, info = env.step(executed)
+            done = terminated or truncated
+        assert info["success"], seed
+        assert turned > 0 and detours.steps >= turned
+
+
 def test_detour_rate_must_be_a_probability(env):
     import pytest
 
