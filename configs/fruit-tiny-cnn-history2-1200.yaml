@@ -6,7 +6,9 @@
 # (stage 6: 0.888 / 0.925 / 0.878): flat. Closed loop, exported as v4 (python -m palm.checkpoint
 # runs/fruit-tiny-cnn-history2-1200/ckpt runs/fruit-tiny-cnn-history2-1200/export --noise-scale 0.5
 # --progress-threshold 0.8 --progress-confirm-acts 1; palm-eval --ckpt runs/fruit-tiny-cnn-history2-1200/export
-# --episodes 100 --workers 2 --seed 0): 2.04 against v4's 1.96 (paired +0.08, SE 0.24), docs/results/fruit-tiny-cnn-history2-1200.
+# --episodes 100 --workers 2 --seed 0): 2.04 against v4's 1.96 (paired +0.08, SE 0.24), docs/results/fruit-tiny-cnn-history2-1200;
+# seeds 100-199 (--seed 100, beside the test suite): 2.06 against 2.25 (-0.19, SE 0.26); over the 200 seeds 2.05 against
+# 2.11 (-0.06, SE 0.18): a tie, not shipped, and not kept in training/. More steps on these data are done.
 # Data: stage 4's (data/fruit-dagger-mixed). From the repository root, with the data there:
 #   palm-train policy --config configs/fruit-tiny-cnn-history2-1200.yaml
 extends: fruit-tiny-cnn-history2-800.yaml
