@@ -4,7 +4,7 @@
         docs/results/fruit-tiny-cnn-history2-800-shipped-seeds100-199
 
 The two fingers close across a capsule, so the scripted expert turns the tool to the capsule's
-axis yaw modulo pi, in [-pi/2, pi/2) (`ScriptedExpert._grasp_yaw`). A pineapple lying near +-pi/2
+axis yaw modulo pi, in [-pi/2, pi/2) (`palm.sim.expert.capsule_grasp_yaw`). A pineapple lying near +-pi/2
 looks the same either side of the flip, while the expert turns +90 degrees on one side and -90 on
 the other. This prints, per palm-eval results folder (and over all of them), the share of episodes
 whose first subtask (a pineapple pick) completed, for grasp yaws within `--band` of the flip and
@@ -20,19 +20,19 @@ from pathlib import Path
 
 import numpy as np
 
-from palm.sim.arm import wrap_angle
 from palm.sim.env import FruitTableEnv
+from palm.sim.expert import capsule_grasp_yaw
+from palm.sim.scene import FRUIT_BY_NAME
 
 
-def grasp_yaw(env: FruitTableEnv, seed: int) -> float | None:
-    """|yaw| the expert turns to for the seed's first subtask (its fruit's axis modulo pi), or None
-    when the first subtask's fruit is not a capsule."""
-    env.reset(seed=seed, options={"variant": "paper"})
-    fruit = env.subtask.obj
-    if fruit != "pineapple":
+def grasp_yaw(env: FruitTableEnv, seed: int, variant: str = "paper") -> float | None:
+    """|yaw| the expert turns to for the seed's first subtask (`capsule_grasp_yaw`), or None when the
+    first subtask is not a pineapple pick."""
+    env.reset(seed=seed, options={"variant": variant})
+    sub = env.subtask
+    if sub.kind != "pick" or FRUIT_BY_NAME[sub.obj].shape != "capsule":
         return None
-    axis = env.object_axis(fruit)
-    return abs(float(wrap_angle(2 * np.arctan2(axis[1], axis[0]))) / 2)
+    return abs(capsule_grasp_yaw(env.object_axis(sub.obj)))
 
 
 def split(rows: list[tuple[float, bool]], band: float) -> str:
@@ -54,16 +54,18 @@ def main() -> None:
     ap.add_argument("--band", type=float, default=0.37, help="radians from +-pi/2 that count as near the flip")
     args = ap.parse_args()
     env = FruitTableEnv(render_images=False)
-    yaws: dict[int, float | None] = {}
+    yaws: dict[tuple[str, int], float | None] = {}
     pooled: list[tuple[float, bool]] = []
     for folder in args.results:
-        episodes = json.loads((Path(folder) / "results.json").read_text())["conditions"]["none"]["episodes_detail"]
+        summary = json.loads((Path(folder) / "results.json").read_text())
+        variant = summary.get("variant", "paper")
         rows = []
-        for ep in episodes:
-            if ep["seed"] not in yaws:
-                yaws[ep["seed"]] = grasp_yaw(env, ep["seed"])
-            if yaws[ep["seed"]] is not None:
-                rows.append((yaws[ep["seed"]], ep["completed"] > 0))
+        for ep in summary["conditions"]["none"]["episodes_detail"]:
+            key = (variant, ep["seed"])
+            if key not in yaws:
+                yaws[key] = grasp_yaw(env, ep["seed"], variant)
+            if yaws[key] is not None:
+                rows.append((yaws[key], ep["completed"] > 0))
         pooled += rows
         print(f"{folder}: {split(rows, args.band)}")
     if len(args.results) > 1:

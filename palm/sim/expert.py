@@ -34,6 +34,12 @@ MAX_TURN = 0.2  # radians of yaw per control step, the expert's own turns and a 
 MISS_DISTANCE = (0.035, 0.06)  # metres between the fruit and a deliberate miss's grasp point
 
 
+def capsule_grasp_yaw(axis: np.ndarray) -> float:
+    """The tool yaw that grasps a capsule lying along `axis` (3,): the fingers close across it, tool x
+    along it; the gripper is symmetric, so the yaw is taken modulo pi, in [-pi/2, pi/2)."""
+    return float(wrap_angle(2 * np.arctan2(axis[1], axis[0]))) / 2
+
+
 class ScriptedExpert:
     """expert = ScriptedExpert(env, seed); action = expert.act() after every env.reset / env.step."""
 
@@ -85,10 +91,7 @@ class ScriptedExpert:
     def _grasp_yaw(self, fruit: str) -> float:
         if FRUIT_BY_NAME[fruit].shape != "capsule":
             return self._yaw_noise
-        axis = self.env.object_axis(fruit)
-        yaw = np.arctan2(axis[1], axis[0])  # the fingers close across the axis: tool x along it
-        yaw = float(wrap_angle(2 * yaw)) / 2  # the gripper is symmetric: yaw modulo pi, in [-pi/2, pi/2)
-        goal = yaw + self._yaw_noise
+        goal = capsule_grasp_yaw(self.env.object_axis(fruit)) + self._yaw_noise
         if self.nearest_yaw:  # the equivalent nearest the tool's yaw (within its limit): the state sets the turn
             now = float(self.env.target_rpy[2])
             reachable = [g for g in (goal - np.pi, goal, goal + np.pi) if abs(g) <= YAW_LIMIT]
