@@ -4,7 +4,8 @@
 
 Starts palm-serve on the checkpoint (loopback, a free port), runs seeds 0..N-1 (or `--seeds`) for `--max-steps`
 steps through the same roll-out as palm-eval, and prints per episode the distance (cm) to the
-first subtask's fruit at a few steps, its minimum, the tool height, the gripper closes, the steps at
+first subtask's fruit at a few steps, its minimum (with the tool's yaw error against the pineapple's
+grasp yaw there, modulo pi), the tool height, the gripper closes, the steps at
 which the server moved to the next subtask (with the highest progress of the Acts before), and the
 final distance to every fruit of a pick subtask (which fruit the arm ended beside).
 """
@@ -18,12 +19,29 @@ from pathlib import Path
 import numpy as np
 
 from palm.eval.rollout import EpisodeOptions, run_episode
+from palm.sim.arm import wrap_angle
 from palm.sim.env import FruitTableEnv
+from palm.sim.expert import capsule_grasp_yaw
 from palm_client import PolicyClient
 from palm_client.contract import IMAGE_SIZE
 from palm_client.serve_process import ServeProcess
 
 TRACE_STEPS = (0, 5, 10, 20, 40, 80, 119)
+
+
+class YawProbe:
+    """Passed to run_episode as its recorder: per step, the tool's commanded yaw against the grasp yaw of
+    the pineapple (`capsule_grasp_yaw`), as an error modulo pi in degrees (the fingers are symmetric)."""
+
+    def __init__(self, env: FruitTableEnv):
+        self.env, self.error_deg = env, []
+
+    def add(self, *_step) -> None:
+        goal = capsule_grasp_yaw(self.env.object_axis("pineapple"))
+        self.error_deg.append(abs(np.degrees(wrap_angle(2 * (self.env.target_rpy[2] - goal)) / 2)))
+
+    def mark(self, *_event) -> None:  # perturbation marks: not traced
+        pass
 
 
 def main() -> None:
@@ -37,7 +55,8 @@ def main() -> None:
     with ServeProcess(["--ckpt", args.ckpt], log) as server, PolicyClient.connect(server.url) as client:
         env = FruitTableEnv(image_size=IMAGE_SIZE, render_images=True)
         for seed in args.seeds or range(args.episodes):
-            lg = run_episode(env, seed, EpisodeOptions(max_steps=args.max_steps), client)
+            yaw = YawProbe(env)
+            lg = run_episode(env, seed, EpisodeOptions(max_steps=args.max_steps), client, recorder=yaw)
             dist = np.linalg.norm(lg.tcp[:, :2] - lg.target_xy, axis=1) * 100  # (steps,) cm
             trace = " ".join(f"{t}:{dist[t]:.1f}cm/z{lg.tcp[t, 2] * 100:.0f}" for t in TRACE_STEPS if t < len(dist))
             picks = [o for o, k in zip(lg.subtask_objects, lg.subtask_kinds) if k == "pick"]
@@ -46,7 +65,9 @@ def main() -> None:
             switches = [int(t) + 1 for t in np.flatnonzero(np.diff(lg.server_subtask) > 0)]  # steps the server moved on
             before = [float(np.nanmax(lg.pred_progress[max(0, t - 6) : t])) for t in switches]  # progress that switched
             print(
-                f"seed {seed}: target {lg.subtask_objects[0]}, min {dist.min():.1f} cm at step {int(dist.argmin())}; "
+                f"seed {seed}: target {lg.subtask_objects[0]}, min {dist.min():.1f} cm at step {int(dist.argmin())} "
+                f"(pineapple yaw error there {yaw.error_deg[int(dist.argmin())]:.0f} deg, at step 20 "
+                f"{yaw.error_deg[min(20, len(yaw.error_deg) - 1)]:.0f}, start {yaw.error_deg[0]:.0f}); "
                 f"{trace}; lowest z {lg.tcp[:, 2].min() * 100:.0f} cm; closes {closes}; "
                 f"server switches at {switches[:6]} (progress {[round(p, 2) for p in before[:6]]}); "
                 f"final cm to each fruit {final}",
