@@ -6,7 +6,8 @@
 For the first frame of each episode it takes (1) the frozen encoder's tokens (CLS + patches,
 flattened) and (2) the checkpoint's frame tokens (`PALM.frame_tokens`: resampler latents and CLS
 projected to the backbone width, what the backbone sees), of both views and of each view alone,
-and fits a ridge regression from each to the xy of the three fruits (6 targets, metres). Fitting uses the first N episodes (N
+and fits a ridge regression from each to the xy of the three fruits (6 targets, metres; with
+`--target pineapple-yaw`, to the pineapple's axis modulo pi as sin 2y, cos 2y). Fitting uses the first N episodes (N
 layouts: each episode is one seed); the score is R2 (mean over the 6 targets) on the last
 `--held-out` episodes, which no fit saw. The ridge strength is chosen per fit by leave-one-out
 error on the fitting layouts only.
@@ -44,10 +45,28 @@ STATE_TOLERANCE = 1e-4  # |reset state - recorded first state|: the same layout
 
 def first_frame_layouts(ds: EpisodeDataset, episodes: Sequence[int]) -> np.ndarray:
     """Episode indices -> fruit xy at the first frame, (n, F, 2) metres, fruits in `palm.sim.scene.FRUITS` order."""
+    return first_frame_targets(ds, episodes, lambda env: [env.body_pose(fr.name)[0][:2] for fr in FRUITS])
+
+
+def first_frame_pineapple_yaws(ds: EpisodeDataset, episodes: Sequence[int]) -> np.ndarray:
+    """Episode indices -> the pineapple's grasp yaw y at the first frame as (sin 2y, cos 2y), (n, 1, 2): the
+    capsule's axis modulo pi (`palm.sim.expert.capsule_grasp_yaw`) on the unit circle, without the jump at +-pi/2."""
+    from palm.sim.expert import capsule_grasp_yaw
+
+    def read(env: FruitTableEnv) -> list[list[float]]:
+        y = capsule_grasp_yaw(env.object_axis("pineapple"))
+        return [[np.sin(2 * y), np.cos(2 * y)]]
+
+    return first_frame_targets(ds, episodes, read)
+
+
+def first_frame_targets(ds: EpisodeDataset, episodes: Sequence[int], read) -> np.ndarray:
+    """Episode indices -> `read(env)` after the simulator's reset to each episode's first frame, stacked (n, ...);
+    the reset's robot state must match the recorded first state."""
     env = FruitTableEnv(image_size=16, render_images=False)
-    out = np.zeros((len(episodes), len(FRUITS), 2))
+    out = []
     try:
-        for row, e in enumerate(episodes):
+        for e in episodes:
             f = ds.episode(e)
             if f.seed < 0 or "name" not in f.variant:
                 raise ValueError(f"episode {e} ({f.path}): no simulator seed/variant recorded; the probe needs simulator data")
@@ -56,10 +75,10 @@ def first_frame_layouts(ds: EpisodeDataset, episodes: Sequence[int]) -> np.ndarr
             if gap > STATE_TOLERANCE:
                 raise ValueError(f"episode {e} ({f.path}): the simulator's reset with seed {f.seed} gives a first state "
                                  f"{gap:.3g} away from the recorded one; the data come from another simulator version")
-            out[row] = [env.body_pose(fr.name)[0][:2] for fr in FRUITS]
+            out.append(read(env))
     finally:
         env.close()
-    return out
+    return np.array(out, dtype=np.float64)
 
 
 # ------------------------------------------------------------------------------------------
@@ -166,6 +185,9 @@ def probe_cli(argv: list[str] | None = None) -> None:
     p.add_argument("--ckpt", default="palm/assets/checkpoints/fruit-tiny", help="checkpoint directory (its frozen encoder and frame tokens)")
     p.add_argument("--fit", type=at_least(2), nargs="+", default=[160, 800], help="numbers of fitting layouts (the first N episodes)")
     p.add_argument("--held-out", type=at_least(2), default=200, help="held-out layouts: the dataset's last episodes")
+    p.add_argument("--target", choices=sorted(TARGETS), default="layout",
+                   help="what to read from the tokens: layout (the 3 fruits' xy) or pineapple-yaw (the capsule's axis "
+                   "modulo pi as sin 2y, cos 2y: what the grasp must turn to). Default layout")
     args = p.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -182,19 +204,25 @@ def probe_cli(argv: list[str] | None = None) -> None:
         raise UsageError("--ckpt", flag_first(str(e)).removeprefix("--ckpt: ")) from None
     episodes = list(range(max(args.fit))) + list(range(len(ds) - args.held_out, len(ds)))
     try:
-        targets = first_frame_layouts(ds, episodes)
+        targets = TARGETS[args.target][0](ds, episodes)
     except ValueError as e:
         raise UsageError("--data", str(e)) from None
     t1 = time.perf_counter()
     features = first_frame_features(model, ds, episodes)
     t2 = time.perf_counter()
     res = probe(features, targets, args.fit, args.held_out)
-    print(f"layout probe: {args.ckpt} on {args.data}; ridge (LOO-chosen) from first-frame tokens to the 3 fruits' xy;")
+    print(f"{args.target} probe: {args.ckpt} on {args.data}; ridge (LOO-chosen) from first-frame tokens to {TARGETS[args.target][1]};")
     print(f"R2 on {args.held_out} held-out layouts (train R2 in brackets); layouts {t1 - t0:.0f} s, features {t2 - t1:.0f} s, fits {time.perf_counter() - t2:.0f} s")
     print(f"{'features':<22} {'dim':>6} " + " ".join(f"{f'fit {n}':>16}" for n in args.fit))
     for name, rows in res.items():
         cells = " ".join(f"{r['r2']:>7.3f} [{r['train_r2']:.2f}]".rjust(16) for r in rows.values())
         print(f"{name:<22} {next(iter(rows.values()))['dim']:>6} {cells}")
+
+
+TARGETS = {  # --target: (episode indices -> targets (n, k, 2), what the line says)
+    "layout": (first_frame_layouts, "the 3 fruits' xy"),
+    "pineapple-yaw": (first_frame_pineapple_yaws, "the pineapple's axis (sin 2y, cos 2y)"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:

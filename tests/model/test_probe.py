@@ -6,7 +6,16 @@ import torch
 
 from palm.data.format import Episode, EpisodeDataset, write_dataset
 from palm.model.palm import PALM
-from palm.model.probe import first_frame_features, first_frame_layouts, fit_ridge, loo_mse, predict_ridge, probe, r2_score
+from palm.model.probe import (
+    first_frame_features,
+    first_frame_layouts,
+    first_frame_pineapple_yaws,
+    fit_ridge,
+    loo_mse,
+    predict_ridge,
+    probe,
+    r2_score,
+)
 from palm.testing import micro_config
 
 
@@ -79,6 +88,17 @@ def test_layouts_come_from_the_episode_seed_and_a_changed_simulator_is_refused(t
     assert not np.allclose(xy[0], xy[1])  # another seed, another layout
     with pytest.raises(ValueError, match="another simulator version"):
         first_frame_layouts(ds, [2])
+    # the pineapple's axis modulo pi, as the expert's grasp yaw, on the unit circle
+    from palm.sim.expert import capsule_grasp_yaw
+
+    yaws = first_frame_pineapple_yaws(ds, [0, 1])
+    assert yaws.shape == (2, 1, 2) and np.allclose(np.linalg.norm(yaws, axis=-1), 1.0)
+    for row, seed in enumerate((3, 4)):
+        env.reset(seed=seed, options={"variant": "paper"})
+        y = capsule_grasp_yaw(env.object_axis("pineapple"))
+        assert np.allclose(yaws[row, 0], [np.sin(2 * y), np.cos(2 * y)])
+    with pytest.raises(ValueError, match="another simulator version"):
+        first_frame_pineapple_yaws(ds, [2])
 
     model = PALM(micro_config(), with_heads=False).eval()
     feats = first_frame_features(model, ds, [0, 1, 2], batch=2)
