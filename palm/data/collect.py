@@ -122,17 +122,18 @@ def pick_variant(spec: str, seed: int) -> str:
 def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True,
             miss_rate: float = 0.0, detour_rate: float = 0.0, driver: Any = None,
             detour_max_steps: int | None = None, nearest_yaw: bool = False,
-            detour_turn: bool = False) -> Episode | None:
+            detour_turn: bool = False, turn_within: float | None = None) -> Episode | None:
     """One expert episode with labels, or None when the expert fails within the step budget.
     With `detour_rate` > 0 some free-space steps are detours (`palm.sim.expert.Detours`): the arm is
     driven off the expert's path while the recorded action stays the expert's way back; `driver`
     (a `palm.data.policy_driver.PolicyDriver`) drives the detours instead of sideways moves, and
     `detour_turn` turns the tool during the sideways ones. `nearest_yaw`: the expert turns to the
-    grasp yaw (modulo pi) nearest the tool's (`palm.sim.expert.ScriptedExpert`)."""
+    grasp yaw (modulo pi) nearest the tool's, and with `turn_within` (metres) only once that close to the point
+    above the fruit (`palm.sim.expert.ScriptedExpert`)."""
     from palm.sim.expert import DETOUR_STEPS, Detours, ScriptedExpert
 
     obs, info = env.reset(seed=seed, options={"variant": variant})
-    expert = ScriptedExpert(env, seed, miss_rate, nearest_yaw)
+    expert = ScriptedExpert(env, seed, miss_rate, nearest_yaw, turn_within)
     span = DETOUR_STEPS if detour_max_steps is None else (DETOUR_STEPS[0], detour_max_steps + 1)
     detours = Detours(expert, detour_rate, driver, span, detour_turn)
     if driver is not None:
@@ -225,7 +226,8 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
     seed = _JOB["seed"] + slot
     variant = pick_variant(_JOB["variant"], seed)
     ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"], _JOB["miss_rate"],
-                 _JOB["detour_rate"], _DRIVER, _JOB["detour_max_steps"], _JOB["nearest_yaw"], _JOB["detour_turn"])
+                 _JOB["detour_rate"], _DRIVER, _JOB["detour_max_steps"], _JOB["nearest_yaw"], _JOB["detour_turn"],
+                 _JOB["turn_within"])
     if ep is None:
         return slot, None, _ENV.step_count, time.perf_counter() - t0
     entry = write_episode(_JOB["out"], ep, slot, _JOB["compression"])
@@ -237,7 +239,8 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
 def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, variant: str = "paper", image_size: int = 128,
             max_steps: int = 400, compression: str = "gzip", store_tracks: bool = True, max_rounds: int = 4,
             progress_bar: bool = True, miss_rate: float = 0.0, detour_rate: float = 0.0, detour_policy: str | None = None,
-            detour_max_steps: int | None = None, nearest_yaw: bool = False, detour_turn: bool = False) -> dict[str, Any]:
+            detour_max_steps: int | None = None, nearest_yaw: bool = False, detour_turn: bool = False,
+            turn_within: float | None = None) -> dict[str, Any]:
     """Collect `episodes` successful expert episodes into `out`; returns the throughput summary."""
     from tqdm import tqdm
 
@@ -250,6 +253,8 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
         raise ValueError(f"--miss-rate: expected a probability in [0, 1], got {miss_rate}")
     if not 0.0 <= detour_rate <= 1.0:
         raise ValueError(f"--detour-rate: expected a probability in [0, 1], got {detour_rate}")
+    if turn_within is not None and not turn_within > 0:
+        raise ValueError(f"--turn-within: expected a distance > 0 in metres, got {turn_within}")
     from palm.sim.expert import DETOUR_STEPS
 
     detour_max_steps = DETOUR_STEPS[1] - 1 if detour_max_steps is None else int(detour_max_steps)
@@ -270,7 +275,8 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
            "compression": compression, "store_tracks": store_tracks, "label_params": asdict(params),
            "miss_rate": miss_rate, "detour_rate": detour_rate,
            "detour_policy": str(detour_policy) if detour_policy else None, "detour_max_steps": detour_max_steps,
-           "nearest_yaw": bool(nearest_yaw), "detour_turn": bool(detour_turn)}
+           "nearest_yaw": bool(nearest_yaw), "detour_turn": bool(detour_turn),
+           "turn_within": None if turn_within is None else float(turn_within)}
     entries: list[dict[str, Any]] = []
     failed: list[int] = []
     steps = 0
@@ -322,7 +328,8 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
                        "label_params": asdict(params), "progress_anchors": PROGRESS_ANCHORS, "miss_rate": miss_rate,
                        "detour_rate": detour_rate, "detour_policy": job["detour_policy"],
                        "detour_max_steps": detour_max_steps, "miss_progress": MISS_PROGRESS,
-                       "nearest_yaw": job["nearest_yaw"], "detour_turn": job["detour_turn"], **summary},
+                       "nearest_yaw": job["nearest_yaw"], "detour_turn": job["detour_turn"],
+                       "turn_within": job["turn_within"], **summary},
     }
     write_index(out, entries, meta)
     return summary
@@ -372,13 +379,16 @@ def _main(argv: list[str] | None) -> int:
                    help="the expert turns across an elongated fruit to the grasp yaw (modulo pi) nearest the tool's "
                    "current one, not to the one in [-pi/2, pi/2): the turn follows from the state, not from which "
                    "side of +-90 degrees the fruit lies")
+    p.add_argument("--turn-within", type=float, default=None, metavar="M",
+                   help="the expert holds the tool's yaw until it is within M metres (xy) of the point above the fruit, "
+                   "then turns there, where the wrist camera sees the fruit (default: it turns from the start)")
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar (logs)")
     a = p.parse_args(argv)
     try:
         s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression,
                     not a.no_tracks, progress_bar=not a.no_progress_bar, miss_rate=a.miss_rate,
                     detour_rate=a.detour_rate, detour_policy=a.detour_policy, detour_max_steps=a.detour_max_steps,
-                    nearest_yaw=a.nearest_yaw, detour_turn=a.detour_turn)
+                    nearest_yaw=a.nearest_yaw, detour_turn=a.detour_turn, turn_within=a.turn_within)
     except FileExistsError as exc:  # its message names the file and says what to do
         raise UsageError("--out", str(exc)[:400]) from None
     except ValueError as exc:

@@ -37,6 +37,8 @@ PROG = "python -m palm.model.probe"
 
 RIDGE_GRID = np.logspace(-4, 4, 33)  # ridge strength, relative to the mean kernel diagonal
 STATE_TOLERANCE = 1e-4  # |reset state - recorded first state|: the same layout
+ABOVE_RADIUS = 0.04  # metres (xy) from the pineapple: the tool is above it (palm-collect --turn-within's radius)
+ABOVE_HEIGHT = 0.1  # metres: the tool's height over the table while it hovers, before the descent
 
 
 # ------------------------------------------------------------------------------------------
@@ -58,6 +60,41 @@ def first_frame_pineapple_yaws(ds: EpisodeDataset, episodes: Sequence[int]) -> n
         return [[np.sin(2 * y), np.cos(2 * y)]]
 
     return first_frame_targets(ds, episodes, read)
+
+
+def pineapple_pose(env: FruitTableEnv) -> list[float]:
+    """x, y and grasp yaw of the pineapple (the first frame's, after `first_frame_targets`' reset)."""
+    from palm.sim.expert import capsule_grasp_yaw
+
+    pos, _ = env.body_pose("pineapple")
+    return [float(pos[0]), float(pos[1]), capsule_grasp_yaw(env.object_axis("pineapple"))]
+
+
+def above_pineapple_steps(ds: EpisodeDataset, episodes: Sequence[int], poses: np.ndarray) -> list[int]:
+    """Per episode, the first step of its first subtask (the pineapple pick) with the tool within
+    `ABOVE_RADIUS` (xy) of the pineapple's first-frame position and `ABOVE_HEIGHT` over the table: where the
+    wrist camera looks down at it, before the descent. poses (n, 3): `pineapple_pose` of each episode."""
+    steps = []
+    for e, (x, y, _) in zip(episodes, poses):
+        f = ds.episode(e)
+        first = f.stage == f.stage[0]
+        near = np.hypot(f.state[:, 0] - x, f.state[:, 1] - y) < ABOVE_RADIUS
+        hits = np.flatnonzero(first & near & (f.state[:, 2] > ABOVE_HEIGHT))
+        if len(hits) == 0:
+            raise ValueError(f"episode {e} ({f.path}): the tool never comes within {ABOVE_RADIUS} m above the pineapple "
+                             "in the first subtask; the turn target needs a pineapple pick first")
+        steps.append(int(hits[0]))
+    return steps
+
+
+def pineapple_turns(ds: EpisodeDataset, episodes: Sequence[int]) -> tuple[np.ndarray, list[int]]:
+    """Episode indices -> (the turn the tool still has to make, (n, 1, 2) as (sin 2d, cos 2d), d = grasp yaw -
+    tool yaw, modulo pi; the step each is read at, `above_pineapple_steps`)."""
+    poses = first_frame_targets(ds, episodes, pineapple_pose)  # (n, 3)
+    steps = above_pineapple_steps(ds, episodes, poses)
+    tool_yaw = np.array([ds.episode(e).state[t, 5] for e, t in zip(episodes, steps)])
+    d = poses[:, 2] - tool_yaw
+    return np.stack([np.sin(2 * d), np.cos(2 * d)], -1)[:, None], steps
 
 
 def first_frame_targets(ds: EpisodeDataset, episodes: Sequence[int], read) -> np.ndarray:
@@ -86,12 +123,13 @@ def first_frame_targets(ds: EpisodeDataset, episodes: Sequence[int], read) -> np
 # ------------------------------------------------------------------------------------------
 
 @torch.inference_mode()
-def first_frame_features(model, ds: EpisodeDataset, episodes: Sequence[int], batch: int = 32) -> dict[str, np.ndarray]:
-    """Episode indices -> feature rows: "encoder tokens" (n, C*(1+P)*Dv) and "frame tokens"
+def first_frame_features(model, ds: EpisodeDataset, episodes: Sequence[int], batch: int = 32,
+                         steps: Sequence[int] | None = None) -> dict[str, np.ndarray]:
+    """Episode indices -> feature rows of their first frames (or of `steps`, one per episode): "encoder tokens" (n, C*(1+P)*Dv) and "frame tokens"
     (n, C*(L+1)*D) of all views, and the same of each view alone ("encoder tokens, base", ...).
 
-    A conditioned resampler (`resampler.conditioned`) reads the frame as the server does: with the
-    first step's subtask instruction and state."""
+    A conditioned resampler (`resampler.conditioned`) reads the frame as the server does: with that
+    step's subtask instruction and state."""
     cams = model.cfg.cameras
     text = load_text_encoder(model.cfg) if model.cfg.resampler.conditioned else None
     parts: dict[str, list[np.ndarray]] = {}
@@ -102,15 +140,17 @@ def first_frame_features(model, ds: EpisodeDataset, episodes: Sequence[int], bat
             for j, c in enumerate(cams):
                 parts.setdefault(f"{name}, {c}", []).append(per_view[:, j].flatten(1).float().numpy())
 
+    steps = [0] * len(episodes) if steps is None else list(steps)
     for lo in range(0, len(episodes), batch):
-        imgs = np.stack([np.stack([ds.episode(e).images(c, [0])[0] for c in cams]) for e in episodes[lo : lo + batch]])  # (b, C, H, W, 3)
+        rows = list(zip(episodes[lo : lo + batch], steps[lo : lo + batch]))
+        imgs = np.stack([np.stack([ds.episode(e).images(c, [t])[0] for c in cams]) for e, t in rows])  # (b, C, H, W, 3)
         feats = model.vision_features(torch.from_numpy(imgs))  # (b, C, 1 + P, Dv)
         add("encoder tokens", feats)
         cond = None
         if text is not None:
-            eps = [ds.episode(e) for e in episodes[lo : lo + batch]]
-            text_tok = model.text_token(torch.stack([text.embed(f.subtask_instruction(0)) for f in eps]))  # (b, D)
-            state_tok = model.state_token(torch.from_numpy(np.stack([f.state[0] for f in eps]).astype(np.float32)))
+            eps = [(ds.episode(e), t) for e, t in rows]
+            text_tok = model.text_token(torch.stack([text.embed(f.subtask_instruction(t)) for f, t in eps]))  # (b, D)
+            state_tok = model.state_token(torch.from_numpy(np.stack([f.state[t] for f, t in eps]).astype(np.float32)))
             cond = model.step_condition(text_tok, state_tok)  # (b, D)
         add("frame tokens", model.frame_tokens(feats, cond).unflatten(1, (len(cams), -1)))  # (b, C, L+1, D)
     return {k: np.concatenate(v) for k, v in parts.items()}
@@ -186,8 +226,10 @@ def probe_cli(argv: list[str] | None = None) -> None:
     p.add_argument("--fit", type=at_least(2), nargs="+", default=[160, 800], help="numbers of fitting layouts (the first N episodes)")
     p.add_argument("--held-out", type=at_least(2), default=200, help="held-out layouts: the dataset's last episodes")
     p.add_argument("--target", choices=sorted(TARGETS), default="layout",
-                   help="what to read from the tokens: layout (the 3 fruits' xy) or pineapple-yaw (the capsule's axis "
-                   "modulo pi as sin 2y, cos 2y: what the grasp must turn to). Default layout")
+                   help="what to read from the tokens: layout (the 3 fruits' xy), pineapple-yaw (the capsule's axis "
+                   "modulo pi as sin 2y, cos 2y: what the grasp must turn to) or pineapple-turn (the turn the tool "
+                   "still has to make, read at the first frame above the pineapple: data collected with palm-collect "
+                   "--turn-within, where the tool arrives there unturned). Default layout")
     args = p.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -207,11 +249,13 @@ def probe_cli(argv: list[str] | None = None) -> None:
         targets = TARGETS[args.target][0](ds, episodes)
     except ValueError as e:
         raise UsageError("--data", str(e)) from None
+    targets, steps = targets if isinstance(targets, tuple) else (targets, None)
     t1 = time.perf_counter()
-    features = first_frame_features(model, ds, episodes)
+    features = first_frame_features(model, ds, episodes, steps=steps)
     t2 = time.perf_counter()
     res = probe(features, targets, args.fit, args.held_out)
-    print(f"{args.target} probe: {args.ckpt} on {args.data}; ridge (LOO-chosen) from first-frame tokens to {TARGETS[args.target][1]};")
+    frames = "first-frame" if steps is None else "above-the-pineapple"
+    print(f"{args.target} probe: {args.ckpt} on {args.data}; ridge (LOO-chosen) from {frames} tokens to {TARGETS[args.target][1]};")
     print(f"R2 on {args.held_out} held-out layouts (train R2 in brackets); layouts {t1 - t0:.0f} s, features {t2 - t1:.0f} s, fits {time.perf_counter() - t2:.0f} s")
     print(f"{'features':<22} {'dim':>6} " + " ".join(f"{f'fit {n}':>16}" for n in args.fit))
     for name, rows in res.items():
@@ -219,9 +263,10 @@ def probe_cli(argv: list[str] | None = None) -> None:
         print(f"{name:<22} {next(iter(rows.values()))['dim']:>6} {cells}")
 
 
-TARGETS = {  # --target: (episode indices -> targets (n, k, 2), what the line says)
+TARGETS = {  # --target: (episode indices -> targets (n, k, 2) [, the step of each], what the line says)
     "layout": (first_frame_layouts, "the 3 fruits' xy"),
     "pineapple-yaw": (first_frame_pineapple_yaws, "the pineapple's axis (sin 2y, cos 2y)"),
+    "pineapple-turn": (pineapple_turns, "the turn left to the grasp yaw (sin 2d, cos 2d)"),
 }
 
 

@@ -43,13 +43,19 @@ def capsule_grasp_yaw(axis: np.ndarray) -> float:
 class ScriptedExpert:
     """expert = ScriptedExpert(env, seed); action = expert.act() after every env.reset / env.step."""
 
-    def __init__(self, env: FruitTableEnv, seed: int = 0, miss_rate: float = 0.0, nearest_yaw: bool = False):
+    def __init__(self, env: FruitTableEnv, seed: int = 0, miss_rate: float = 0.0, nearest_yaw: bool = False,
+                 turn_within: float | None = None):
         if not 0.0 <= miss_rate <= 1.0:
             raise ValueError(f"miss_rate: expected a probability in [0, 1], got {miss_rate}")
+        if turn_within is not None and not turn_within > 0:
+            raise ValueError(f"turn_within: expected a distance > 0 in metres (or None), got {turn_within}")
         self.env = env
         self.seed = seed
         self.miss_rate = float(miss_rate)
         self.nearest_yaw = bool(nearest_yaw)
+        # None: turn to the grasp yaw from the start of the approach; a distance: hold the yaw until the tool is
+        # that close (xy) to the point above the fruit, then turn there, where the wrist camera sees the fruit
+        self.turn_within = None if turn_within is None else float(turn_within)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -158,6 +164,8 @@ class ScriptedExpert:
         if self._phase == "approach":
             dpos, dist = self._move(np.array([*goal_xy, self.hover]))
             dyaw, yaw_err = self._yaw_delta(yaw_goal)
+            if self.turn_within is not None and np.linalg.norm(goal_xy - env.target_pos[:2]) > self.turn_within:
+                dyaw = 0.0  # not there yet: the descend gate below still waits for the turn
             if dist < REACHED and yaw_err < YAW_REACHED:
                 self._phase = "descend"
             return self._action(dpos, dyaw, False)

@@ -117,3 +117,42 @@ def test_cli_answers_a_missing_dataset_in_one_line(tmp_path, capsys):
     assert main(["--data", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("python -m palm.model.probe: --data: ") and "not a palm episode dataset" in err and "\n" not in err
+
+
+def test_the_turn_target_is_read_at_the_first_step_above_the_pineapple(tmp_path):
+    from palm.model.probe import pineapple_turns
+    from palm.sim import FruitTableEnv
+    from palm.sim.expert import capsule_grasp_yaw
+
+    env = FruitTableEnv(image_size=16, render_images=False)
+    env.reset(seed=3, options={"variant": "paper"})
+    start = env.state()
+    (x, y, _), _ = env.body_pose("pineapple")
+    grasp = capsule_grasp_yaw(env.object_axis("pineapple"))
+    ep = _sim_episode(start, 3, 32)
+    path = [start.copy() for _ in range(5)]  # the start; far; above at 15 cm, turned 0.3; above, turned on; lower
+    path[1][:3] = [x + 0.10, y, 0.15]
+    path[2][:3], path[2][5] = [x + 0.02, y - 0.01, 0.15], 0.3
+    path[3][:3], path[3][5] = [x, y, 0.15], grasp
+    path[4][:3] = [x, y, 0.05]
+    rng = np.random.default_rng(0)
+    ep.state = np.stack(path).astype(np.float32)
+    ep.images = {c: rng.integers(0, 256, (5, 32, 32, 3), dtype=np.uint8) for c in ("base", "wrist")}
+    ep.action, ep.stage = np.zeros((5, 7), np.float32), np.zeros(5, np.int64)
+    ep.progress = np.linspace(0, 1, 5).astype(np.float32)
+    never = _sim_episode(start, 3, 32)  # stays at the start: never above the pineapple
+    write_dataset(tmp_path / "ds", [ep, never])
+    ds = EpisodeDataset(tmp_path / "ds")
+    turns, steps = pineapple_turns(ds, [0])
+    assert steps == [2]
+    d = grasp - 0.3
+    assert np.allclose(turns[0, 0], [np.sin(2 * d), np.cos(2 * d)], atol=1e-6)
+    with pytest.raises(ValueError, match="never comes within"):
+        pineapple_turns(ds, [1])
+
+    model = PALM(micro_config(), with_heads=False).eval()
+    feats = first_frame_features(model, ds, [0, 0], steps=[0, 2])
+    with torch.inference_mode():
+        img = torch.from_numpy(np.stack([ds.episode(0).images(c, [2])[0] for c in model.cfg.cameras]))[None]
+        assert np.allclose(feats["encoder tokens"][1], model.vision_features(img).flatten(1).numpy(), atol=1e-5)
+    assert not np.allclose(feats["encoder tokens"][0], feats["encoder tokens"][1])

@@ -210,3 +210,38 @@ def test_detour_rate_must_be_a_probability(env):
 
     with pytest.raises(ValueError, match="--detour-rate"):
         Detours(ScriptedExpert(env, 0), rate=2.0)
+
+
+def test_turn_within_holds_the_yaw_until_the_tool_is_above_the_fruit(env):
+    import numpy as np
+
+    from palm.sim import ScriptedExpert
+
+    radius = 0.04
+    turned_far = turned_near = 0
+    for seed in range(4):
+        env.reset(seed=seed, options={"variant": "paper"})
+        pos, _ = env.body_pose("pineapple")
+        env.set_object_pose("pineapple", pos, 1.0 + 0.3 * seed)  # across the start yaw: a turn of >= 0.4 rad
+        expert = ScriptedExpert(env, seed, nearest_yaw=True, turn_within=radius)
+        done, info, steps = False, {}, 0
+        while not done:
+            action = expert.act()
+            if env.subtask_index == 0 and expert.phase == "approach":
+                goal_xy = env.body_pose("pineapple")[0][:2] + expert._offset
+                far = np.linalg.norm(goal_xy - env.target_pos[:2]) > radius
+                if far:
+                    turned_far += action[5] != 0
+                else:
+                    turned_near += action[5] != 0
+            _, _, terminated, truncated, info = env.step(action)
+            done, steps = terminated or truncated, steps + 1
+        assert info["success"], seed
+    assert turned_far == 0 and turned_near >= 4 * 2  # every turn is made above the fruit, none on the way
+
+
+def test_turn_within_must_be_a_positive_distance(env):
+    from palm.sim import ScriptedExpert
+
+    with pytest.raises(ValueError, match="turn_within"):
+        ScriptedExpert(env, 0, turn_within=0.0)

@@ -1,0 +1,17 @@
+# Stage 8 of the keypoint-CNN recipe (tried 2026-12-24): stage 6 (training/fruit-tiny-cnn-history2-800, the shipped
+# v4's weights) trained 400 more steps at lr 1e-4, like stage 7, on stage 4's data plus 600 episodes in which the
+# expert turns to the pineapple's grasp yaw only once it is above it, where the wrist camera sees the fruit
+# (palm-collect --turn-within 0.04 --nearest-yaw, with turning detours). Stage 7's data turn at the start of the
+# approach, from a pineapple a few pixels long in the base view; v4 barely turns and fails its first pick where the
+# pineapple lies across the start yaw. The same budget as stage 7, so the two differ only in these data.
+# Data (from the repository root):
+#   MUJOCO_GL=egl palm-collect --episodes 600 --workers 2 --seed 50000 --out data/fruit-turn-within600 \
+#       --nearest-yaw --turn-within 0.04 --detour-rate 0.1 --detour-turn
+#   python -m palm.data.merge --out data/fruit-turn-mixed data/fruit-turn-within600 data/fruit-dagger200-no-progress \
+#       data/fruit-detour300 data/fruit-recovery300 data/fruit1000
+#   palm-train policy --config configs/fruit-tiny-cnn-turn-within.yaml
+extends: fruit-tiny-cnn-history2-800.yaml
+data: data/fruit-turn-mixed
+out: runs/fruit-tiny-cnn-turn-within
+init_from: training/fruit-tiny-cnn-history2-800
+seed: 2  # stage 7's: the same draws, other data
