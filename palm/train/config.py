@@ -56,6 +56,7 @@ class TrainConfig(BaseModel):
     switch_lag_progress: LagProgress = Field("complete", description="the progress target of a switch-lag window's steps past the switch: complete (1: the previous subtask is done, so the model says so until the server switches) or unsupervised (no progress target there: the windows teach the actions only; the shipped recipe's stage 6 with complete called subtasks done early)")
     ema_decay: float = Field(0.0, ge=0, lt=1, description="serve an exponential moving average of the weights (0: off): out/ckpt, out/best, validation and the closed loop use the average, whose decay warms up as 1 - (1 + step) ** -ema_power up to this value (0.995: about the last 200 steps)")
     ema_power: PositiveFloat = Field(0.75, description="warm-up exponent of the average's decay (Diffusion Policy's 0.75)")
+    turn_repeat: PositiveInt = Field(1, description="windows whose expert chunk turns the tool (a yaw step over palm.train.trainer.TURN_STEP, 0.15 rad) are drawn this many times per epoch (1: as often as any other)")
     heads_every: PositiveInt = Field(1, description="the expensive Local and Dynamic heads take part every N-th step (Global, Spatial, actions, progress and stage every step)")
     val_episodes: int = Field(0, ge=0, description="episodes held out (the dataset's last ones) for the open-loop validation figures")
     val_every: int = Field(0, ge=0, description="steps between open-loop validations on the held-out episodes (0: never); the best is kept in out/best")

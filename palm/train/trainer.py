@@ -46,6 +46,7 @@ from palm.train.config import TrainConfig, deep_merge, resolve_bf16
 from palm.train.frame_store import build_frame_store, episode_offsets, open_frame_store, read_rows
 from palm.train.image_cache import ImageCache
 from palm.train.weight_average import WeightAverage
+from palm_client.contract import ACTION_NAMES
 
 STATE_FILE = "train_state.pt"
 BEST_DIR = "best"
@@ -110,6 +111,7 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     return new
 
 
+TURN_STEP = 0.15  # radians of yaw in one action step: the expert is turning the tool, beyond its per-subtask yaw noise (turn_repeat)
 START_STEPS = 12  # validation's reach_cos_start: windows of an episode's first steps (the first reach)
 
 
@@ -118,6 +120,19 @@ def reach_cosine(actions: torch.Tensor, expert: torch.Tensor) -> float:
     motion, expert_motion = actions[..., :2].sum(1), expert[..., :2].sum(1)  # (b, 2)
     moving = expert_motion.norm(dim=-1) > 1e-3
     return float(F.cosine_similarity(motion[moving], expert_motion[moving], dim=-1).mean()) if moving.any() else float("nan")
+
+
+def turning_rows(arrays: TrainingArrays, rows: np.ndarray, chunk: int) -> np.ndarray:
+    """rows (n,) dataset rows -> (n,) bool: the expert's action chunk from the row (within its episode) turns the
+    tool, some |dyaw| step above TURN_STEP."""
+    episode, step = arrays.locate(rows)
+    end = arrays.offsets[episode + 1]  # (n,) first row of the next episode
+    yaw = np.abs(arrays.step_arrays["action"][:, ACTION_NAMES.index("dyaw")])  # (N,)
+    turning = np.zeros(len(rows), bool)
+    for k in range(chunk):
+        inside = rows + k < end
+        turning[inside] |= yaw[(rows + k)[inside]] > TURN_STEP
+    return turning
 
 
 class BatchPlan(torch.utils.data.Sampler):
@@ -263,6 +278,11 @@ class Trainer:
         first_val = int(self.arrays.offsets[len(self.ds) - cfg.val_episodes])
         # episodes are contiguous rows: the last ones are held out; a deliberate miss is not imitated
         self.train_rows = np.setdiff1d(np.arange(first_val), self._miss_rows(len(self.ds) - cfg.val_episodes))
+        if cfg.turn_repeat > 1:  # the rare turning windows drawn more often: the rows repeated in every epoch's permutation
+            turns = self.train_rows[turning_rows(self.arrays, self.train_rows, self.mcfg.chunk)]
+            if self.rank == 0:
+                print(f"turning windows: {len(turns)} of {len(self.train_rows)} drawn {cfg.turn_repeat}x as often")
+            self.train_rows = np.concatenate([self.train_rows, np.tile(turns, cfg.turn_repeat - 1)])
         self.val_rows = np.arange(first_val, len(self.arrays))
         # the held-out windows of the episodes' first steps (validation's reach_cos_start)
         self.val_start_rows = self.val_rows[self.arrays.locate(self.val_rows)[1] < START_STEPS][: cfg.val_windows]

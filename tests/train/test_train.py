@@ -481,3 +481,22 @@ def test_the_checkpoints_carried_in_training_load_and_answer(name):
     policy = PALMPolicy.from_checkpoint(ckpt)
     answer = policy.step(policy.new_episode("pick up the pineapple", seed=0), *random_obs(policy.cfg, np.random.default_rng(0)))
     assert answer.actions.shape == (policy.cfg.chunk, policy.cfg.action_dim) and np.isfinite(answer.actions).all()
+
+
+def test_turn_repeat_draws_the_windows_where_the_expert_turns_more_often(expert_dataset, tmp_path):
+    from palm.train.trainer import TURN_STEP, turning_rows
+
+    plain = Trainer(_config(expert_dataset, tmp_path / "plain", steps=1))
+    a = plain.arrays
+    turning = turning_rows(a, plain.train_rows, plain.mcfg.chunk)
+    yaw = np.abs(a.step_arrays["action"][:, 5])
+    for row, turns in zip(plain.train_rows, turning):  # some step of the row's chunk, inside its episode, turns
+        episode, _ = a.locate(np.array([row]))
+        chunk = np.arange(row, min(row + plain.mcfg.chunk, a.offsets[episode[0] + 1]))
+        assert turns == bool((yaw[chunk] > TURN_STEP).any())
+    assert 0 < turning.sum() < len(turning)  # real demonstrations: the pineapple's turns, and straight moves
+    tr = Trainer(_config(expert_dataset, tmp_path / "repeat", steps=1, turn_repeat=3))
+    rows, counts = np.unique(tr.train_rows, return_counts=True)
+    assert np.array_equal(rows, plain.train_rows)
+    assert np.array_equal(counts, np.where(turning, 3, 1))
+    assert np.isfinite(tr.fit()[0]["total"])
