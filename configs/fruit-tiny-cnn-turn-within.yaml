@@ -4,6 +4,13 @@
 # (palm-collect --turn-within 0.04 --nearest-yaw, with turning detours). Stage 7's data turn at the start of the
 # approach, from a pineapple a few pixels long in the base view; v4 barely turns and fails its first pick where the
 # pineapple lies across the start yaw. The same budget as stage 7, so the two differ only in these data.
+# Measured (2026-12-24, AMD EPYC AVX2, fp32, 2 threads, 400 steps x 256 in 35 min with its caches): held out at step
+# 400 reach_cos 0.879, reach_cos_start 0.883, reach_cos_first 0.880. Closed loop, exported as v4 (python -m
+# palm.checkpoint runs/fruit-tiny-cnn-turn-within/ckpt runs/fruit-tiny-cnn-turn-within/export --noise-scale 0.5
+# --progress-threshold 0.8 --progress-confirm-acts 1; palm-eval --ckpt runs/fruit-tiny-cnn-turn-within/export
+# --episodes 100 --workers 2 --seed 0, then --seed 100): 2.06 and 1.89 (docs/results/fruit-tiny-cnn-turn-within{,-seeds100-199}),
+# over the 200 seeds 1.98 against v4's 2.11 (-0.13, SE 0.17): not shipped, weights not committed. Its chunks still do
+# not turn where the expert turns above the pineapple (scripts/open_loop_turns.py: sign agrees 0.53).
 # Data (from the repository root):
 #   MUJOCO_GL=egl palm-collect --episodes 600 --workers 2 --seed 50000 --out data/fruit-turn-within600 \
 #       --nearest-yaw --turn-within 0.04 --detour-rate 0.1 --detour-turn
