@@ -1,26 +1,15 @@
 """scripts/first_pick_by_yaw.py: the yaw it splits by is the expert's, and the split counts episodes."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "first_pick_by_yaw.py"
 
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("first_pick_by_yaw", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_the_yaw_is_the_one_the_expert_turns_to():
+def test_the_yaw_is_the_one_the_expert_turns_to(load_script):
     from palm.sim.env import FruitTableEnv
     from palm.sim.expert import ScriptedExpert
 
-    script = load_script()
+    script = load_script("first_pick_by_yaw")
     env = FruitTableEnv(render_images=False)
     for seed in range(4):
         yaw = script.grasp_yaw(env, seed)
@@ -30,8 +19,8 @@ def test_the_yaw_is_the_one_the_expert_turns_to():
     env.close()
 
 
-def test_split_counts_first_picks_either_side_of_the_band():
-    script = load_script()
+def test_split_counts_first_picks_either_side_of_the_band(load_script):
+    script = load_script("first_pick_by_yaw")
     rows = [(1.5, False), (1.4, True), (0.3, True), (0.1, True), (0.5, False)]  # (|yaw|, first pick completed)
     assert script.split(rows, 0.3) == (
         "first pick 1/2 (0.50) within 0.3 rad of the flip, 2/3 (0.67) elsewhere: difference +0.17 (SE 0.45)"
@@ -39,10 +28,10 @@ def test_split_counts_first_picks_either_side_of_the_band():
     assert script.split(rows[2:], 0.3) == "3 episodes: none on one side of the split"
 
 
-def test_main_reads_results_folders(tmp_path, monkeypatch, capsys):
+def test_main_reads_results_folders(tmp_path, monkeypatch, capsys, load_script):
     from palm.sim.env import FruitTableEnv
 
-    script = load_script()
+    script = load_script("first_pick_by_yaw")
     episodes = [{"seed": s, "completed": c} for s, c in [(0, 0), (1, 2), (2, 1), (3, 6)]]
     for name in ("a", "b"):
         (tmp_path / name).mkdir()

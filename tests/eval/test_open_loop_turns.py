@@ -1,23 +1,11 @@
 """scripts/open_loop_turns.py: the shipped policy served on a recorded episode, its chunk yaws against the expert's."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "open_loop_turns.py"
 
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("open_loop_turns", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_agreement_figures_on_hand_made_chunks():
-    script = load_script()
+def test_agreement_figures_on_hand_made_chunks(load_script):
+    script = load_script("open_loop_turns")
     rows = np.array([[0, 0.3, 0.5], [0, -0.1, -0.6], [0, 0.2, -0.4], [0, 0.05, 0.0], [0, -0.15, 0.1]])
     f = script.turn_agreement(rows, min_turn=0.3)
     assert f["acts"] == 5 and f["turning"] == 3
@@ -27,12 +15,12 @@ def test_agreement_figures_on_hand_made_chunks():
     assert f["policy_turn_when_still"] == pytest.approx(0.1)
 
 
-def test_the_shipped_policy_is_served_on_the_recorded_episode_every_stride(tmp_path):
+def test_the_shipped_policy_is_served_on_the_recorded_episode_every_stride(tmp_path, load_script):
     from palm.data.collect import main as collect
     from palm.data.format import EpisodeDataset
     from palm.policy import PALMPolicy
 
-    script = load_script()
+    script = load_script("open_loop_turns")
     out = tmp_path / "turns"
     assert (
         collect(
