@@ -7,8 +7,10 @@ For the first frame of each episode it takes (1) the frozen encoder's tokens (CL
 flattened) and (2) the checkpoint's frame tokens (`PALM.frame_tokens`: resampler latents and CLS
 projected to the backbone width, what the backbone sees), of both views and of each view alone,
 and fits a ridge regression from each to the xy of the three fruits (6 targets, metres; with
-`--target pineapple-yaw`, to the pineapple's axis modulo pi as sin 2y, cos 2y). Fitting uses the first N episodes (N
-layouts: each episode is one seed); the score is R2 (mean over the 6 targets) on the last
+`--target pineapple-yaw`, to the pineapple's axis modulo pi as sin 2y, cos 2y; with `--target
+pineapple-turn`, from the first frame above the pineapple instead, to the turn the tool still has to
+make there). Fitting uses the first N episodes (N layouts: each episode is one seed); the score is
+R2 (mean over the targets) on the last
 `--held-out` episodes, which no fit saw. The ridge strength is chosen per fit by leave-one-out
 error on the fitting layouts only.
 
@@ -37,7 +39,7 @@ PROG = "python -m palm.model.probe"
 
 RIDGE_GRID = np.logspace(-4, 4, 33)  # ridge strength, relative to the mean kernel diagonal
 STATE_TOLERANCE = 1e-4  # |reset state - recorded first state|: the same layout
-ABOVE_RADIUS = 0.04  # metres (xy) from the pineapple: the tool is above it (palm-collect --turn-within's radius)
+ABOVE_RADIUS = 0.04  # metres (xy) from the pineapple: the tool is above it (the recipe's palm-collect --turn-within 0.04)
 ABOVE_HEIGHT = 0.1  # metres: the tool's height over the table while it hovers, before the descent
 
 

@@ -1,0 +1,13 @@
+# Stage 8c (tried 2026-12-24): stage 8b (configs/fruit-tiny-cnn-turn-within-repeat.yaml) with a milder repeat. Stage 8b
+# (turning windows drawn 8x) learned to turn above the pineapple and picked it across the start yaw (19/24 first picks
+# near the yaw flip) but turned where it need not and lost the other first picks (33/76). The same 200 steps from
+# stage 8 with those windows drawn 3x. (It extends stage 8, not 8b: a chain of extends stops at 8 files.)
+#   palm-train policy --config configs/fruit-tiny-cnn-turn-within-repeat3.yaml   (after stage 8, same data)
+extends: fruit-tiny-cnn-turn-within.yaml
+out: runs/fruit-tiny-cnn-turn-within-repeat3
+init_from: runs/fruit-tiny-cnn-turn-within/ckpt
+turn_repeat: 3
+steps: 200
+warmup_steps: 10
+val_every: 100
+seed: 3
