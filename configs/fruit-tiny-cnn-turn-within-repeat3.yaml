@@ -7,7 +7,8 @@
 # reach_cos_start 0.903, reach_cos_first 0.860; open loop (scripts/open_loop_turns.py) sign 0.60, correlation 0.28.
 # Closed loop (exported as v4; palm-eval ... --seed 0): 2.26 against v4's 1.96 (+0.30, SE 0.26),
 # docs/results/fruit-tiny-cnn-turn-within-repeat3; first picks near the yaw flip 21/24, elsewhere 47/76.
-# Seeds 100-199 not yet measured. Weights with their heads in training/fruit-tiny-cnn-turn-within-repeat3.
+# Seeds 100-199: 2.55 against 2.25; over the 200 seeds 2.41 against 2.11 (+0.30, SE 0.18).
+#Weights with their heads in training/fruit-tiny-cnn-turn-within-repeat3.
 extends: fruit-tiny-cnn-turn-within.yaml
 out: runs/fruit-tiny-cnn-turn-within-repeat3
 init_from: runs/fruit-tiny-cnn-turn-within/ckpt
