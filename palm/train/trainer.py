@@ -125,7 +125,7 @@ def reach_cosine(actions: torch.Tensor, expert: torch.Tensor) -> float:
 def turning_rows(arrays: TrainingArrays, rows: np.ndarray, chunk: int) -> np.ndarray:
     """rows (n,) dataset rows -> (n,) bool: the expert's action chunk from the row (within its episode) turns the
     tool, some |dyaw| step above TURN_STEP."""
-    episode, step = arrays.locate(rows)
+    episode, _ = arrays.locate(rows)
     end = arrays.offsets[episode + 1]  # (n,) first row of the next episode
     yaw = np.abs(arrays.step_arrays["action"][:, ACTION_NAMES.index("dyaw")])  # (N,)
     turning = np.zeros(len(rows), bool)
@@ -278,7 +278,7 @@ class Trainer:
         first_val = int(self.arrays.offsets[len(self.ds) - cfg.val_episodes])
         # episodes are contiguous rows: the last ones are held out; a deliberate miss is not imitated
         self.train_rows = np.setdiff1d(np.arange(first_val), self._miss_rows(len(self.ds) - cfg.val_episodes))
-        if cfg.turn_repeat > 1:  # the rare turning windows drawn more often: the rows repeated in every epoch's permutation
+        if cfg.turn_repeat > 1:  # the turning windows drawn more often: their rows repeated in every epoch's permutation
             turns = self.train_rows[turning_rows(self.arrays, self.train_rows, self.mcfg.chunk)]
             if self.rank == 0:
                 print(f"turning windows: {len(turns)} of {len(self.train_rows)} drawn {cfg.turn_repeat}x as often")
