@@ -85,7 +85,7 @@ def set_dotted(tree: dict, key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-MAX_EXTENDS = 8  # the longest chain of `extends:` a config file may have
+MAX_EXTENDS = 16  # the longest chain of `extends:` a config file may have (the recipe stages are up to 9 deep)
 
 
 def deep_merge(base: dict, over: dict) -> dict:
