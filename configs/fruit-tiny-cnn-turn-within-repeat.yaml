@@ -1,4 +1,4 @@
-# Stage 8b (tried 2026-12-24): stage 8 (configs/fruit-tiny-cnn-turn-within.yaml) trained 200 more steps with the windows
+# Stage 8b (tried 2026-12-24, not kept): stage 7 (configs/fruit-tiny-cnn-turn-within.yaml, then called stage 8) trained 200 more steps with the windows
 # in which the expert turns the tool drawn 8x as often (turn_repeat). Stage 8's policy predicts almost no turn where
 # the expert turns, even on its own training episodes (the yaw of its action chunk agrees in sign with the expert's
 # 52% of the time above the pineapple: chance), though its wrist-view frame tokens read the turn left at R2 0.84.

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The keypoint-CNN recipe of the shipped checkpoint, every step in order: the demonstrations, the
-# six training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
+# eight training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
 # serving export. With --no-progress it trains the "PALM (no progress)" ablation instead: the same
 # data, stages, steps, batch and seeds in its own chain (configs/*-no-progress.yaml), no progress
 # target and the whole-task instruction; its DAgger episodes (seeds 40000 on, as the recipe's) are
@@ -9,14 +9,15 @@
 # Run from the repository root. Safe to stop and re-run: a dataset with its dataset.json
 # (collected or merged) is kept, and palm-train resumes a stage from its last
 # checkpoint (a finished stage only reloads its caches). On this project's 2-core CPU the data take
-# about 1.5 h and the stages about 5 h (README, "The shipped checkpoint"). --from-stage N goes on
+# about 1.9 h and the stages about 6 h (README, "The shipped checkpoint"). --from-stage N goes on
 # after a stage whose weights are committed in training/ (a fresh machine keeps only git): stages
 # before N are not trained, and a skipped stage's run (best and ckpt) is copied from its committed
 # copy training/fruit-tiny-cnn<stage> when the run is not there; the data are collected as always.
 #
-#   scripts/cnn_recipe.sh                 # data, then the six stages, then the export to runs/fruit-tiny-cnn-history2-800/export
+#   scripts/cnn_recipe.sh                 # data, then the eight stages, then the export to runs/fruit-tiny-cnn-turn-within-repeat3/export
 #   scripts/cnn_recipe.sh --no-progress   # the ablation (the expert data are shared with the first form)
 #   scripts/cnn_recipe.sh --no-progress --from-stage 5   # the ablation from its committed stage 4
+#   scripts/cnn_recipe.sh --from-stage 7  # stages 7 and 8 from the committed stage 6 (how v5 was made)
 #   scripts/cnn_recipe.sh --dry-run       # print the commands only
 set -euo pipefail
 
@@ -31,11 +32,11 @@ while [ $# -gt 0 ]; do
       from_stage=${2:-}
       shift
       case "$from_stage" in
-        [1-6]) ;;
-        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-6, got '$from_stage'" >&2; exit 2 ;;
+        [1-8]) ;;
+        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-8, got '$from_stage'" >&2; exit 2 ;;
       esac
       ;;
-    -h | --help) sed -n '2,22p' "$0"; exit 0 ;;
+    -h | --help) sed -n '2,23p' "$0"; exit 0 ;;
     *) echo "cnn_recipe.sh: unknown argument '$1' (expected --no-progress, --from-stage N, --dry-run)" >&2; exit 2 ;;
   esac
   shift
@@ -96,6 +97,16 @@ merge "data/fruit-dagger-mixed$ablation" "data/fruit-dagger200$ablation" data/fr
 stage -dagger
 stage -history2  # a window of two observations, 3 steps apart
 stage -history2-800
+# stages 7 and 8: demonstrations that turn to the pineapple's grasp yaw only once above it, where the wrist camera
+# sees it (README, "Where the first pick fails"), then the same windows with the turning ones drawn 3x. One mixture
+# serves both chains (the first to get here merges it); on 2026-12-24 it held the ablation's DAgger200, as the
+# mixture under stages 5 and 6 did. The 600 were collected with palm-collect's defaults (the paper layout, gzip).
+collect data/fruit-turn-within600 --episodes 600 --workers 2 --seed 50000 --nearest-yaw --turn-within 0.04 \
+  --detour-rate 0.1 --detour-turn --variant paper --compression gzip
+merge data/fruit-turn-mixed data/fruit-turn-within600 "data/fruit-dagger200$ablation" data/fruit-detour300 \
+  data/fruit-recovery300 data/fruit1000
+stage -turn-within
+stage -turn-within-repeat3  # turn_repeat: 3
 # the serving export carries what it is served with: sampling noise 0.5 (README, "Sampling noise 0.5 places more
 # fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act
 # (README, "The switch rule was the wall after the pick")

@@ -1,6 +1,7 @@
 """Paired comparison of two palm-eval runs on the same seeds: `python -m palm.eval.compare A B`.
 
-Each argument is a palm-eval output folder or its results.json. For every condition both runs
+Each argument is a palm-eval output folder or its results.json, or several of them joined by commas
+(`A1,A2`: runs over other seeds, such as 0-99 and 100-199, pooled into one). For every condition both runs
 have, the seeds both ran are paired: per seed, subtasks completed in B minus in A. The mean of
 those differences is B's Avg. Len. minus A's on the shared seeds, and its standard error is the
 differences' standard deviation over sqrt(n), far smaller than two unpaired errors when the
@@ -26,6 +27,27 @@ def load_results(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise FileNotFoundError(f"{path}: expected a palm-eval output folder or its {RESULTS_FILE}")
     return json.loads(p.read_text())
+
+
+def load_pooled(paths: str) -> dict[str, Any]:
+    """Several palm-eval runs (comma-separated folders or results.json) as one: each condition's
+    episodes of all of them. A seed that two of them ran in the same condition is refused."""
+    runs = [load_results(p) for p in paths.split(",") if p]
+    if not runs:
+        raise ValueError(f"{paths!r}: expected one or more palm-eval output folders, joined by commas")
+    pooled: dict[str, Any] = {"conditions": {}}
+    for path, run in zip(paths.split(","), runs):
+        for cond, summary in run["conditions"].items():
+            episodes = pooled["conditions"].setdefault(cond, {"episodes_detail": []})["episodes_detail"]
+            seen = {int(ep["seed"]) for ep in episodes}
+            twice = sorted(seen & {int(ep["seed"]) for ep in summary["episodes_detail"]})
+            if twice:
+                raise ValueError(
+                    f"{path}: seeds {twice[:5]} of condition {cond!r} are in an earlier run too: "
+                    "expected runs over other seeds"
+                )
+            episodes.extend(summary["episodes_detail"])
+    return pooled
 
 
 def completed_by_seed(results: dict[str, Any], condition: str) -> dict[int, int]:
@@ -63,11 +85,11 @@ def compare(a: dict[str, Any], b: dict[str, Any]) -> dict[str, dict[str, float]]
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m palm.eval.compare", description=__doc__.split("\n\n")[0])
-    ap.add_argument("a", help="palm-eval output folder (or results.json): the baseline")
-    ap.add_argument("b", help="palm-eval output folder (or results.json): the one compared with it")
+    ap.add_argument("a", help="palm-eval folder (or results.json): the baseline; A1,A2 pools runs on other seeds")
+    ap.add_argument("b", help="palm-eval output folder (or results.json): the one compared with it; B1,B2 as for A")
     args = ap.parse_args(argv)
     try:
-        rows = compare(load_results(args.a), load_results(args.b))
+        rows = compare(load_pooled(args.a), load_pooled(args.b))
     except (OSError, ValueError, KeyError) as exc:
         ap.error(str(exc))
     print("| condition | seeds | A | B | B - A | SE | t | seeds B better / A better |")

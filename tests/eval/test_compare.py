@@ -41,3 +41,17 @@ def test_compare_names_what_it_expected(tmp_path, capsys):
     (tmp_path / "results.json").write_text(json.dumps(run))
     with pytest.raises(ValueError, match="no condition in common"):
         compare(load_results(tmp_path), load_results(RESULTS / "fruit-tiny"))
+
+
+def test_compare_pools_runs_over_other_seeds(tmp_path, capsys):
+    # the README's 200-seed figure for v5 against v4: 2.405 against 2.105 (printed 2.40, 2.10), paired +0.30, SE 0.18
+    v4, v5 = (
+        f"{RESULTS / name},{RESULTS / name}-seeds100-199"
+        for name in ("fruit-tiny-cnn-history2-800-shipped", "fruit-tiny-cnn-turn-within-repeat3")
+    )
+    assert main([v4, v5]) == 0
+    assert "| none | 200 | 2.10 | 2.40 | +0.30 | 0.18 | +1.7 | 91 / 70 |" in capsys.readouterr().out
+    twice = f"{RESULTS / 'fruit-tiny-cnn-history2-800-shipped'},{RESULTS / 'fruit-tiny-cnn-history2-800-shipped'}"
+    with pytest.raises(SystemExit):  # the same seeds twice are not other seeds
+        main([twice, v5])
+    assert "are in an earlier run too" in capsys.readouterr().err

@@ -371,13 +371,14 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     assert len(loaded) >= 8
     # each stage of the keypoint-CNN recipe starts from the one before it
     before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger", "lag-actions": "-dagger",
-              "history2": "-dagger", "history2-800": "-history2"}
+              "history2": "-dagger", "history2-800": "-history2", "turn-within": "-history2-800",
+              "turn-within-repeat": "-turn-within", "turn-within-repeat3": "-turn-within"}
     for stage, earlier in before.items():
         later = loaded[f"fruit-tiny-cnn-{stage}"]
         assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
         assert later.model["hidden_pose"] == [0, 1] and later.model["vision"]["kind"] == "cnn_keypoints"
-    # "PALM (no progress)": every stage of the shipped recipe (not dagger2, lag) again, in its own chain
-    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions"))]:
+    # "PALM (no progress)": every stage of the shipped recipe (not dagger2, lag, turn-within-repeat) again, in its own chain
+    for stage in ["", *(f"-{s}" for s in before if s not in ("dagger2", "lag", "lag-actions", "turn-within-repeat"))]:
         full, ablation = loaded[f"fruit-tiny-cnn{stage}"], loaded[f"fruit-tiny-cnn{stage}-no-progress"]
         assert ablation.instruction_mode == "task" and ablation.model["predict_progress"] is False
         assert ablation.out != full.out
@@ -413,14 +414,19 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    assert len(configs) == 6 and all((repo / c).is_file() for c in configs)
+    assert len(configs) == 8 and all((repo / c).is_file() for c in configs)
     assert all(c.endswith("-no-progress.yaml") == bool(flags) for c in configs)
     for earlier, later in zip(configs, configs[1:]):  # each stage trains from the one the script ran before it
         init = load_train_config(str(repo / later), []).init_from
         assert Path(init).parent == Path(load_train_config(str(repo / earlier), []).out)
     merged = [line.split("--out ")[1].split()[0] for line in lines if line.startswith("+ python -m palm.data.merge")]
-    # stage 4 trains on the DAgger mix, and so do stages 5 and 6 (the two-observation window)
-    assert [load_train_config(str(repo / c), []).data for c in configs[3:]] == [merged[-1]] * 3
+    # stage 4 trains on the DAgger mix, and so do stages 5 and 6 (the two-observation window); stages 7 and 8 on the
+    # mix with the turning demonstrations, which holds the same DAgger episodes
+    assert [load_train_config(str(repo / c), []).data for c in configs[3:6]] == [merged[-2]] * 3
+    assert [load_train_config(str(repo / c), []).data for c in configs[6:]] == [merged[-1]] * 2
+    turn_merge = next(line for line in lines if f"--out {merged[-1]} " in line)
+    assert f"data/fruit-dagger200{'-no-progress' if flags else ''} " in turn_merge
+    assert load_train_config(str(repo / configs[-1]), []).turn_repeat == 3
     driver = next(line for line in lines if "--detour-policy" in line).split("--detour-policy ")[1]
     assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
@@ -434,7 +440,8 @@ def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    assert configs == [f"configs/fruit-tiny-cnn-{stage}-no-progress.yaml" for stage in ("detours", "dagger", "history2", "history2-800")]
+    stages = ("detours", "dagger", "history2", "history2-800", "turn-within", "turn-within-repeat3")
+    assert configs == [f"configs/fruit-tiny-cnn-{stage}-no-progress.yaml" for stage in stages]
     copied = [line for line in lines if line.startswith("+ cp -r")]
     assert copied == [
         f"+ cp -r training/fruit-tiny-cnn-hidden-xy-no-progress runs/fruit-tiny-cnn-hidden-xy-no-progress/{kind}"
@@ -452,9 +459,9 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
     script = recipe("--no-progress", "--from-stage", "3")
     assert script.returncode == 2
     assert "training/fruit-tiny-cnn-hidden-xy-no-progress" in script.stderr and "palm-train" not in script.stdout
-    for bad in (["--from-stage", "7"], ["--from-stage"]):
+    for bad in (["--from-stage", "9"], ["--from-stage"]):
         script = recipe(*bad)
-        assert script.returncode == 2 and "--from-stage expects a stage number 1-6" in script.stderr, bad
+        assert script.returncode == 2 and "--from-stage expects a stage number 1-8" in script.stderr, bad
 
 
 @pytest.mark.parametrize(
