@@ -243,8 +243,9 @@ def main(argv: list[str] | None = None) -> None:
     rule = ap.add_argument_group("the subtask switch rule palm-serve applies by default (palm-serve's flags of the same "
                                  "names override it; default: the source's)")
     for name, field in SwitchConfig.model_fields.items():  # one flag per field, named as palm-serve's
-        rule.add_argument("--" + name.replace("_", "-"), dest=name, type=field.annotation, default=None,
-                          metavar="PHI" if field.annotation is float else "N", help=field.description)
+        kind = float if field.annotation is float else int  # done_confirm_acts is int | None
+        rule.add_argument("--" + name.replace("_", "-"), dest=name, type=kind, default=None,
+                          metavar="PHI" if kind is float else "N", help=field.description)
     args = ap.parse_args(argv)
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}[args.dtype]
     switch = {name: getattr(args, name) for name in SwitchConfig.model_fields if getattr(args, name) is not None}

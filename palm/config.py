@@ -209,7 +209,8 @@ MAX_MIN_SUBTASK_STEPS = 1000
 class SwitchConfig(_Strict):
     """The subtask switch rule palm-serve applies to this model's progress (palm_server/episodes.py
     SubtaskTracker): a subtask completes when the predicted progress is >= `progress_threshold` on
-    `progress_confirm_acts` consecutive Acts, after at least `min_subtask_steps` Acts in it. These are
+    `progress_confirm_acts` consecutive Acts, after at least `min_subtask_steps` Acts in it; the last
+    subtask, whose completion ends the episode, needs `done_confirm_acts` such Acts. These are
     serving defaults carried by the checkpoint, because the best rule depends on how the model's
     progress is calibrated (measured in closed loop: Avg. Len. against Switch Ahead); palm-serve's
     flags of the same names override them."""
@@ -217,6 +218,7 @@ class SwitchConfig(_Strict):
     progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask (the paper's 0.9)")
     progress_confirm_acts: int = Field(2, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi that complete a subtask")
     min_subtask_steps: int = Field(3, ge=1, le=MAX_MIN_SUBTASK_STEPS, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
+    done_confirm_acts: int | None = Field(None, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi that complete the last subtask, which ends the episode (default: progress_confirm_acts)")
 
 
 class PALMConfig(_Strict):

@@ -91,6 +91,9 @@ class ServerConfig(BaseModel):
                                           "subtask before it may advance (default: the checkpoint's switch.min_subtask_steps)")
     progress_confirm_acts: int | None = Field(None, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi "
                                               "that complete a subtask (default: the checkpoint's switch.progress_confirm_acts)")
+    done_confirm_acts: int | None = Field(None, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi "
+                                          "that complete the last subtask, which ends the episode (default: the checkpoint's "
+                                          "switch.done_confirm_acts, else --progress-confirm-acts)")
     # running as one replica of many
     replica_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_:-]{1,64}$", description="this replica's name, "
                                    "the prefix of the episode ids it makes (default: host name and port)")

@@ -86,6 +86,8 @@ class PolicyCore:
         self.state_max = np.asarray(self.spec.state_max or [np.inf] * self.spec.state_dim, np.float64)
         # the switch rule: palm-serve's flag where given, else the checkpoint's own (its config's `switch`)
         self.switch = {k: getattr(c, k) if getattr(c, k) is not None else v for k, v in self.spec.switch.items()}
+        if self.switch.get("done_confirm_acts") is None:  # not set for this model: the episode ends as any subtask does
+            self.switch["done_confirm_acts"] = c.done_confirm_acts or self.switch["progress_confirm_acts"]
         self.metadata = self._build_metadata()
 
     # ------------------------------------------------------------ lifecycle
@@ -168,6 +170,7 @@ class PolicyCore:
             "max_instruction_chars": int(c.max_instruction_chars), "min_subtask_steps": int(self.switch["min_subtask_steps"]),
             "state_min": [float(v) for v in self.state_min], "state_max": [float(v) for v in self.state_max],
             "history_stride": int(s.history_stride), "progress_confirm_acts": int(self.switch["progress_confirm_acts"]),
+            "done_confirm_acts": int(self.switch["done_confirm_acts"]),
             "replica_id": self.replica_id,
         }
 
@@ -208,7 +211,8 @@ class PolicyCore:
         except PolicyError as err:
             return _failed(err)
         tracker = SubtaskTracker(count, self.switch["progress_threshold"], self.switch["min_subtask_steps"], subtasks,
-                                 confirm_acts=self.switch["progress_confirm_acts"])
+                                 confirm_acts=self.switch["progress_confirm_acts"],
+                                 done_confirm_acts=self.switch["done_confirm_acts"])
         first = tracker.instruction(instruction)
         out: Future = Future()
 

@@ -48,7 +48,9 @@ class SubtaskTracker:
     subtask completes when p >= `threshold` on `confirm_acts` consecutive Acts and the episode has
     spent at least `min_steps` Acts in it (a minimum dwell, so a progress value carried over from
     the previous subtask cannot skip one; the confirmation, so one confident but wrong Act cannot
-    switch ahead). A non-finite p never counts. Completing subtask i makes i+1 active and, where
+    switch ahead). The last subtask needs `done_confirm_acts` such Acts (0: `confirm_acts`): its
+    completion ends the episode, and a client stops there, so one early high progress costs the
+    whole last subtask. A non-finite p never counts. Completing subtask i makes i+1 active and, where
     subtask instructions were given, switches the policy to instruction i+1. Completing the last
     one sets `episode_done`; `index` then equals `count` and the instruction is empty. Acts after
     that are still served (the policy keeps the last instruction) and keep `episode_done` set;
@@ -63,6 +65,7 @@ class SubtaskTracker:
     index: int = 0
     steps_in_subtask: int = 0
     acts_above: int = 0  # consecutive Acts of this subtask with p >= threshold
+    done_confirm_acts: int = 0  # the last subtask's confirm_acts (0: confirm_acts)
 
     @property
     def done(self) -> bool:
@@ -80,7 +83,9 @@ class SubtaskTracker:
         p = np.float32(progress[0])
         # compared in float32, the dtype of the progress: float32(0.9) < 0.9 in float64; NaN never completes
         self.acts_above = self.acts_above + 1 if np.isfinite(p) and p >= np.float32(self.threshold) else 0
-        if self.steps_in_subtask < self.min_steps or self.acts_above < self.confirm_acts:
+        last = self.index == self.count - 1
+        confirm = self.done_confirm_acts if last and self.done_confirm_acts else self.confirm_acts
+        if self.steps_in_subtask < self.min_steps or self.acts_above < confirm:
             return TrackerUpdate(False, False, None)
         self.index += 1
         self.steps_in_subtask = 0

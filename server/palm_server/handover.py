@@ -188,9 +188,12 @@ def _check_tracker(core: PolicyCore, t: dict) -> SubtaskTracker:
     confirm, above = int(t.get("confirm_acts", 1)), int(t.get("acts_above", 0))
     if confirm < 1 or above < 0:
         raise InvalidArgument(f"tracker.confirm_acts: expected >= 1 and acts_above >= 0, got {confirm} and {above}")
+    done_confirm = int(t.get("done_confirm_acts", 0))
+    if done_confirm < 0:
+        raise InvalidArgument(f"tracker.done_confirm_acts: expected >= 0 (0: as confirm_acts), got {done_confirm}")
     fields = {k: v for k, v in t.items() if k in _TRACKER_FIELDS}
-    fields.update(count=count, instructions=instructions, index=index, steps_in_subtask=dwell,
-                  threshold=threshold, min_steps=min_steps, confirm_acts=confirm, acts_above=above)
+    fields.update(count=count, instructions=instructions, index=index, steps_in_subtask=dwell, threshold=threshold,
+                  min_steps=min_steps, confirm_acts=confirm, acts_above=above, done_confirm_acts=done_confirm)
     return SubtaskTracker(**fields)
 
 

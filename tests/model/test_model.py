@@ -143,14 +143,17 @@ def test_checkpoint_export_flags_name_a_bad_switch_value(micro_cfg, tmp_path, ca
     from palm.checkpoint import main
 
     save_checkpoint(PALM(micro_cfg), tmp_path / "train", HashTextEncoder(micro_cfg.text.dim))
-    for flag, value in (("--progress-confirm-acts", "0"), ("--progress-threshold", "1.5"), ("--noise-scale", "2"), ("--sample-draws", "0")):
+    bad = (("--progress-confirm-acts", "0"), ("--done-confirm-acts", "0"), ("--progress-threshold", "1.5"), ("--noise-scale", "2"),
+           ("--sample-draws", "0"))
+    for flag, value in bad:
         with pytest.raises(SystemExit):
             main([str(tmp_path / "train"), str(tmp_path / "out"), flag, value])
         assert f"error: {flag}:" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
-    main([str(tmp_path / "train"), str(tmp_path / "out"), "--progress-threshold", "0.8", "--min-subtask-steps", "4"])
+    main([str(tmp_path / "train"), str(tmp_path / "out"), "--progress-threshold", "0.8", "--min-subtask-steps", "4",
+          "--done-confirm-acts", "2"])
     rule = PALMPolicy.from_checkpoint(tmp_path / "out").spec.switch
-    assert (rule["progress_threshold"], rule["min_subtask_steps"]) == (0.8, 4)
+    assert (rule["progress_threshold"], rule["min_subtask_steps"], rule["done_confirm_acts"]) == (0.8, 4, 2)
 
 
 def test_tampered_vision_file_is_refused(micro_cfg, tmp_path):

@@ -143,6 +143,19 @@ def test_the_checkpoint_carries_its_switch_rule(policy, make_obs):
         assert (client.metadata["progress_confirm_acts"], client.metadata["min_subtask_steps"]) == (2, 1)
         ep = client.reset("put the pineapple away", subtasks=subtasks, seed=0)
         assert [ep.act(*make_obs(i)).subtask_index for i in range(4)] == [0, 1, 1, 2]
+    # the last subtask, which ends the episode, confirms on its own count: the checkpoint's, then the flag's
+    own.spec = dataclasses.replace(policy.spec, switch={**rule, "done_confirm_acts": 3})
+    for flags, confirm in (({}, 3), ({"done_confirm_acts": 2}, 2)):
+        with running_server(own, **flags) as server:
+            client = PolicyClient.connect(server.urls["zmq"])
+            assert client.metadata["done_confirm_acts"] == confirm
+            ep = client.reset("put the pineapple away", subtasks=subtasks, seed=0)
+            replies = [ep.act(*make_obs(i)) for i in range(1 + confirm)]
+            assert [r.subtask_index for r in replies] == [1] * confirm + [2]
+            assert [r.episode_done for r in replies] == [False] * confirm + [True]
+    own.spec = dataclasses.replace(policy.spec, switch=rule)  # a checkpoint without it: as every other subtask
+    with running_server(own) as server:
+        assert PolicyClient.connect(server.urls["grpc"]).metadata["done_confirm_acts"] == 1
 
 
 def test_metrics_endpoint(policy, make_obs):

@@ -44,6 +44,19 @@ def test_tracker_needs_consecutive_confident_acts():
     assert t.index == 1
 
 
+def test_tracker_confirms_the_last_subtask_on_its_own_count():
+    # the last subtask ends the episode: it needs done_confirm_acts confident Acts, the others confirm_acts
+    t = SubtaskTracker(count=2, threshold=0.9, confirm_acts=1, done_confirm_acts=3)
+    updates = [t.update(_p(x)) for x in (0.95, 0.95, 0.95, 0.2, 0.95, 0.95, 0.95)]
+    assert [u.subtask_done for u in updates] == [True, False, False, False, False, False, True]
+    assert [u.episode_done for u in updates] == [False] * 6 + [True]
+    # 0 (and an episode of one subtask) takes confirm_acts: the rule before the field existed
+    t = SubtaskTracker(count=1, threshold=0.9, confirm_acts=2)
+    assert [t.update(_p(0.95)).episode_done for _ in range(2)] == [False, True]
+    t = SubtaskTracker(count=1, threshold=0.9, confirm_acts=1, done_confirm_acts=2)
+    assert [t.update(_p(0.95)).episode_done for _ in range(2)] == [False, True]
+
+
 def test_tracker_nan_progress_never_completes():
     t = SubtaskTracker(count=1, threshold=0.9)
     assert [t.update(_p(float("nan"))).subtask_done for _ in range(5)] == [False] * 5

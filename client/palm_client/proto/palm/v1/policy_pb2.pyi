@@ -71,7 +71,7 @@ class GetMetadataRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts", "replica_id")
+    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts", "replica_id", "done_confirm_acts")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -97,6 +97,7 @@ class Metadata(_message.Message):
     STATE_MAX_FIELD_NUMBER: _ClassVar[int]
     PROGRESS_CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
     REPLICA_ID_FIELD_NUMBER: _ClassVar[int]
+    DONE_CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     server_version: str
     model_name: str
@@ -122,7 +123,8 @@ class Metadata(_message.Message):
     state_max: _containers.RepeatedScalarFieldContainer[float]
     progress_confirm_acts: int
     replica_id: str
-    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ..., replica_id: _Optional[str] = ...) -> None: ...
+    done_confirm_acts: int
+    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ..., replica_id: _Optional[str] = ..., done_confirm_acts: _Optional[int] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("instruction", "subtasks", "episode_id", "seed", "num_subtasks")
@@ -253,7 +255,7 @@ class ExportEpisodeRequest(_message.Message):
     def __init__(self, episode_id: _Optional[str] = ..., close: _Optional[bool] = ...) -> None: ...
 
 class SubtaskTrackerState(_message.Message):
-    __slots__ = ("count", "threshold", "min_steps", "instructions", "index", "steps_in_subtask", "confirm_acts", "acts_above")
+    __slots__ = ("count", "threshold", "min_steps", "instructions", "index", "steps_in_subtask", "confirm_acts", "acts_above", "done_confirm_acts")
     COUNT_FIELD_NUMBER: _ClassVar[int]
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     MIN_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -262,6 +264,7 @@ class SubtaskTrackerState(_message.Message):
     STEPS_IN_SUBTASK_FIELD_NUMBER: _ClassVar[int]
     CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
     ACTS_ABOVE_FIELD_NUMBER: _ClassVar[int]
+    DONE_CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
     count: int
     threshold: float
     min_steps: int
@@ -270,7 +273,8 @@ class SubtaskTrackerState(_message.Message):
     steps_in_subtask: int
     confirm_acts: int
     acts_above: int
-    def __init__(self, count: _Optional[int] = ..., threshold: _Optional[float] = ..., min_steps: _Optional[int] = ..., instructions: _Optional[_Iterable[str]] = ..., index: _Optional[int] = ..., steps_in_subtask: _Optional[int] = ..., confirm_acts: _Optional[int] = ..., acts_above: _Optional[int] = ...) -> None: ...
+    done_confirm_acts: int
+    def __init__(self, count: _Optional[int] = ..., threshold: _Optional[float] = ..., min_steps: _Optional[int] = ..., instructions: _Optional[_Iterable[str]] = ..., index: _Optional[int] = ..., steps_in_subtask: _Optional[int] = ..., confirm_acts: _Optional[int] = ..., acts_above: _Optional[int] = ..., done_confirm_acts: _Optional[int] = ...) -> None: ...
 
 class EpisodeExport(_message.Message):
     __slots__ = ("episode_id", "checkpoint_hash", "replica_id", "owner", "seed", "instruction", "policy_instruction", "step_index", "frames", "frames_dtype", "states", "tracker", "last_seq", "last_response", "steps", "step_instructions")
