@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from palm.config import MAX_PROGRESS_CONFIRM_ACTS
 from palm_client import codec
 from palm_client.errors import (
     FailedPrecondition,
@@ -186,11 +187,13 @@ def _check_tracker(core: PolicyCore, t: dict) -> SubtaskTracker:
     if not 0 <= threshold <= 1 or min_steps < 1:
         raise InvalidArgument(f"tracker.threshold: expected 0..1 and min_steps >= 1, got {threshold} and {min_steps}")
     confirm, above = int(t.get("confirm_acts", 1)), int(t.get("acts_above", 0))
-    if confirm < 1 or above < 0:
-        raise InvalidArgument(f"tracker.confirm_acts: expected >= 1 and acts_above >= 0, got {confirm} and {above}")
+    if not 1 <= confirm <= MAX_PROGRESS_CONFIRM_ACTS or above < 0:
+        raise InvalidArgument(f"tracker.confirm_acts: expected 1..{MAX_PROGRESS_CONFIRM_ACTS} and acts_above >= 0, "
+                              f"got {confirm} and {above}")
     done_confirm = int(t.get("done_confirm_acts", 0))
-    if done_confirm < 0:
-        raise InvalidArgument(f"tracker.done_confirm_acts: expected >= 0 (0: as confirm_acts), got {done_confirm}")
+    if not 0 <= done_confirm <= MAX_PROGRESS_CONFIRM_ACTS:
+        raise InvalidArgument(f"tracker.done_confirm_acts: expected 0..{MAX_PROGRESS_CONFIRM_ACTS} (0: as confirm_acts), "
+                              f"got {done_confirm}")
     fields = {k: v for k, v in t.items() if k in _TRACKER_FIELDS}
     fields.update(count=count, instructions=instructions, index=index, steps_in_subtask=dwell, threshold=threshold,
                   min_steps=min_steps, confirm_acts=confirm, acts_above=above, done_confirm_acts=done_confirm)

@@ -117,8 +117,9 @@ def test_bad_and_foreign_exports_are_refused(cores, make_obs):
     with pytest.raises(InvalidArgument, match="tracker.bogus"):
         import_episode(b, {**good, "tracker": {**good["tracker"], "bogus": 1}}).result(5)
     assert good["tracker"]["done_confirm_acts"] >= 1  # the rule the episode was opened with travels with it
-    with pytest.raises(InvalidArgument, match="tracker.done_confirm_acts"):
-        import_episode(b, {**good, "tracker": {**good["tracker"], "done_confirm_acts": -1}}).result(5)
+    for name, value in (("done_confirm_acts", -1), ("done_confirm_acts", 101), ("confirm_acts", 101)):
+        with pytest.raises(InvalidArgument, match=f"tracker.{name}"):
+            import_episode(b, {**good, "tracker": {**good["tracker"], name: value}}).result(5)
     with pytest.raises(InvalidArgument, match="last_response"):
         import_episode(b, {**good, "last_seq": 5}).result(5)
     assert b.store.occupied() == 0, "a refused import leaves nothing behind"
