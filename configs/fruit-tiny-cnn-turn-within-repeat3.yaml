@@ -9,7 +9,8 @@
 # Closed loop (exported as v4; palm-eval ... --seed 0): 2.26 against v4's 1.96 (+0.30, SE 0.26),
 # docs/results/fruit-tiny-cnn-turn-within-repeat3; first picks near the yaw flip 21/24, elsewhere 47/76.
 # Seeds 100-199: 2.55 against 2.25; over the 200 seeds 2.405 against 2.105 (+0.30, SE 0.18).
-# Weights with their heads in training/fruit-tiny-cnn-turn-within-repeat3.
+# Weights with their heads in training/fruit-tiny-cnn-turn-within-repeat3. Shipped as v5 with the last subtask confirmed on
+# two Acts (python -m palm.checkpoint ... --done-confirm-acts 2): 2.32 on seeds 0-99, 2.63 on seeds 100-199 (README).
 extends: fruit-tiny-cnn-turn-within.yaml
 out: runs/fruit-tiny-cnn-turn-within-repeat3
 init_from: runs/fruit-tiny-cnn-turn-within/ckpt

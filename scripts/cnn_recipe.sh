@@ -108,10 +108,10 @@ merge data/fruit-turn-mixed data/fruit-turn-within600 "data/fruit-dagger200$abla
 stage -turn-within
 stage -turn-within-repeat3  # turn_repeat: 3
 # the serving export carries what it is served with: sampling noise 0.5 (README, "Sampling noise 0.5 places more
-# fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act
-# (README, "The switch rule was the wall after the pick")
+# fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act, the
+# last subtask (the episode's end) on two (README, "The switch rule was the wall after the pick")
 serving=(--noise-scale 0.5)
-[ -n "$ablation" ] || serving+=(--progress-threshold 0.8 --progress-confirm-acts 1)
+[ -n "$ablation" ] || serving+=(--progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2)
 run python -m palm.checkpoint "$last/ckpt" "$last/export" "${serving[@]}"
 echo
 if [ -n "$ablation" ]; then

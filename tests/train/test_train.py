@@ -430,7 +430,8 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     driver = next(line for line in lines if "--detour-policy" in line).split("--detour-policy ")[1]
     assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
-    assert "--noise-scale 0.5" in export and ("--progress-threshold 0.8 --progress-confirm-acts 1" in export) != bool(flags)
+    rule = "--progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2"
+    assert "--noise-scale 0.5" in export and (rule in export) != bool(flags)
     assert export.split()[4] == f"{load_train_config(str(repo / configs[-1]), []).out}/ckpt"  # the last stage's
 
 
