@@ -478,6 +478,7 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
         "fruit-tiny-cnn-history2-800",
         "fruit-tiny-cnn-history2-800-no-progress",
         "fruit-tiny-cnn-turn-within-repeat3",
+        "fruit-tiny-cnn-turn-within-repeat3-no-progress",
     ],
 )
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
