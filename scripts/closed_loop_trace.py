@@ -50,13 +50,19 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=8, help="seeds 0..N-1")
     ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], help="these seeds instead (e.g. 6,9,14)")
     ap.add_argument("--max-steps", type=int, default=120, help="steps per episode")
+    ap.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="a no-progress ablation: the whole instruction, no subtask list (as palm-eval --no-progress)",
+    )
     args = ap.parse_args()
     log = Path(tempfile.mkdtemp(prefix="palm-trace-")) / "server.log"
     with ServeProcess(["--ckpt", args.ckpt], log) as server, PolicyClient.connect(server.url) as client:
         env = FruitTableEnv(image_size=IMAGE_SIZE, render_images=True)
         for seed in args.seeds or range(args.episodes):
             yaw = YawProbe(env)
-            lg = run_episode(env, seed, EpisodeOptions(max_steps=args.max_steps), client, recorder=yaw)
+            opts = EpisodeOptions(max_steps=args.max_steps, progress=not args.no_progress)
+            lg = run_episode(env, seed, opts, client, recorder=yaw)
             dist = np.linalg.norm(lg.tcp[:, :2] - lg.target_xy, axis=1) * 100  # (steps,) cm
             trace = " ".join(f"{t}:{dist[t]:.1f}cm/z{lg.tcp[t, 2] * 100:.0f}" for t in TRACE_STEPS if t < len(dist))
             picks = [o for o, k in zip(lg.subtask_objects, lg.subtask_kinds) if k == "pick"]
