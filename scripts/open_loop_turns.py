@@ -25,15 +25,16 @@ from palm_client.contract import ACTION_NAMES
 YAW = ACTION_NAMES.index("dyaw")
 
 
-def chunk_yaws(policy, ds, episodes: Iterable[int]) -> np.ndarray:
-    """(n, 3) rows of (subtask index, the policy's chunk yaw, the expert's yaw over the same steps), one per Act."""
+def chunk_yaws(policy, ds, episodes: Iterable[int], whole_task: bool = False) -> np.ndarray:
+    """(n, 3) rows of (subtask index, the policy's chunk yaw, the expert's yaw over the same steps), one per Act.
+    `whole_task`: the episode's whole instruction on every step (a no-progress ablation), not the subtask's."""
     stride, chunk = policy.spec.history_stride, policy.spec.chunk
     rows = []
     for e in episodes:
         f = ds.episode(e)
-        ep = policy.new_episode(f.subtask_instruction(0), seed=e)
+        ep = policy.new_episode(f.instruction if whole_task else f.subtask_instruction(0), seed=e)
         for t in range(0, f.num_steps - chunk + 1, stride):
-            if f.subtask_instruction(t) != ep.instruction:
+            if not whole_task and f.subtask_instruction(t) != ep.instruction:
                 policy.set_instruction(ep, f.subtask_instruction(t))
             result = policy.step(ep, {c: f.images(c, [t])[0] for c in f.cameras}, f.state[t])
             rows.append((f.stage[t], float(result.actions[:, YAW].sum()), float(f.action[t : t + chunk, YAW].sum())))
@@ -70,10 +71,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--min-turn", type=float, default=0.3, help="the expert turns: |chunk yaw| > this, rad (default 0.3)"
     )
+    p.add_argument(
+        "--no-progress", action="store_true", help="a no-progress ablation: the whole instruction on every step"
+    )
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     ds = EpisodeDataset(a.data)
-    rows = chunk_yaws(PALMPolicy.from_checkpoint(a.ckpt), ds, range(min(a.episodes, len(ds))))
+    rows = chunk_yaws(PALMPolicy.from_checkpoint(a.ckpt), ds, range(min(a.episodes, len(ds))), whole_task=a.no_progress)
     print(
         f"{a.ckpt} on {a.data} ({min(a.episodes, len(ds))} episodes), chunks where the expert turns > {a.min_turn} rad:"
     )
