@@ -32,12 +32,12 @@ def load_results(path: str | Path) -> dict[str, Any]:
 def load_pooled(paths: str) -> dict[str, Any]:
     """Several palm-eval runs (comma-separated folders or results.json) as one: each condition's
     episodes of all of them. A seed that two of them ran in the same condition is refused."""
-    runs = [load_results(p) for p in paths.split(",") if p]
-    if not runs:
+    named = [p for p in paths.split(",") if p]
+    if not named:
         raise ValueError(f"{paths!r}: expected one or more palm-eval output folders, joined by commas")
     pooled: dict[str, Any] = {"conditions": {}}
-    for path, run in zip(paths.split(","), runs):
-        for cond, summary in run["conditions"].items():
+    for path in named:
+        for cond, summary in load_results(path)["conditions"].items():
             episodes = pooled["conditions"].setdefault(cond, {"episodes_detail": []})["episodes_detail"]
             seen = {int(ep["seed"]) for ep in episodes}
             twice = sorted(seen & {int(ep["seed"]) for ep in summary["episodes_detail"]})

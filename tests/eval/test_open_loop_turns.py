@@ -16,6 +16,7 @@ def test_agreement_figures_on_hand_made_chunks(load_script):
 
 
 def test_the_shipped_policy_is_served_on_the_recorded_episode_every_stride(tmp_path, load_script):
+    from palm.checkpoint import default_checkpoint_dir
     from palm.data.collect import main as collect
     from palm.data.format import EpisodeDataset
     from palm.policy import PALMPolicy
@@ -41,12 +42,12 @@ def test_the_shipped_policy_is_served_on_the_recorded_episode_every_stride(tmp_p
         == 0
     )
     ds = EpisodeDataset(out)
-    policy = PALMPolicy.from_checkpoint("palm/assets/checkpoints/fruit-tiny")
+    policy = PALMPolicy.from_checkpoint(default_checkpoint_dir())
     rows = script.chunk_yaws(policy, ds, [0])
     f, stride, chunk = ds.episode(0), policy.spec.history_stride, policy.spec.chunk
     acts = np.arange(0, f.num_steps - chunk + 1, stride)
     assert len(rows) == len(acts)
     assert np.array_equal(rows[:, 0], f.stage[acts])
-    assert np.allclose(rows[:, 2], [f.action[t : t + chunk, 5].sum() for t in acts], atol=1e-6)
+    assert np.allclose(rows[:, 2], [f.action[t : t + chunk, script.YAW].sum() for t in acts], atol=1e-6)
     assert np.all(np.abs(rows[:, 1]) <= chunk * 0.2 + 1e-5)  # within the action range the normalizer spans
     assert (np.abs(rows[rows[:, 0] == 0, 2]) > 0.3).any()  # the expert turns above the pineapple
