@@ -77,7 +77,8 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     the newest positions' step embeddings, the ones a full window gives its newest steps; a longer one
     keeps them as its newest and starts each older position as the oldest trained one plus the fresh
     init's noise (std 0.02, seeded), so the older steps begin near what the model knows yet apart from
-    it; and `predict_progress: false` drops the DiT's progress channel. A new `vision.kind` (the same token
+    it; and `predict_progress` drops the DiT's progress channel (false) or adds one, zero in and out (true,
+    from a model trained without it: its actions are unchanged at the start). A new `vision.kind` (the same token
     shape) starts its encoder from scratch and carries everything else over."""
     cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
     new = PALM(cfg, with_heads=model.heads is not None)
@@ -97,6 +98,11 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
         state["dit.y_in.weight"] = state["dit.y_in.weight"][:, :a]  # (W, 7 + 1) -> (W, 7)
         state["dit.final.linear.weight"] = state["dit.final.linear.weight"][:a]  # (7 + 1, W) -> (7, W)
         state["dit.final.linear.bias"] = state["dit.final.linear.bias"][:a]
+    if cfg.predict_progress and not model.cfg.predict_progress:  # progress learned late: the channel starts at zero
+        w_in, w_out = state["dit.y_in.weight"], state["dit.final.linear.weight"]
+        state["dit.y_in.weight"] = torch.cat([w_in, w_in.new_zeros(w_in.shape[0], 1)], 1)  # (W, 7) -> (W, 7 + 1)
+        state["dit.final.linear.weight"] = torch.cat([w_out, w_out.new_zeros(1, w_out.shape[1])])  # (7, W) -> (7 + 1, W)
+        state["dit.final.linear.bias"] = torch.cat([state["dit.final.linear.bias"], w_out.new_zeros(1)])
     target = new.state_dict()
     for key, value in state.items():
         if key in target and target[key].shape != value.shape:

@@ -323,7 +323,7 @@ def test_a_step_without_a_progress_target_trains_its_actions_only(expert_dataset
         assert not torch.equal(loss(unknown), loss(other))  # the actions still count
 
 
-def test_init_from_with_a_shorter_or_longer_history_or_no_progress_carries_the_weights_over(expert_dataset, tmp_path):
+def test_init_from_with_a_shorter_or_longer_history_or_progress_on_or_off_carries_the_weights_over(expert_dataset, tmp_path):
     Trainer(_config(expert_dataset, tmp_path / "full", steps=1)).fit()
     source = Trainer(_config(expert_dataset, tmp_path / "unused", init_from=str(tmp_path / "full" / "ckpt"))).model
     short = Trainer(_config(expert_dataset, tmp_path / "short", init_from=str(tmp_path / "full" / "ckpt"), model={"history": 1}, steps=1))
@@ -336,6 +336,15 @@ def test_init_from_with_a_shorter_or_longer_history_or_no_progress_carries_the_w
                                model={"predict_progress": False}, instruction_mode="task", steps=1))
     torch.testing.assert_close(ablation.model.dit.final.linear.weight, source.dit.final.linear.weight[: source.cfg.action_dim])
     assert ablation.model.y_dim == source.cfg.action_dim and np.isfinite(ablation.fit()[0]["total"])
+    # and back: progress learned from a model trained without it, its channel zero in and out at the start
+    late = Trainer(_config(expert_dataset, tmp_path / "late", init_from=str(tmp_path / "ablation" / "ckpt"), steps=1))
+    a, trained = source.cfg.action_dim, ablation.model.dit
+    assert late.model.cfg.predict_progress and late.model.y_dim == a + 1
+    torch.testing.assert_close(late.model.dit.final.linear.weight[:a], trained.final.linear.weight)
+    torch.testing.assert_close(late.model.dit.y_in.weight[:, :a], trained.y_in.weight)
+    assert not late.model.dit.final.linear.weight[a:].any() and not late.model.dit.final.linear.bias[a:].any()
+    assert not late.model.dit.y_in.weight[:, a:].any()
+    assert np.isfinite(late.fit()[0]["total"])
     with pytest.raises(ValueError, match=r"backbone\.|history"):
         Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
     longer = Trainer(_config(expert_dataset, tmp_path / "longer", init_from=str(tmp_path / "short" / "ckpt"), model={"history": 3}, steps=1))
