@@ -77,8 +77,8 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     the newest positions' step embeddings, the ones a full window gives its newest steps; a longer one
     keeps them as its newest and starts each older position as the oldest trained one plus the fresh
     init's noise (std 0.02, seeded), so the older steps begin near what the model knows yet apart from
-    it; and `predict_progress` drops the DiT's progress channel (false) or adds one, zero in and out (true,
-    from a model trained without it: its actions are unchanged at the start). A new `vision.kind` (the same token
+    it; and `predict_progress` drops the DiT's progress channel (false) or adds a fresh one (true, from a model trained
+    without it: its input column as a fresh init's, its output row zero). A new `vision.kind` (the same token
     shape) starts its encoder from scratch and carries everything else over."""
     cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
     new = PALM(cfg, with_heads=model.heads is not None)
@@ -98,9 +98,12 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
         state["dit.y_in.weight"] = state["dit.y_in.weight"][:, :a]  # (W, 7 + 1) -> (W, 7)
         state["dit.final.linear.weight"] = state["dit.final.linear.weight"][:a]  # (7 + 1, W) -> (7, W)
         state["dit.final.linear.bias"] = state["dit.final.linear.bias"][:a]
-    if cfg.predict_progress and not model.cfg.predict_progress:  # progress learned late: the channel starts at zero
+    if cfg.predict_progress and not model.cfg.predict_progress:  # progress learned late: a fresh progress channel
+        # in: the fresh init's column (zero there, the progress loss would give it no gradient while the output row is
+        # zero too); out: zero, as adaLN-Zero starts every output, so the actions are the trained ones at the start
         w_in, w_out = state["dit.y_in.weight"], state["dit.final.linear.weight"]
-        state["dit.y_in.weight"] = torch.cat([w_in, w_in.new_zeros(w_in.shape[0], 1)], 1)  # (W, 7) -> (W, 7 + 1)
+        fresh = new.dit.y_in.weight.detach()[:, cfg.action_dim :].to(w_in.dtype)
+        state["dit.y_in.weight"] = torch.cat([w_in, fresh], 1)  # (W, 7) -> (W, 7 + 1)
         state["dit.final.linear.weight"] = torch.cat([w_out, w_out.new_zeros(1, w_out.shape[1])])  # (7, W) -> (7 + 1, W)
         state["dit.final.linear.bias"] = torch.cat([state["dit.final.linear.bias"], w_out.new_zeros(1)])
     target = new.state_dict()
@@ -259,6 +262,9 @@ class Trainer:
             self.model, meta = load_checkpoint(cfg.init_from, with_heads=True)
             if cfg.model:  # e.g. model.history=1: the checkpoint's config with these fields changed
                 self.model = with_overrides(self.model, cfg.model)
+            if self.rank == 0:  # what the run trains is the checkpoint's model unless model.* overrides it
+                print(f"init_from {cfg.init_from}: history {self.model.cfg.history}, predict_progress "
+                      f"{self.model.cfg.predict_progress}, instruction_mode {cfg.instruction_mode}")
             source = meta["encoders"]["vision"]
             self.vision_source = None if source.get("kind") == "file" else source  # a "file" encoder is re-saved beside ours
         else:

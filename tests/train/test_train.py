@@ -336,14 +336,14 @@ def test_init_from_with_a_shorter_or_longer_history_or_progress_on_or_off_carrie
                                model={"predict_progress": False}, instruction_mode="task", steps=1))
     torch.testing.assert_close(ablation.model.dit.final.linear.weight, source.dit.final.linear.weight[: source.cfg.action_dim])
     assert ablation.model.y_dim == source.cfg.action_dim and np.isfinite(ablation.fit()[0]["total"])
-    # and back: progress learned from a model trained without it, its channel zero in and out at the start
+    # and back: progress learned from a model trained without it, a fresh channel (its input a fresh init's, output zero)
     late = Trainer(_config(expert_dataset, tmp_path / "late", init_from=str(tmp_path / "ablation" / "ckpt"), steps=1))
     a, trained = source.cfg.action_dim, ablation.model.dit
     assert late.model.cfg.predict_progress and late.model.y_dim == a + 1
     torch.testing.assert_close(late.model.dit.final.linear.weight[:a], trained.final.linear.weight)
     torch.testing.assert_close(late.model.dit.y_in.weight[:, :a], trained.y_in.weight)
     assert not late.model.dit.final.linear.weight[a:].any() and not late.model.dit.final.linear.bias[a:].any()
-    assert not late.model.dit.y_in.weight[:, a:].any()
+    assert late.model.dit.y_in.weight[:, a:].abs().sum() > 0  # the progress loss reaches it from the first step
     assert np.isfinite(late.fit()[0]["total"])
     with pytest.raises(ValueError, match=r"backbone\.|history"):
         Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
