@@ -1,7 +1,7 @@
 # Tried 2026-12-24: progress learned late. The "PALM (no progress)" chain's stage 8 (it picks the first fruit in 84% /
 # 78% of seeds 0-99 / 100-199 against v5's 64% / 74%, trained on the same data) + 200 steps with the progress target
-# and the subtask instruction on stage 8's mixture: the DiT's progress channel starts at zero in and out
-# (palm.train.trainer.with_overrides), everything else as the ablation learned it.
+# and the subtask instruction on stage 8's mixture: the DiT gets a fresh progress channel, its input as a fresh init's,
+# its output zero (palm.train.trainer.with_overrides), everything else as the ablation learned it.
 #   palm-train policy --config configs/fruit-tiny-cnn-progress-late.yaml             (after the ablation's stage 8)
 #   palm-train policy --config configs/fruit-tiny-cnn-progress-late.yaml steps=600   (how it ran: resumed at step 200)
 # Measured (AMD EPYC AVX2, fp32, 2 threads; 13 min, then 38 min partly beside the test suite): held out progress_mae 0.24 at

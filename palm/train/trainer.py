@@ -93,20 +93,16 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
         state["step_embed"] = torch.cat([trained[:1] + noise.to(trained.dtype), trained])  # (T + extra, D)
     else:
         state["step_embed"] = trained[model.cfg.history - cfg.history :]  # (T', D): the newest T' positions
-    if model.cfg.predict_progress and not cfg.predict_progress:  # the "no progress" ablation: the DiT loses its progress channel
-        a = cfg.action_dim
-        state["dit.y_in.weight"] = state["dit.y_in.weight"][:, :a]  # (W, 7 + 1) -> (W, 7)
-        state["dit.final.linear.weight"] = state["dit.final.linear.weight"][:a]  # (7 + 1, W) -> (7, W)
-        state["dit.final.linear.bias"] = state["dit.final.linear.bias"][:a]
-    if cfg.predict_progress and not model.cfg.predict_progress:  # progress learned late: a fresh progress channel
-        # in: the fresh init's column (zero there, the progress loss would give it no gradient while the output row is
-        # zero too); out: zero, as adaLN-Zero starts every output, so the actions are the trained ones at the start
-        w_in, w_out = state["dit.y_in.weight"], state["dit.final.linear.weight"]
-        fresh = new.dit.y_in.weight.detach()[:, cfg.action_dim :].to(w_in.dtype)
-        state["dit.y_in.weight"] = torch.cat([w_in, fresh], 1)  # (W, 7) -> (W, 7 + 1)
-        state["dit.final.linear.weight"] = torch.cat([w_out, w_out.new_zeros(1, w_out.shape[1])])  # (7, W) -> (7 + 1, W)
-        state["dit.final.linear.bias"] = torch.cat([state["dit.final.linear.bias"], w_out.new_zeros(1)])
     target = new.state_dict()
+    if cfg.predict_progress != model.cfg.predict_progress:  # the progress channel dropped (the ablation) or added (learned late)
+        # the fresh init's tensors with the trained action slice copied in: an added channel's input column starts as a
+        # fresh init's (a zero one would get no gradient while the output row is zero too), its output row at zero
+        # (adaLN-Zero), so the actions are the trained ones at the start
+        a = cfg.action_dim
+        for key, dim in (("dit.y_in.weight", 1), ("dit.final.linear.weight", 0), ("dit.final.linear.bias", 0)):
+            fresh = target[key].clone()  # (W, 7 [+ 1]) / (7 [+ 1], W) / (7 [+ 1],)
+            fresh.narrow(dim, 0, a).copy_(state[key].narrow(dim, 0, a))
+            state[key] = fresh
     for key, value in state.items():
         if key in target and target[key].shape != value.shape:
             raise ValueError(f"model: the overrides {sorted(overrides)} change the shape of weight {key} "
