@@ -122,18 +122,18 @@ def pick_variant(spec: str, seed: int) -> str:
 def rollout(env: Any, seed: int, variant: str, params: LabelParams, store_tracks: bool = True,
             miss_rate: float = 0.0, detour_rate: float = 0.0, driver: Any = None,
             detour_max_steps: int | None = None, nearest_yaw: bool = False,
-            detour_turn: bool = False, turn_within: float | None = None) -> Episode | None:
+            detour_turn: bool = False, turn_within: float | None = None, turn_descending: bool = False) -> Episode | None:
     """One expert episode with labels, or None when the expert fails within the step budget.
     With `detour_rate` > 0 some free-space steps are detours (`palm.sim.expert.Detours`): the arm is
     driven off the expert's path while the recorded action stays the expert's way back; `driver`
     (a `palm.data.policy_driver.PolicyDriver`) drives the detours instead of sideways moves, and
     `detour_turn` turns the tool during the sideways ones. `nearest_yaw`: the expert turns to the
     grasp yaw (modulo pi) nearest the tool's, and with `turn_within` (metres) only once that close to the point
-    above the fruit (`palm.sim.expert.ScriptedExpert`)."""
+    above the fruit; `turn_descending`: it turns on the way down, not before (`palm.sim.expert.ScriptedExpert`)."""
     from palm.sim.expert import DETOUR_STEPS, Detours, ScriptedExpert
 
     obs, info = env.reset(seed=seed, options={"variant": variant})
-    expert = ScriptedExpert(env, seed, miss_rate, nearest_yaw, turn_within)
+    expert = ScriptedExpert(env, seed, miss_rate, nearest_yaw, turn_within, turn_descending)
     span = DETOUR_STEPS if detour_max_steps is None else (DETOUR_STEPS[0], detour_max_steps + 1)
     detours = Detours(expert, detour_rate, driver, span, detour_turn)
     if driver is not None:
@@ -227,7 +227,7 @@ def _run_slot(slot: int) -> tuple[int, dict[str, Any] | None, int, float]:
     variant = pick_variant(_JOB["variant"], seed)
     ep = rollout(_ENV, seed, variant, LabelParams(**_JOB["label_params"]), _JOB["store_tracks"], _JOB["miss_rate"],
                  _JOB["detour_rate"], _DRIVER, _JOB["detour_max_steps"], _JOB["nearest_yaw"], _JOB["detour_turn"],
-                 _JOB["turn_within"])
+                 _JOB["turn_within"], _JOB["turn_descending"])
     if ep is None:
         return slot, None, _ENV.step_count, time.perf_counter() - t0
     entry = write_episode(_JOB["out"], ep, slot, _JOB["compression"])
@@ -240,7 +240,7 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
             max_steps: int = 400, compression: str = "gzip", store_tracks: bool = True, max_rounds: int = 4,
             progress_bar: bool = True, miss_rate: float = 0.0, detour_rate: float = 0.0, detour_policy: str | None = None,
             detour_max_steps: int | None = None, nearest_yaw: bool = False, detour_turn: bool = False,
-            turn_within: float | None = None) -> dict[str, Any]:
+            turn_within: float | None = None, turn_descending: bool = False) -> dict[str, Any]:
     """Collect `episodes` successful expert episodes into `out`; returns the throughput summary."""
     from tqdm import tqdm
 
@@ -276,7 +276,7 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
            "miss_rate": miss_rate, "detour_rate": detour_rate,
            "detour_policy": str(detour_policy) if detour_policy else None, "detour_max_steps": detour_max_steps,
            "nearest_yaw": bool(nearest_yaw), "detour_turn": bool(detour_turn),
-           "turn_within": None if turn_within is None else float(turn_within)}
+           "turn_within": None if turn_within is None else float(turn_within), "turn_descending": bool(turn_descending)}
     entries: list[dict[str, Any]] = []
     failed: list[int] = []
     steps = 0
@@ -329,7 +329,7 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
                        "detour_rate": detour_rate, "detour_policy": job["detour_policy"],
                        "detour_max_steps": detour_max_steps, "miss_progress": MISS_PROGRESS,
                        "nearest_yaw": job["nearest_yaw"], "detour_turn": job["detour_turn"],
-                       "turn_within": job["turn_within"], **summary},
+                       "turn_within": job["turn_within"], "turn_descending": job["turn_descending"], **summary},
     }
     write_index(out, entries, meta)
     return summary
@@ -382,13 +382,17 @@ def _main(argv: list[str] | None) -> int:
     p.add_argument("--turn-within", type=float, default=None, metavar="M",
                    help="the expert holds the tool's yaw until it is within M metres (xy) of the point above the fruit, "
                    "then turns there, where the wrist camera sees the fruit (default: it turns from the start)")
+    p.add_argument("--turn-descending", action="store_true",
+                   help="the expert descends as soon as it is above the fruit and turns to the grasp yaw on the way down, "
+                   "landing at the grasp height as the turn ends (default: it turns above the fruit, then descends)")
     p.add_argument("--no-progress-bar", action="store_true", help="no tqdm bar (logs)")
     a = p.parse_args(argv)
     try:
         s = collect(a.out, a.episodes, a.workers, a.seed, a.variant, a.image_size, a.max_steps, a.compression,
                     not a.no_tracks, progress_bar=not a.no_progress_bar, miss_rate=a.miss_rate,
                     detour_rate=a.detour_rate, detour_policy=a.detour_policy, detour_max_steps=a.detour_max_steps,
-                    nearest_yaw=a.nearest_yaw, detour_turn=a.detour_turn, turn_within=a.turn_within)
+                    nearest_yaw=a.nearest_yaw, detour_turn=a.detour_turn, turn_within=a.turn_within,
+                    turn_descending=a.turn_descending)
     except FileExistsError as exc:  # its message names the file and says what to do
         raise UsageError("--out", str(exc)[:400]) from None
     except ValueError as exc:

@@ -7,6 +7,11 @@ episode from its seed, so demonstrations differ. It records the keyframes the pr
 anchor on: "grasp_contact" (first step both fingers touch the fruit, once per grasp attempt) and
 "release" (the step the gripper opens over the container).
 
+With `turn_descending` the expert does not wait above the fruit for its turn: it descends as soon as it is
+above it, turning on the way down at a speed that lands it at the grasp height as the turn ends, and closes once
+both are reached. A policy that cannot read its yaw error from the frames then learns "go down and turn", never
+"hover until the turn is done" (README, "Where the first pick fails").
+
 Recovery demonstrations: with `miss_rate` > 0 the first grasp attempt of a pick subtask is, with
 that probability, aimed `MISS_DISTANCE` beside the fruit, so the gripper closes on nothing; the
 expert then lifts, sees the hand empty and re-reaches. Such a miss records the keyframes
@@ -44,7 +49,7 @@ class ScriptedExpert:
     """expert = ScriptedExpert(env, seed); action = expert.act() after every env.reset / env.step."""
 
     def __init__(self, env: FruitTableEnv, seed: int = 0, miss_rate: float = 0.0, nearest_yaw: bool = False,
-                 turn_within: float | None = None):
+                 turn_within: float | None = None, turn_descending: bool = False):
         if not 0.0 <= miss_rate <= 1.0:
             raise ValueError(f"miss_rate: expected a probability in [0, 1], got {miss_rate}")
         if turn_within is not None and not turn_within > 0:
@@ -56,6 +61,7 @@ class ScriptedExpert:
         # None: turn to the grasp yaw from the start of the approach; a distance: hold the yaw until the tool is
         # that close (xy) to the point above the fruit, then turn there, where the wrist camera sees the fruit
         self.turn_within = None if turn_within is None else float(turn_within)
+        self.turn_descending = bool(turn_descending)  # descend while turning, not after (the module's docstring)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -86,11 +92,12 @@ class ScriptedExpert:
 
     # ------------------------------------------------------------------ helpers
 
-    def _move(self, goal: np.ndarray, slow: bool = False) -> tuple[np.ndarray, float]:
-        """Delta towards `goal` for the commanded tool position; returns (delta, distance left)."""
+    def _move(self, goal: np.ndarray, slow: bool = False, over_steps: float = 1.0) -> tuple[np.ndarray, float]:
+        """Delta towards `goal` for the commanded tool position, spread over at least `over_steps` steps;
+        returns (delta, distance left)."""
         err = goal - self.env.target_pos
         dist = float(np.linalg.norm(err))
-        limit = 0.02 if slow else self.speed
+        limit = min(0.02 if slow else self.speed, dist / max(over_steps, 1.0))
         step = err if dist <= limit else err * (limit / dist)
         return step, dist
 
@@ -166,13 +173,16 @@ class ScriptedExpert:
             dyaw, yaw_err = self._yaw_delta(yaw_goal)
             if self.turn_within is not None and np.linalg.norm(goal_xy - env.target_pos[:2]) > self.turn_within:
                 dyaw = 0.0  # not there yet: the descend gate below still waits for the turn
-            if dist < REACHED and yaw_err < YAW_REACHED:
+            if dist < REACHED and (self.turn_descending or yaw_err < YAW_REACHED):
                 self._phase = "descend"
-            return self._action(dpos, dyaw, False)
-        if self._phase == "descend":
-            dpos, dist = self._move(np.array([*goal_xy, grasp_z]), slow=self.env.target_pos[2] < grasp_z + 0.05)
-            dyaw, _ = self._yaw_delta(yaw_goal)
-            if dist < REACHED * 0.6:
+            if self._phase == "approach" or not self.turn_descending:
+                return self._action(dpos, dyaw, False)
+        if self._phase == "descend":  # a turn_descending expert starts down in the step it arrives above the fruit
+            dyaw, yaw_err = self._yaw_delta(yaw_goal)
+            turn_steps = yaw_err / MAX_TURN if self.turn_descending else 1.0  # the rest of the turn, in steps
+            dpos, dist = self._move(np.array([*goal_xy, grasp_z]), slow=self.env.target_pos[2] < grasp_z + 0.05,
+                                    over_steps=turn_steps)
+            if dist < REACHED * 0.6 and (not self.turn_descending or yaw_err < YAW_REACHED):
                 self._phase, self._wait, self._contact_recorded = "close", 0, False
                 if self._miss is not None:
                     self._keyframe("miss_close")

@@ -151,17 +151,17 @@ def test_detours_drive_the_arm_off_the_path_and_record_the_way_back(tmp_path):
     assert ds.episode(0).subtasks == ref.episode(0).subtasks  # the same task, completed
     assert _moves_against_the_label(ds.episode(0)) >= 3 and _moves_against_the_label(ref.episode(0)) == 0
     assert ds.meta["collection"]["detour_turn"] is False and ds.meta["collection"]["nearest_yaw"] is False
-    assert ds.meta["collection"]["turn_within"] is None
+    assert ds.meta["collection"]["turn_within"] is None and ds.meta["collection"]["turn_descending"] is False
 
 
-def test_turning_detours_and_the_nearest_yaw_are_recorded(tmp_path):
+def test_turning_detours_the_nearest_yaw_and_the_descending_turn_are_recorded(tmp_path):
     out = tmp_path / "turns"
     argv = ["--episodes", "1", "--seed", "3", "--image-size", "64", "--no-progress-bar", "--out", str(out),
-            "--detour-rate", "0.2", "--detour-turn", "--nearest-yaw", "--turn-within", "0.04"]
+            "--detour-rate", "0.2", "--detour-turn", "--nearest-yaw", "--turn-within", "0.04", "--turn-descending"]
     assert main(argv) == 0
     ds = EpisodeDataset(out)
     assert ds.meta["collection"]["detour_turn"] is True and ds.meta["collection"]["nearest_yaw"] is True
-    assert ds.meta["collection"]["turn_within"] == 0.04
+    assert ds.meta["collection"]["turn_within"] == 0.04 and ds.meta["collection"]["turn_descending"] is True
     assert ds.entries[0]["info"]["detour_steps"] > 0 and len(ds.episode(0).subtasks) == 6
 
 

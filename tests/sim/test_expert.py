@@ -240,6 +240,37 @@ def test_turn_within_holds_the_yaw_until_the_tool_is_above_the_fruit(env):
     assert turned_far == 0 and turned_near >= 4 * 2  # every turn is made above the fruit, none on the way
 
 
+def test_turn_descending_turns_on_the_way_down_and_closes_at_the_grasp_yaw(env):
+    import numpy as np
+
+    from palm.sim import ScriptedExpert
+    from palm.sim.expert import YAW_REACHED
+
+    hover_turns = {}
+    for descending in (False, True):
+        hover_turns[descending] = 0
+        for seed in range(3):
+            env.reset(seed=seed, options={"variant": "paper"})
+            pos, _ = env.body_pose("pineapple")
+            env.set_object_pose("pineapple", pos, 1.0 + 0.3 * seed)  # across the start yaw: a turn of >= 0.4 rad
+            expert = ScriptedExpert(env, seed, nearest_yaw=True, turn_within=0.04, turn_descending=descending)
+            done, info, closed_at = False, {}, []
+            while not done:
+                before = expert.phase
+                action = expert.act()
+                if env.subtask_index == 0:
+                    if before == "approach" and abs(action[5]) > 0.05 and np.linalg.norm(action[:3]) < 1e-3:
+                        hover_turns[descending] += 1  # turning in place above the fruit
+                    if before == "descend" and expert.phase == "close":
+                        yaw_err = abs(expert._grasp_yaw("pineapple") - env.target_rpy[2])
+                        closed_at.append((yaw_err, env.target_pos[2] - env.body_pose("pineapple")[0][2]))
+                _, _, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+            assert info["success"], (descending, seed)
+            assert closed_at and all(err < YAW_REACHED and height < 0.01 for err, height in closed_at), closed_at
+    assert hover_turns[False] >= 3 and hover_turns[True] == 0, hover_turns
+
+
 def test_turn_within_must_be_a_positive_distance(env):
     from palm.sim import ScriptedExpert
 
