@@ -5,7 +5,7 @@
 Starts palm-serve on the checkpoint (loopback, a free port), runs seeds 0..N-1 (or `--seeds`) for `--max-steps`
 steps through the same roll-out as palm-eval, and prints per episode the distance (cm) to the
 first subtask's fruit at a few steps, its minimum (with the tool's yaw error against the pineapple's
-grasp yaw there, modulo pi), the tool height, the gripper closes, the steps at
+grasp yaw there, modulo pi), the tool height, the gripper closes (with that yaw error at each), the steps at
 which the server moved to the next subtask (with the highest progress of the Acts before), and the
 final distance to every fruit of a pick subtask (which fruit the arm ended beside).
 """
@@ -67,14 +67,17 @@ def main() -> None:
             trace = " ".join(f"{t}:{dist[t]:.1f}cm/z{lg.tcp[t, 2] * 100:.0f}" for t in TRACE_STEPS if t < len(dist))
             picks = [o for o, k in zip(lg.subtask_objects, lg.subtask_kinds) if k == "pick"]
             final = {o: round(float(np.linalg.norm(env.body_pose(o)[0][:2] - lg.tcp[-1, :2])) * 100, 1) for o in picks}
-            closes = int((np.diff(lg.gripper) > 0).sum())
+            close_steps = np.flatnonzero(np.diff(lg.gripper) > 0) + 1  # steps the gripper closed
+            closes = len(close_steps)
+            close_yaw = [round(float(yaw.error_deg[min(t, len(yaw.error_deg) - 1)])) for t in close_steps[:6]]
             switches = [int(t) + 1 for t in np.flatnonzero(np.diff(lg.server_subtask) > 0)]  # steps the server moved on
             before = [float(np.nanmax(lg.pred_progress[max(0, t - 6) : t])) for t in switches]  # progress that switched
             print(
                 f"seed {seed}: target {lg.subtask_objects[0]}, min {dist.min():.1f} cm at step {int(dist.argmin())} "
                 f"(pineapple yaw error there {yaw.error_deg[int(dist.argmin())]:.0f} deg, at step 20 "
                 f"{yaw.error_deg[min(20, len(yaw.error_deg) - 1)]:.0f}, start {yaw.error_deg[0]:.0f}); "
-                f"{trace}; lowest z {lg.tcp[:, 2].min() * 100:.0f} cm; closes {closes}; "
+                f"{trace}; lowest z {lg.tcp[:, 2].min() * 100:.0f} cm; "
+                f"closes {closes} at steps {close_steps[:6].tolist()} (pineapple yaw error {close_yaw} deg); "
                 f"server switches at {switches[:6]} (progress {[round(p, 2) for p in before[:6]]}); "
                 f"final cm to each fruit {final}",
                 flush=True,
