@@ -41,6 +41,7 @@ READY_PREFIX = "palm-serve: serving"
 # streams are independent of each other (values kept from the first runs, for reproducibility).
 EXPERT_SEED_OFFSET = 7919  # the scripted expert's noise: default_rng(seed + EXPERT_SEED_OFFSET)
 PERTURB_SEED_KEY = 7331  # perturbation steps: default_rng([seed, PERTURB_SEED_KEY])
+NOISE_SEED_KEY = 4099  # palm-eval --noise-seed N > 0: the policy's Reset seed from SeedSequence([seed, KEY, N])
 
 
 def gripper_closed(value: float) -> bool:

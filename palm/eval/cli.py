@@ -101,6 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed + i (default 0)")
     run.add_argument(
+        "--noise-seed",
+        type=at_least(0),
+        default=0,
+        help="the policy's sampling-noise draw: 0 (default) seeds each episode's Reset with its episode seed, N > 0 "
+        "with a mix of both, so the same layouts run with other noise (how much of a difference is the draw)",
+    )
+    run.add_argument(
         "--variant", default="paper", help="task variant: paper (six subtasks), random, chain1..chain3 (default paper)"
     )
     run.add_argument(
@@ -193,6 +200,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         stop_on_done=not (args.no_stop_on_done or args.no_progress),
         replan=args.replan,
         ensemble=args.ensemble,
+        noise_seed=args.noise_seed,
     )
     server = client = None
     name, url = "scripted expert", None
@@ -257,6 +265,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "random_init": args.preset if args.random_init else None,
             "episodes": args.episodes,
             "seed": args.seed,
+            "noise_seed": args.noise_seed,
             "variant": args.variant,
             "max_steps": args.max_steps,
             "no_progress": args.no_progress,

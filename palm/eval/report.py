@@ -61,6 +61,8 @@ def markdown(summary: Mapping[str, Any]) -> str:
     name = summary.get("policy_name", "policy")
     n, seed = summary.get("episodes"), summary.get("seed")
     seeds = f"seeds {seed}-{seed + n - 1}" if isinstance(n, int) and isinstance(seed, int) else f"seeds from {seed}"
+    if summary.get("noise_seed"):
+        seeds += f", noise draw {summary['noise_seed']}"
     lines = [f"## {name}: {n} episodes per condition, {seeds}", ""]
     lines += [
         "| Condition | " + " | ".join(str(k) for k in range(1, K + 1)) + " | Avg. Len. |",

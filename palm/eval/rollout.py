@@ -18,7 +18,7 @@ import numpy as np
 
 from palm.eval.metrics import EpisodeLog
 from palm.sim.perturb import Perturbation, apply_perturbation, perturbation_schedule
-from palm_client.contract import GRIPPER_INDEX, gripper_closed
+from palm_client.contract import GRIPPER_INDEX, NOISE_SEED_KEY, gripper_closed
 from palm_client.usage import UsageError, lower_choice
 
 
@@ -51,6 +51,15 @@ class EpisodeOptions:
     stop_on_done: bool = True  # end when the server declares the episode done
     replan: str = "chunk"
     ensemble: bool = False
+    noise_seed: int = 0  # 0: the policy's Reset seed is the episode seed; N > 0: another draw (`policy_seed`)
+
+
+def policy_seed(seed: int, noise_seed: int) -> int:
+    """The seed an episode's Reset sends the policy (its sampling noise): the episode seed itself for
+    noise_seed 0, else a 63-bit mix of both, so the same layouts run with other noise draws."""
+    if noise_seed == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, NOISE_SEED_KEY, noise_seed]).generate_state(1, np.uint64)[0] >> 1)
 
 
 def _held_fruit(env: Any) -> str | None:
@@ -87,7 +96,7 @@ def run_episode(
         from palm_client import ChunkExecutor
 
         subtasks = variant.subtask_instructions if opts.progress else None
-        episode = client.reset(variant.instruction, subtasks=subtasks, seed=seed)
+        episode = client.reset(variant.instruction, subtasks=subtasks, seed=policy_seed(seed, opts.noise_seed))
         try:
             executor = ChunkExecutor(episode, replan=opts.replan, ensemble=opts.ensemble)
         except ValueError as exc:  # e.g. replan "step" with a model trained on strided history

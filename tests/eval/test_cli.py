@@ -70,6 +70,28 @@ def test_no_progress_ablation_against_a_live_server(live_server, tmp_path):
     assert res["conditions"]["none"]["episodes_detail"][0]["steps"] == 9  # runs the whole budget
 
 
+def test_noise_seed_resets_the_policy_with_another_seed_on_the_same_layouts(live_server, tmp_path):
+    """--noise-seed N sends each episode's Reset a seed mixed from (episode seed, N): other sampling noise,
+    the same scene seeds; 0 sends the episode seed itself, as before the flag."""
+    from palm.eval.rollout import policy_seed
+
+    seeds = {}
+    for noise in (0, 1, 2):
+        out = tmp_path / f"ev{noise}"
+        argv = ["--server", live_server.url, "--episodes", "2", "--seed", "7", "--max-steps", "3", "--out", str(out)]
+        assert main([*argv, "--quiet", "--noise-seed", str(noise)]) == 0
+        res = json.loads((out / "results.json").read_text())
+        assert res["noise_seed"] == noise
+        assert [e["seed"] for e in res["conditions"]["none"]["episodes_detail"]] == [7, 8]  # the layouts' seeds
+        seeds[noise] = [policy_seed(s, noise) for s in (7, 8)]
+    assert seeds[0] == [7, 8]
+    assert len({s for draw in seeds.values() for s in draw}) == 6 and all(0 <= s < 2**63 for s in seeds[2])
+    log = live_server.log_path.read_text()
+    for draw in seeds.values():
+        assert all(f"seed={s} " in log for s in draw)  # the server was reset with exactly these
+    assert "noise draw 2" in (tmp_path / "ev2" / "results.md").read_text()
+
+
 def test_starts_and_stops_its_own_server(tmp_path):
     out = tmp_path / "ev"
     assert main(["--preset", "tiny", "--random-init", "--episodes", "1", "--max-steps", "6", "--out", str(out), "--quiet"]) == 0
