@@ -1,8 +1,10 @@
 """palm-eval: closed-loop evaluation of a PALM policy server on the fruit-table simulator.
 
 Runs N seeded episodes (episode i uses seed SEED+i: scene layout, perturbation steps, policy
-noise) through a running server (--server URL), a server it starts itself (--ckpt DIR, or
---preset PRESET --random-init), or the scripted expert (--policy expert, a check of the harness). Each
+noise; --noise-seed N draws other policy noise on the same layouts) through a running server
+(--server URL), a server it starts itself (--ckpt DIR, or --preset PRESET --random-init; it answers
+one Act at a time, so a rerun repeats every episode), or the scripted expert (--policy expert, a
+check of the harness). Each
 episode ends when the simulator's detectors report every subtask done, after --max-steps, or when
 the server declares the episode done (the policy's own decision to stop; --no-stop-on-done runs on).
 
@@ -172,8 +174,11 @@ def _close_worker() -> None:
 
 
 def _serve_args(args: argparse.Namespace) -> list[str]:
-    """The palm-serve arguments of --ckpt or --random-init (and --serve-arg)."""
-    return [*served_model_args(args), *args.serve_arg]
+    """The palm-serve arguments of --ckpt or --random-init (and --serve-arg, which comes last and so wins).
+    The server answers one Act per model step (`--max-batch 1`): a micro-batch rounds differently from a
+    single Act, and in closed loop that parts the roll-outs, so with it a rerun repeats every episode
+    whatever --workers (README "Evaluation")."""
+    return [*served_model_args(args), "--max-batch", "1", *args.serve_arg]
 
 
 def _check_args(args: argparse.Namespace) -> None:
@@ -203,7 +208,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         noise_seed=args.noise_seed,
     )
     server = client = None
-    name, url = "scripted expert", None
+    name, url, max_batch = "scripted expert", None, None
     try:
         if args.policy == "server":
             url = args.server
@@ -221,6 +226,13 @@ def evaluate(args: argparse.Namespace) -> dict:
             m = client.metadata
             name = f"{m.get('model_name', 'PALM')} ({m.get('preset', '?')}, {str(m.get('checkpoint_hash', ''))[:12]})"
             size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])
+            max_batch = m.get("max_batch")  # 1: reproducible roll-outs; above, batched Acts part them
+            if args.workers > 1 and isinstance(max_batch, int) and max_batch > 1:
+                print(
+                    f"{PROG}: note: the server batches up to {max_batch} Acts, so these --workers {args.workers} "
+                    "roll-outs will not repeat on a rerun (palm-serve --max-batch 1 makes them)",
+                    file=sys.stderr,
+                )
         else:
             size = IMAGE_SIZE
         job = {
@@ -266,6 +278,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "episodes": args.episodes,
             "seed": args.seed,
             "noise_seed": args.noise_seed,
+            "server_max_batch": max_batch,
             "variant": args.variant,
             "max_steps": args.max_steps,
             "no_progress": args.no_progress,

@@ -1,11 +1,15 @@
 """Paired comparison of two palm-eval runs on the same seeds: `python -m palm.eval.compare A B`.
 
-Each argument is a palm-eval output folder or its results.json, or several of them joined by commas
-(`A1,A2`: runs over other seeds, such as 0-99 and 100-199, pooled into one). For every condition both runs
-have, the seeds both ran are paired: per seed, subtasks completed in B minus in A. The mean of
-those differences is B's Avg. Len. minus A's on the shared seeds, and its standard error is the
-differences' standard deviation over sqrt(n), far smaller than two unpaired errors when the
-layouts, not the policies, decide most of an episode.
+Each argument is a palm-eval output folder or its results.json, or several of them joined by commas,
+pooled into one: runs over other seeds (`A1,A2`, such as 0-99 and 100-199), or other draws of the
+policy's noise on the same seeds (palm-eval --noise-seed), whose outcomes average per seed. For every
+condition both runs have, the seeds both ran are paired: per seed, subtasks completed in B (its mean
+over B's draws) minus in A. The mean of those differences is B's Avg. Len. minus A's on the shared
+seeds, and its standard error is the differences' standard deviation over sqrt(n). On the fruit task
+the layouts decide little of an episode (two draws of one checkpoint on the same 100 seeds correlate
+-0.24 to +0.29 per seed, README "How far two evaluations of one checkpoint lie apart"), so pairing
+removes little of the spread and more draws are what narrow it. `--table` prints each side's pooled
+k-in-a-row table and failure-mode rates.
 """
 
 from __future__ import annotations
@@ -15,6 +19,9 @@ import json
 import math
 from pathlib import Path
 from typing import Any
+
+from palm.eval.metrics import MODES
+from palm_client.chain import chain_table
 
 RESULTS_FILE = "results.json"
 
@@ -31,31 +38,53 @@ def load_results(path: str | Path) -> dict[str, Any]:
 
 def load_pooled(paths: str) -> dict[str, Any]:
     """Several palm-eval runs (comma-separated folders or results.json) as one: each condition's
-    episodes of all of them. A seed that two of them ran in the same condition is refused."""
+    episodes of all of them, each tagged with its run's `noise_seed` (0 for runs before the flag). An
+    episode of the same seed and noise draw in two of them is refused."""
     named = [p for p in paths.split(",") if p]
     if not named:
         raise ValueError(f"{paths!r}: expected one or more palm-eval output folders, joined by commas")
     pooled: dict[str, Any] = {"conditions": {}}
     for path in named:
-        for cond, summary in load_results(path)["conditions"].items():
+        results = load_results(path)
+        noise = int(results.get("noise_seed") or 0)
+        for cond, summary in results["conditions"].items():
             episodes = pooled["conditions"].setdefault(cond, {"episodes_detail": []})["episodes_detail"]
-            seen = {int(ep["seed"]) for ep in episodes}
-            twice = sorted(seen & {int(ep["seed"]) for ep in summary["episodes_detail"]})
+            seen = {(int(ep["seed"]), ep["noise_seed"]) for ep in episodes}
+            twice = sorted(s for s, n in seen & {(int(ep["seed"]), noise) for ep in summary["episodes_detail"]})
             if twice:
                 raise ValueError(
-                    f"{path}: seeds {twice[:5]} of condition {cond!r} are in an earlier run too: "
-                    "expected runs over other seeds"
+                    f"{path}: seeds {twice[:5]} of condition {cond!r} with noise draw {noise} are in an earlier run "
+                    "too: expected runs over other seeds or other draws (palm-eval --noise-seed)"
                 )
-            episodes.extend(summary["episodes_detail"])
+            episodes.extend({**ep, "noise_seed": noise} for ep in summary["episodes_detail"])
     return pooled
 
 
-def completed_by_seed(results: dict[str, Any], condition: str) -> dict[int, int]:
-    """{seed: subtasks completed in a row} of one condition of a palm-eval results.json."""
-    return {int(ep["seed"]): int(ep["completed"]) for ep in results["conditions"][condition]["episodes_detail"]}
+def completed_by_seed(results: dict[str, Any], condition: str) -> dict[int, float]:
+    """{seed: subtasks completed in a row} of one condition of a palm-eval results.json; a seed run
+    in several noise draws (a `load_pooled` of them) gets the mean over its draws."""
+    runs: dict[int, list[int]] = {}
+    for ep in results["conditions"][condition]["episodes_detail"]:
+        runs.setdefault(int(ep["seed"]), []).append(int(ep["completed"]))
+    return {seed: sum(done) / len(done) for seed, done in runs.items()}
 
 
-def paired_difference(a: dict[int, int], b: dict[int, int]) -> dict[str, float]:
+def pooled_table(results: dict[str, Any], condition: str) -> dict[str, Any]:
+    """One condition's episodes, every draw counted: the k-in-a-row table (`chain_table`), the share of
+    episodes with each failure mode, and how many seeds and draws they are."""
+    episodes = results["conditions"][condition]["episodes_detail"]
+    table = chain_table([int(ep["completed"]) for ep in episodes], [int(ep.get("subtasks", 6)) for ep in episodes])
+    with_failures = [ep for ep in episodes if "failures" in ep]
+    rates = {m: sum(bool(ep["failures"].get(m)) for ep in with_failures) / len(with_failures) for m in MODES}
+    return {
+        **table,
+        "failure_rates": rates if with_failures else {},
+        "seeds": len({int(ep["seed"]) for ep in episodes}),
+        "draws": len({ep.get("noise_seed", 0) for ep in episodes}),
+    }
+
+
+def paired_difference(a: dict[int, float], b: dict[int, float]) -> dict[str, float]:
     """B minus A over the seeds both ran: n, each mean, the mean difference and its standard error."""
     seeds = sorted(a.keys() & b.keys())
     if not seeds:
@@ -83,13 +112,31 @@ def compare(a: dict[str, Any], b: dict[str, Any]) -> dict[str, dict[str, float]]
     return {c: paired_difference(completed_by_seed(a, c), completed_by_seed(b, c)) for c in shared}
 
 
+def _print_tables(sides: dict[str, dict[str, Any]], conditions: list[str]) -> None:
+    print()
+    head = "| run | condition | episodes (seeds x draws) | " + " | ".join(str(k) for k in range(1, 7))
+    print(head + " | Avg. Len. | " + " | ".join(MODES) + " |")
+    print("|---|---|---|" + "---|" * 6 + "---|" + "---|" * len(MODES))
+    for name, results in sides.items():
+        for cond in conditions:
+            t = pooled_table(results, cond)
+            ks = " | ".join(f"{100 * t['in_a_row'].get(k, 0.0):.1f}%" for k in range(1, 7))
+            modes = " | ".join(f"{100 * t['failure_rates'][m]:.0f}%" if m in t["failure_rates"] else "-" for m in MODES)
+            count = f"{t['episodes']} ({t['seeds']} x {t['draws']})"
+            print(f"| {name} | {cond} | {count} | {ks} | {t['avg_len']:.2f} | {modes} |")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m palm.eval.compare", description=__doc__.split("\n\n")[0])
-    ap.add_argument("a", help="palm-eval folder (or results.json): the baseline; A1,A2 pools runs on other seeds")
+    ap.add_argument(
+        "a", help="palm-eval folder (or results.json): the baseline; A1,A2 pools runs on other seeds or other draws"
+    )
     ap.add_argument("b", help="palm-eval output folder (or results.json): the one compared with it; B1,B2 as for A")
+    ap.add_argument("--table", action="store_true", help="also each side's pooled k-in-a-row table and failure rates")
     args = ap.parse_args(argv)
     try:
-        rows = compare(load_pooled(args.a), load_pooled(args.b))
+        a, b = load_pooled(args.a), load_pooled(args.b)
+        rows = compare(a, b)
     except (OSError, ValueError, KeyError) as exc:
         ap.error(str(exc))
     print("| condition | seeds | A | B | B - A | SE | t | seeds B better / A better |")
@@ -100,6 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             f"| {cond} | {r['n']} | {r['a']:.2f} | {r['b']:.2f} | {r['diff']:+.2f} | {r['se']:.2f} | {t:+.1f} | "
             f"{r['b_better']} / {r['a_better']} |"
         )
+    if args.table:
+        _print_tables({"A": a, "B": b}, list(rows))
     return 0
 
 

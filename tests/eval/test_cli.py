@@ -92,6 +92,23 @@ def test_noise_seed_resets_the_policy_with_another_seed_on_the_same_layouts(live
     assert "noise draw 2" in (tmp_path / "ev2" / "results.md").read_text()
 
 
+def test_its_own_server_answers_one_act_at_a_time_so_workers_do_not_change_the_roll_outs(tmp_path):
+    """A micro-batch rounds differently from a single Act and parts closed-loop roll-outs: the server palm-eval
+    starts gets --max-batch 1, so --workers 2 gives the episodes --workers 1 gives."""
+    details = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        argv = ["--preset", "tiny", "--random-init", "--episodes", "2", "--workers", str(workers), "--max-steps", "12"]
+        assert main([*argv, "--out", str(out), "--quiet"]) == 0
+        acts = [line for line in (out / "server.log").read_text().splitlines() if "event=act " in line]
+        assert len(acts) == 8 and all(" batch=1 " in line for line in acts)  # 2 episodes x 4 Acts, one at a time
+        res = json.loads((out / "results.json").read_text())
+        assert res["server_max_batch"] == 1
+        details[workers] = [{k: e[k] for k in ("seed", "steps", "grasps", "completed")}
+                            for e in res["conditions"]["none"]["episodes_detail"]]
+    assert sorted(details[1], key=lambda e: e["seed"]) == sorted(details[2], key=lambda e: e["seed"])
+
+
 def test_starts_and_stops_its_own_server(tmp_path):
     out = tmp_path / "ev"
     assert main(["--preset", "tiny", "--random-init", "--episodes", "1", "--max-steps", "6", "--out", str(out), "--quiet"]) == 0

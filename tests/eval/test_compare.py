@@ -4,7 +4,16 @@ from pathlib import Path
 
 import pytest
 
-from palm.eval.compare import compare, load_results, main, paired_difference
+from palm.eval.compare import (
+    compare,
+    completed_by_seed,
+    load_pooled,
+    load_results,
+    main,
+    paired_difference,
+    pooled_table,
+)
+from palm.eval.metrics import MODES
 
 RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 
@@ -55,3 +64,36 @@ def test_compare_pools_runs_over_other_seeds(tmp_path, capsys):
     with pytest.raises(SystemExit):  # the same seeds twice are not other seeds
         main([twice, v5])
     assert "are in an earlier run too" in capsys.readouterr().err
+
+
+def _run(tmp_path, name: str, noise_seed: int, completed: dict[int, int], failures=()) -> str:
+    episodes = [
+        {"seed": s, "completed": c, "subtasks": 6, "failures": {m: [{}] if m in failures else [] for m in MODES}}
+        for s, c in completed.items()
+    ]
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "results.json").write_text(
+        json.dumps({"noise_seed": noise_seed, "conditions": {"none": {"episodes_detail": episodes}}})
+    )
+    return str(tmp_path / name)
+
+
+def test_compare_pools_noise_draws_of_the_same_seeds_as_their_mean(tmp_path, capsys):
+    a0 = _run(tmp_path, "a0", 0, {0: 2, 1: 0, 2: 6})
+    a1 = _run(tmp_path, "a1", 1, {0: 4, 1: 0, 2: 3})  # another draw on the same layouts
+    b = _run(tmp_path, "b", 0, {0: 3, 1: 1, 2: 6}, failures=("repeat",))
+    a = load_pooled(f"{a0},{a1}")
+    assert completed_by_seed(a, "none") == {0: 3.0, 1: 0.0, 2: 4.5}
+    r = paired_difference(completed_by_seed(a, "none"), completed_by_seed(load_pooled(b), "none"))
+    assert (r["n"], r["a"], r["diff"], r["b_better"], r["a_better"]) == (3, 2.5, pytest.approx(2.5 / 3), 2, 0)
+    t = pooled_table(a, "none")
+    assert (t["episodes"], t["seeds"], t["draws"]) == (6, 3, 2) and t["avg_len"] == pytest.approx(15 / 6)
+    assert t["in_a_row"][1] == pytest.approx(4 / 6) and t["in_a_row"][6] == pytest.approx(1 / 6)
+    assert main([f"{a0},{a1}", b, "--table"]) == 0
+    out = capsys.readouterr().out
+    assert "| none | 3 | 2.50 | 3.33 | +0.83 |" in out
+    assert "| A | none | 6 (3 x 2) | 66.7% |" in out and "| B | none | 3 (3 x 1) |" in out
+    assert "| 2.50 | 0% | 0% | 0% | 0% |" in out and "| 3.33 | 100% | 0% | 0% | 0% |" in out
+    with pytest.raises(SystemExit):  # the same draw of the same seeds twice is neither
+        main([f"{a0},{a1},{a1}", b])
+    assert "with noise draw 1 are in an earlier run too" in capsys.readouterr().err
