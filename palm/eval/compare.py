@@ -73,12 +73,10 @@ def pooled_table(results: dict[str, Any], condition: str) -> dict[str, Any]:
     """One condition's episodes, every draw counted: the k-in-a-row table (`chain_table`), the share of
     episodes with each failure mode, and how many seeds and draws they are."""
     episodes = results["conditions"][condition]["episodes_detail"]
-    table = chain_table([int(ep["completed"]) for ep in episodes], [int(ep.get("subtasks", 6)) for ep in episodes])
-    with_failures = [ep for ep in episodes if "failures" in ep]
-    rates = {m: sum(bool(ep["failures"].get(m)) for ep in with_failures) / len(with_failures) for m in MODES}
+    table = chain_table([int(ep["completed"]) for ep in episodes], [int(ep["subtasks"]) for ep in episodes])
     return {
         **table,
-        "failure_rates": rates if with_failures else {},
+        "failure_rates": {m: sum(bool(ep["failures"][m]) for ep in episodes) / len(episodes) for m in MODES},
         "seeds": len({int(ep["seed"]) for ep in episodes}),
         "draws": len({ep.get("noise_seed", 0) for ep in episodes}),
     }
@@ -113,17 +111,18 @@ def compare(a: dict[str, Any], b: dict[str, Any]) -> dict[str, dict[str, float]]
 
 
 def _print_tables(sides: dict[str, dict[str, Any]], conditions: list[str]) -> None:
+    tables = {(name, cond): pooled_table(results, cond) for name, results in sides.items() for cond in conditions}
+    ks = range(1, max(len(t["in_a_row"]) for t in tables.values()) + 1)
     print()
-    head = "| run | condition | episodes (seeds x draws) | " + " | ".join(str(k) for k in range(1, 7))
-    print(head + " | Avg. Len. | " + " | ".join(MODES) + " |")
-    print("|---|---|---|" + "---|" * 6 + "---|" + "---|" * len(MODES))
-    for name, results in sides.items():
-        for cond in conditions:
-            t = pooled_table(results, cond)
-            ks = " | ".join(f"{100 * t['in_a_row'].get(k, 0.0):.1f}%" for k in range(1, 7))
-            modes = " | ".join(f"{100 * t['failure_rates'][m]:.0f}%" if m in t["failure_rates"] else "-" for m in MODES)
-            count = f"{t['episodes']} ({t['seeds']} x {t['draws']})"
-            print(f"| {name} | {cond} | {count} | {ks} | {t['avg_len']:.2f} | {modes} |")
+    print(
+        f"| run | condition | episodes (seeds x draws) | {' | '.join(map(str, ks))} | Avg. Len. | {' | '.join(MODES)} |"
+    )
+    print("|---|---|---|" + "---|" * (len(ks) + 1 + len(MODES)))
+    for (name, cond), t in tables.items():
+        shares = " | ".join(f"{100 * t['in_a_row'].get(k, 0.0):.1f}%" for k in ks)
+        modes = " | ".join(f"{100 * t['failure_rates'][m]:.0f}%" for m in MODES)
+        count = f"{t['episodes']} ({t['seeds']} x {t['draws']})"
+        print(f"| {name} | {cond} | {count} | {shares} | {t['avg_len']:.2f} | {modes} |")
 
 
 def main(argv: list[str] | None = None) -> int:
