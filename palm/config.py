@@ -213,12 +213,16 @@ class SwitchConfig(_Strict):
     subtask, whose completion ends the episode, needs `done_confirm_acts` such Acts. These are
     serving defaults carried by the checkpoint, because the best rule depends on how the model's
     progress is calibrated (measured in closed loop: Avg. Len. against Switch Ahead); palm-serve's
-    flags of the same names override them."""
+    flags of the same names override them. The stall rule (`stall_acts`, `stall_noise_scale`) belongs
+    to it: a subtask that has not completed after `stall_acts` Acts is sampled with more noise until
+    it does."""
 
     progress_threshold: float = Field(0.9, ge=0, le=1, description="phi: progress that completes a subtask (the paper's 0.9)")
     progress_confirm_acts: int = Field(2, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi that complete a subtask")
     min_subtask_steps: int = Field(3, ge=1, le=MAX_MIN_SUBTASK_STEPS, description="minimum dwell: Acts an episode spends in a subtask before it may advance")
     done_confirm_acts: int | None = Field(None, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi that complete the last subtask, which ends the episode (default: progress_confirm_acts)")
+    stall_acts: int = Field(0, ge=0, le=MAX_MIN_SUBTASK_STEPS, description="Acts in one subtask after which, until it completes, the DiT samples with stall_noise_scale instead of dit.sample_noise_scale (a policy that hovers without finishing its subtask explores more); 0: off")
+    stall_noise_scale: float = Field(1.0, ge=0, le=1, description="the sampling noise of a subtask that has run stall_acts Acts without completing")
 
 
 class PALMConfig(_Strict):

@@ -93,6 +93,7 @@ class EpisodeState:
     states: deque  # per step: state (7,) float32 tensor
     step_instructions: deque  # per step: the instruction that was active when the observation arrived
     step_index: int = 0
+    noise_scale: float | None = None  # this episode's sampling noise for its next Acts (None: dit.sample_noise_scale)
 
 
 def bf16_matmul_weights(model: PALM) -> PALM:
@@ -299,6 +300,13 @@ class PALMPolicy:
         """Scale of the DiT's starting noise from now on (`dit.sample_noise_scale`: 1 samples, 0 is deterministic)."""
         self.model.cfg = self.cfg = self.model.cfg.with_noise_scale(scale)
 
+    @staticmethod
+    def set_episode_noise_scale(ep: EpisodeState, scale: float | None) -> None:
+        """Sample this episode's next Acts with noise `scale` (0 to 1); None: the model's dit.sample_noise_scale."""
+        if scale is not None and not 0 <= scale <= 1:
+            raise ValueError(f"noise_scale: {scale} is outside [0, 1]")
+        ep.noise_scale = None if scale is None else float(scale)
+
     def set_sample_draws(self, draws: int) -> None:
         """Chunks sampled per Act from now on (`dit.sample_draws`: above 1 the medoid is served)."""
         self.model.cfg = self.cfg = self.model.cfg.with_sample_draws(draws)
@@ -349,7 +357,9 @@ class PALMPolicy:
             self._sync()
             t2 = time.perf_counter()
             noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim) or (B, draws, chunk, y_dim)
-            pred = m.sample_chunk(out, noise)
+            base = self.cfg.dit.sample_noise_scale
+            scales = torch.tensor([base if ep.noise_scale is None else ep.noise_scale for ep in eps])  # (B,)
+            pred = m.sample_chunk(out, noise, scales)
         pred = {k: v.detach().float().cpu().numpy() for k, v in pred.items()}
         t3 = time.perf_counter()
         timings = {"encode": (t1 - t0) * 1e3, "backbone": (t2 - t1) * 1e3, "sampling": (t3 - t2) * 1e3}

@@ -185,13 +185,18 @@ class PALM(nn.Module):
     # ------------------------------------------------------------------------------------------
     # inference
     # ------------------------------------------------------------------------------------------
-    def sample_chunk(self, out: WindowOutputs, noise: torch.Tensor) -> dict[str, torch.Tensor]:
+    def sample_chunk(self, out: WindowOutputs, noise: torch.Tensor, noise_scale: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Decode the newest step of each window. noise (b, chunk, y_dim), or (b, draws, chunk, y_dim) to
-        sample `draws` chunks per window and keep their medoid; scaled by `dit.sample_noise_scale`
-        -> unnormalized actions etc."""
+        sample `draws` chunks per window and keep their medoid; scaled by `noise_scale` (b,), one scale
+        per window, or by `dit.sample_noise_scale` -> unnormalized actions etc."""
         aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)
         draws = noise.shape[1] if noise.dim() == 4 else 1
-        noise = noise.reshape(-1, *noise.shape[-2:]) * self.cfg.dit.sample_noise_scale  # (b*draws, chunk, y_dim)
+        if noise_scale is None:
+            scale = torch.full((noise.shape[0],), self.cfg.dit.sample_noise_scale, device=noise.device)  # (b,)
+        else:
+            scale = noise_scale.to(noise.device, noise.dtype)  # (b,)
+        scale = scale.repeat_interleave(draws)[:, None, None]  # (b*draws, 1, 1)
+        noise = noise.reshape(-1, *noise.shape[-2:]) * scale  # (b*draws, chunk, y_dim)
         logits = self.stage_logits(aff)
         cond, tokens = self.dit_condition(act, logits)
         if draws > 1:

@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     add(eps, "min_subtask_steps", type=int, metavar="N")
     add(eps, "progress_confirm_acts", type=int, metavar="N")
     add(eps, "done_confirm_acts", type=int, metavar="N")
+    add(eps, "stall_acts", type=int, metavar="N")
+    add(eps, "stall_noise_scale", type=float, metavar="S")
     sec = p.add_argument_group("security (README \"Security\"): a host beyond loopback needs TLS/CURVE and tokens")
     add(sec, "auth_token_file", metavar="FILE")
     add(sec, "tls_cert", metavar="PEM")

@@ -94,6 +94,12 @@ class ServerConfig(BaseModel):
     done_confirm_acts: int | None = Field(None, ge=1, le=MAX_PROGRESS_CONFIRM_ACTS, description="consecutive Acts whose progress is >= phi "
                                           "that complete the last subtask, which ends the episode (default: the checkpoint's "
                                           "switch.done_confirm_acts, else --progress-confirm-acts)")
+    stall_acts: int | None = Field(None, ge=0, le=MAX_MIN_SUBTASK_STEPS, description="Acts in one subtask after which, "
+                                   "until it completes, the DiT samples with --stall-noise-scale; 0: off (default: the "
+                                   "checkpoint's switch.stall_acts)")
+    stall_noise_scale: float | None = Field(None, ge=0, le=1, description="the sampling noise of a subtask that has run "
+                                            "--stall-acts Acts without completing (default: the checkpoint's "
+                                            "switch.stall_noise_scale)")
     # running as one replica of many
     replica_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_:-]{1,64}$", description="this replica's name, "
                                    "the prefix of the episode ids it makes (default: host name and port)")

@@ -30,6 +30,7 @@ import numpy as np
 from palm_client import codec
 from palm_client.errors import (FailedPrecondition, Internal, InvalidArgument, PolicyError, ResourceExhausted,
                                 Unavailable, clipped, shown)
+from palm.config import SwitchConfig
 from palm_server import __version__
 from palm_server.batcher import Job, MicroBatcher
 from palm_server.config import ServerConfig
@@ -85,7 +86,9 @@ class PolicyCore:
         self.state_min = np.asarray(self.spec.state_min or [-np.inf] * self.spec.state_dim, np.float64)
         self.state_max = np.asarray(self.spec.state_max or [np.inf] * self.spec.state_dim, np.float64)
         # the switch rule: palm-serve's flag where given, else the checkpoint's own (its config's `switch`)
-        self.switch = {k: getattr(c, k) if getattr(c, k) is not None else v for k, v in self.spec.switch.items()}
+        # (a rule field the spec lacks, e.g. from a checkpoint older than it, takes SwitchConfig's default)
+        own = {**SwitchConfig().model_dump(), **self.spec.switch}
+        self.switch = {k: getattr(c, k) if getattr(c, k) is not None else v for k, v in own.items()}
         if self.switch.get("done_confirm_acts") is None:  # not set for this model: the episode ends as any subtask does
             self.switch["done_confirm_acts"] = c.done_confirm_acts or self.switch["progress_confirm_acts"]
         self.metadata = self._build_metadata()
@@ -346,6 +349,8 @@ class PolicyCore:
         works: list[_ActWork] = [j.payload for j in jobs]
         self.metrics.batch_size.observe(len(jobs))
         marks = [self.policy.mark(w.episode.policy_state) for w in works]
+        for w in works:
+            self.policy.set_episode_noise_scale(w.episode.policy_state, self._stall_noise_scale(w.episode.tracker))
         results = self.policy.step_batch([w.episode.policy_state for w in works], [w.images for w in works],
                                          [w.state for w in works])
         if len(results) != len(works):
@@ -381,6 +386,14 @@ class PolicyCore:
             answered.append((ep.episode_id, work.seq, ep.tracker.index, ep.tracker.count, float(res.progress[0]),
                              timings, upd.subtask_done))
         self.batcher.after_answers(lambda: self._log_answers(answered, len(jobs)))
+
+    def _stall_noise_scale(self, tracker: SubtaskTracker) -> float | None:
+        """The stall rule: a subtask still open after `stall_acts` Acts is sampled with `stall_noise_scale`
+        until it completes; None (the model's own noise) otherwise, or with the rule off (0)."""
+        acts = int(self.switch["stall_acts"])
+        if acts and not tracker.done and tracker.steps_in_subtask >= acts:
+            return float(self.switch["stall_noise_scale"])
+        return None
 
     def _log_answers(self, answered: list[tuple], batch: int) -> None:
         """The metrics and log lines of one batch's answers (on the worker, after they are sent)."""

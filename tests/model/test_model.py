@@ -236,6 +236,25 @@ def test_zero_noise_scale_samples_the_same_chunk_from_any_noise(micro_cfg, tmp_p
     assert PALMPolicy.from_checkpoint(tmp_path / "ckpt").cfg.dit.sample_noise_scale == 0.0
 
 
+def test_an_episode_noise_scale_serves_as_the_model_scale_would_and_leaves_the_others(micro_cfg):
+    """The stall rule's per-episode noise: an episode sampled at scale s in a batch gets the chunk a
+    model with dit.sample_noise_scale = s gives it, and its batch neighbours keep the model's own."""
+    pol = _policy(micro_cfg)
+    obs = [random_obs(micro_cfg, np.random.default_rng(5)) for _ in range(2)]
+    eps = [pol.new_episode("x", s) for s in (0, 1)]
+    pol.set_episode_noise_scale(eps[0], 0.0)  # (a random micro model saturates its chunks at any scale above 0)
+    batched = pol.step_batch(eps, [o[0] for o in obs], [o[1] for o in obs])
+    own = pol.step(pol.new_episode("x", 1), *obs[1]).actions  # the model's scale (1)
+    pol.set_noise_scale(0.0)
+    scaled = pol.step(pol.new_episode("x", 0), *obs[0]).actions
+    np.testing.assert_allclose(batched[0].actions, scaled, atol=1e-5)
+    np.testing.assert_allclose(batched[1].actions, own, atol=1e-5)
+    pol.set_noise_scale(1.0)
+    assert not np.allclose(batched[0].actions, pol.step(pol.new_episode("x", 0), *obs[0]).actions)  # the scale mattered
+    with pytest.raises(ValueError, match="noise_scale: 1.5 is outside"):
+        pol.set_episode_noise_scale(eps[0], 1.5)
+
+
 def test_medoid_draw_keeps_the_draw_nearest_the_others():
     from palm.model.diffusion import medoid_draw
 

@@ -158,6 +158,27 @@ def test_the_checkpoint_carries_its_switch_rule(policy, make_obs):
         assert PolicyClient.connect(server.urls["grpc"]).metadata["done_confirm_acts"] == 1
 
 
+def test_stall_rule_samples_a_long_open_subtask_with_its_own_noise(policy, make_obs):
+    """--stall-acts N: from a subtask's (N+1)-th Act until it completes, the chunk is sampled with
+    --stall-noise-scale; the Acts before, and those of the next subtask, as without the rule."""
+    subtasks = ["pick up the pineapple", "place it on the white plate"]
+    rule = {"progress_threshold": 0.0, "progress_confirm_acts": 1, "min_subtask_steps": 3}  # each subtask: 3 Acts
+
+    def chunks(**flags):
+        with running_server(policy, **rule, **flags) as server:
+            ep = PolicyClient.connect(server.urls["zmq"]).reset("put the pineapple away", subtasks=subtasks, seed=4)
+            replies = [ep.act(*make_obs(i)) for i in range(5)]
+        assert [r.subtask_index for r in replies] == [0, 0, 1, 1, 1]
+        return [r.actions for r in replies]
+
+    plain = chunks()
+    assert policy.cfg.dit.sample_noise_scale == 1.0  # the random model samples at 1; the stalled Acts at 0
+    stalled = chunks(stall_acts=2, stall_noise_scale=0.0)
+    same = [np.array_equal(a, b) for a, b in zip(plain, stalled)]
+    assert same == [True, True, False, True, True]  # the third Act of subtask 0 (2 Acts in it) was the stalled one
+    assert all(np.array_equal(a, b) for a, b in zip(chunks(stall_acts=0, stall_noise_scale=0.0), plain))  # 0: off
+
+
 def test_metrics_endpoint(policy, make_obs):
     with running_server(policy, metrics_port=-1) as server:
         client = PolicyClient.connect(server.urls["zmq"])
