@@ -1,6 +1,6 @@
 # Tried 2026-12-24 as stage 9, not kept: DAgger episodes driven by stage 8's own policy (v5), labelled by the
 # turning expert (--nearest-yaw --turn-within 0.04), merged into stage 8's mixture. v5 hovers above the first
-# fruit with the tool turned away from its grasp yaw (README, "Where the first pick fails"); these episodes
+# fruit with the tool turned away from its grasp yaw (docs/fruit-tiny.md, "Where the first pick fails"); these episodes
 # hold the states its turns drift into, with the expert's way back.
 #   palm-collect --variant paper:0.8,random:0.2 --compression lzf --out data/fruit-turn-dagger300 --episodes 300
 #     --workers 2 --seed 60000 --nearest-yaw --turn-within 0.04 --detour-rate 0.15 --detour-max-steps 16

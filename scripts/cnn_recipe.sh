@@ -98,7 +98,7 @@ stage -dagger
 stage -history2  # a window of two observations, 3 steps apart
 stage -history2-800
 # stages 7 and 8: demonstrations that turn to the pineapple's grasp yaw only once above it, where the wrist camera
-# sees it (README, "Where the first pick fails"), then the same windows with the turning ones drawn 3x. One mixture
+# sees it (docs/fruit-tiny.md, "Where the first pick fails"), then the same windows with the turning ones drawn 3x. One mixture
 # serves both chains (the first to get here merges it); on 2026-12-24 it held the ablation's DAgger200, as the
 # mixture under stages 5 and 6 did. The 600 were collected with palm-collect's defaults (the paper layout, gzip).
 collect data/fruit-turn-within600 --episodes 600 --workers 2 --seed 50000 --nearest-yaw --turn-within 0.04 \
@@ -107,9 +107,9 @@ merge data/fruit-turn-mixed data/fruit-turn-within600 "data/fruit-dagger200$abla
   data/fruit-recovery300 data/fruit1000
 stage -turn-within
 stage -turn-within-repeat3  # turn_repeat: 3
-# the serving export carries what it is served with: sampling noise 0.5 (README, "Sampling noise 0.5 places more
+# the serving export carries what it is served with: sampling noise 0.5 (docs/fruit-tiny.md, "Sampling noise 0.5 places more
 # fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act, the
-# last subtask (the episode's end) on two (README, "The switch rule was the wall after the pick")
+# last subtask (the episode's end) on two (docs/fruit-tiny.md, "The switch rule was the wall after the pick")
 serving=(--noise-scale 0.5)
 [ -n "$ablation" ] || serving+=(--progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2)
 run python -m palm.checkpoint "$last/ckpt" "$last/export" "${serving[@]}"

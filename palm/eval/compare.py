@@ -7,7 +7,7 @@ condition both runs have, the seeds both ran are paired: per seed, subtasks comp
 over B's draws) minus in A. The mean of those differences is B's Avg. Len. minus A's on the shared
 seeds, and its standard error is the differences' standard deviation over sqrt(n). On the fruit task
 the layouts decide little of an episode (two draws of one checkpoint on the same 100 seeds correlate
--0.24 to +0.29 per seed, README "How far two evaluations of one checkpoint lie apart"), so pairing
+-0.24 to +0.29 per seed, docs/fruit-tiny.md "How far two evaluations of one checkpoint lie apart"), so pairing
 removes little of the spread and more draws are what narrow it. `--table` prints each side's pooled
 k-in-a-row table and failure-mode rates.
 """

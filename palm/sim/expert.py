@@ -10,7 +10,7 @@ anchor on: "grasp_contact" (first step both fingers touch the fruit, once per gr
 With `turn_descending` the expert does not wait above the fruit for its turn: it descends as soon as it is
 above it, turning on the way down at a speed that lands it at the grasp height as the turn ends, and closes once
 both are reached. A policy that cannot read its yaw error from the frames then learns "go down and turn", never
-"hover until the turn is done" (README, "Where the first pick fails").
+"hover until the turn is done" (docs/fruit-tiny.md, "Where the first pick fails").
 
 Recovery demonstrations: with `miss_rate` > 0 the first grasp attempt of a pick subtask is, with
 that probability, aimed `MISS_DISTANCE` beside the fruit, so the gripper closes on nothing; the

@@ -30,7 +30,7 @@ def test_paired_difference_pairs_the_seeds_both_ran():
 
 
 def test_compare_reads_palm_eval_results_and_reproduces_the_readme_figures(capsys):
-    # the stage-5 progress ablation in the README: 1.08 against 1.88, paired -0.80, SE 0.22
+    # the stage-5 progress ablation in docs/fruit-tiny.md: 1.08 against 1.88, paired -0.80, SE 0.22
     stage5, ablation = (
         str(RESULTS / "fruit-tiny-cnn-history2-noise0.5"),
         str(RESULTS / "fruit-tiny-cnn-history2-no-progress"),
@@ -53,7 +53,7 @@ def test_compare_names_what_it_expected(tmp_path, capsys):
 
 
 def test_compare_pools_runs_over_other_seeds(tmp_path, capsys):
-    # the README's 200-seed figure for v5 against v4: 2.405 against 2.105 (printed 2.40, 2.10), paired +0.30, SE 0.18
+    # docs/fruit-tiny.md: v5 against v4 over 200 seeds, 2.405 against 2.105 (printed 2.40, 2.10), paired +0.30, SE 0.18
     v4, v5 = (
         f"{RESULTS / name},{RESULTS / name}-seeds100-199"
         for name in ("fruit-tiny-cnn-history2-800-shipped", "fruit-tiny-cnn-turn-within-repeat3")
