@@ -174,6 +174,7 @@ class PolicyCore:
             "state_min": [float(v) for v in self.state_min], "state_max": [float(v) for v in self.state_max],
             "history_stride": int(s.history_stride), "progress_confirm_acts": int(self.switch["progress_confirm_acts"]),
             "done_confirm_acts": int(self.switch["done_confirm_acts"]),
+            "stall_acts": int(self.switch["stall_acts"]), "stall_noise_scale": float(self.switch["stall_noise_scale"]),
             "replica_id": self.replica_id,
         }
 

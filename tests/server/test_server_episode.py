@@ -166,6 +166,10 @@ def test_stall_rule_samples_a_long_open_subtask_with_its_own_noise(policy, make_
 
     def chunks(**flags):
         with running_server(policy, **rule, **flags) as server:
+            for url in (server.urls["grpc"], server.urls["zmq"]):  # Metadata reports the rule that applies, on both
+                meta = PolicyClient.connect(url).metadata
+                assert (meta["stall_acts"], meta["stall_noise_scale"]) == (flags.get("stall_acts", 0),
+                                                                           flags.get("stall_noise_scale", 1.0))
             ep = PolicyClient.connect(server.urls["zmq"]).reset("put the pineapple away", subtasks=subtasks, seed=4)
             replies = [ep.act(*make_obs(i)) for i in range(5)]
         assert [r.subtask_index for r in replies] == [0, 0, 1, 1, 1]
