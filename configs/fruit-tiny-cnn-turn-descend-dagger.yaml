@@ -15,6 +15,19 @@
 #   mkdir -p runs/fruit-tiny-cnn-turn-within-repeat3 && cp -r training/fruit-tiny-cnn-turn-within-repeat3 runs/fruit-tiny-cnn-turn-within-repeat3/ckpt
 #   palm-train policy --config configs/fruit-tiny-cnn-turn-descend-dagger.yaml
 # (the other datasets as scripts/cnn_recipe.sh collects them)
+# Measured (2026-12-24, AMD EPYC with AVX-512 BF16, so palm-train's bf16 autocast was on, 2 threads): the 600 in 15.4 min,
+# the DAgger 300 in 10.2 min (41,475 steps), the whole mixture 2,700 episodes (353,976 steps, ~15 GB lzf) in ~57 min;
+# training 8.7 min at 2.4-2.6 s/step after a 10-min frame cache (part of it beside the test suite). Held out at step 200
+# reach_cos 0.878, reach_cos_start 0.908, reach_cos_first 0.908 (v5: 0.865 / 0.903 / 0.860). Closed loop, exported as
+# v5 (python -m palm.checkpoint runs/fruit-tiny-cnn-turn-descend-dagger/ckpt runs/fruit-tiny-cnn-turn-descend-dagger/export
+# --noise-scale 0.5 --progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2; palm-eval --ckpt
+# runs/fruit-tiny-cnn-turn-descend-dagger/export --episodes 100 --workers 2 --seed S [--noise-seed 1], 6-8 min each):
+# 2.40 (seeds 0-99), 2.36 (100-199), 2.47 (0-99, noise seed 1): 2.41 over 300 episodes against v5's 2.30 over 600,
+# per seed +0.10 (SE 0.15): not distinguishable from v5, so not shipped. First fruit 72% (v5 68%), all six 18% (16%),
+# Repeat 41% (33%), Premature Stop 47% (42%); closes a median 1.9-2.2 cm from the fruit (2.4), 43-51% holding it.
+# docs/results/fruit-tiny-cnn-turn-descend-dagger{,-seeds100-199,-draw1}. Its weights with their heads, bf16, exported
+# with v5's serving settings: training/fruit-tiny-cnn-turn-descend-dagger (serve it as is: palm-serve --ckpt
+# training/fruit-tiny-cnn-turn-descend-dagger), so more draws and the perturbation table need no re-collection.
 extends: fruit-tiny-cnn-turn-within-repeat3.yaml
 data: data/fruit-turn-descend-dagger-mixed
 out: runs/fruit-tiny-cnn-turn-descend-dagger
