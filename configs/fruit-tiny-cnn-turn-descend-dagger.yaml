@@ -22,10 +22,11 @@
 # v5 (python -m palm.checkpoint runs/fruit-tiny-cnn-turn-descend-dagger/ckpt runs/fruit-tiny-cnn-turn-descend-dagger/export
 # --noise-scale 0.5 --progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2; palm-eval --ckpt
 # runs/fruit-tiny-cnn-turn-descend-dagger/export --episodes 100 --workers 2 --seed S [--noise-seed 1], 6-8 min each):
-# 2.40 (seeds 0-99), 2.36 (100-199), 2.47 (0-99, noise seed 1): 2.41 over 300 episodes against v5's 2.30 over 600,
-# per seed +0.10 (SE 0.15): not distinguishable from v5, so not shipped. First fruit 72% (v5 68%), all six 18% (16%),
+# 2.40 (seeds 0-99), 2.36 (100-199), 2.47 (0-99, noise seed 1), 2.51 (100-199, noise seed 1, served from training/):
+# 2.44 over 400 episodes against v5's 2.30 over 600, per seed +0.14 (SE 0.13, t = 1.0): not yet distinguishable from
+# v5, so not shipped. First fruit 72% (v5 68%), all six 18% (16%),
 # Repeat 41% (33%), Premature Stop 47% (42%); closes a median 1.9-2.2 cm from the fruit (2.4), 43-51% holding it.
-# docs/results/fruit-tiny-cnn-turn-descend-dagger{,-seeds100-199,-draw1}. Its weights with their heads, bf16, exported
+# docs/results/fruit-tiny-cnn-turn-descend-dagger{,-seeds100-199,-draw1,-draw1-seeds100-199}. Its weights with their heads, bf16, exported
 # with v5's serving settings: training/fruit-tiny-cnn-turn-descend-dagger (serve it as is: palm-serve --ckpt
 # training/fruit-tiny-cnn-turn-descend-dagger), so more draws and the perturbation table need no re-collection.
 extends: fruit-tiny-cnn-turn-within-repeat3.yaml
