@@ -357,8 +357,10 @@ class PALMPolicy:
             self._sync()
             t2 = time.perf_counter()
             noise = torch.stack([self._noise(ep) for ep in eps]).to(self.device)  # (B, chunk, y_dim) or (B, draws, chunk, y_dim)
-            base = self.cfg.dit.sample_noise_scale
-            scales = torch.tensor([base if ep.noise_scale is None else ep.noise_scale for ep in eps])  # (B,)
+            scales = None  # every episode at the model's own noise (the stall rule off or not fired)
+            if any(ep.noise_scale is not None for ep in eps):
+                base = self.cfg.dit.sample_noise_scale
+                scales = torch.tensor([base if ep.noise_scale is None else ep.noise_scale for ep in eps])  # (B,)
             pred = m.sample_chunk(out, noise, scales)
         pred = {k: v.detach().float().cpu().numpy() for k, v in pred.items()}
         t3 = time.perf_counter()

@@ -191,11 +191,9 @@ class PALM(nn.Module):
         per window, or by `dit.sample_noise_scale` -> unnormalized actions etc."""
         aff, act = out.affordance[:, -1], out.action[:, -1]  # (b, 4q, D), (b, chunk, D)
         draws = noise.shape[1] if noise.dim() == 4 else 1
-        if noise_scale is None:
-            scale = torch.full((noise.shape[0],), self.cfg.dit.sample_noise_scale, device=noise.device)  # (b,)
-        else:
-            scale = noise_scale.to(noise.device, noise.dtype)  # (b,)
-        scale = scale.repeat_interleave(draws)[:, None, None]  # (b*draws, 1, 1)
+        scale = self.cfg.dit.sample_noise_scale
+        if noise_scale is not None:
+            scale = noise_scale.to(noise.device, noise.dtype).repeat_interleave(draws)[:, None, None]  # (b,) -> (b*draws, 1, 1)
         noise = noise.reshape(-1, *noise.shape[-2:]) * scale  # (b*draws, chunk, y_dim)
         logits = self.stage_logits(aff)
         cond, tokens = self.dit_condition(act, logits)

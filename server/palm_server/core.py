@@ -86,7 +86,7 @@ class PolicyCore:
         self.state_min = np.asarray(self.spec.state_min or [-np.inf] * self.spec.state_dim, np.float64)
         self.state_max = np.asarray(self.spec.state_max or [np.inf] * self.spec.state_dim, np.float64)
         # the switch rule: palm-serve's flag where given, else the checkpoint's own (its config's `switch`)
-        # (a rule field the spec lacks, e.g. from a checkpoint older than it, takes SwitchConfig's default)
+        # (a field a hand-built PolicySpec.switch lacks takes SwitchConfig's default; a checkpoint's is always whole)
         own = {**SwitchConfig().model_dump(), **self.spec.switch}
         self.switch = {k: getattr(c, k) if getattr(c, k) is not None else v for k, v in own.items()}
         if self.switch.get("done_confirm_acts") is None:  # not set for this model: the episode ends as any subtask does

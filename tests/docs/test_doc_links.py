@@ -1,6 +1,7 @@
 """Every relative link in the README and docs/*.md resolves: the file exists and, for `#anchor`, the
 target has a heading with that GitHub anchor."""
 
+import functools
 import re
 from pathlib import Path
 
@@ -18,6 +19,7 @@ def github_anchor(heading: str) -> str:
     return text.replace(" ", "-")
 
 
+@functools.cache
 def anchors(path: Path) -> set[str]:
     text = re.sub(r"```.*?```", "", path.read_text(), flags=re.S)  # a '#' line in a code block is no heading
     seen: dict[str, int] = {}
