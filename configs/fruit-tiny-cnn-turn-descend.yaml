@@ -1,4 +1,4 @@
-# Stage 9 (tried 2026-12-24): stage 8 (v5) trained 200 more steps on stage 8's mixture with its 600 turning
+# Stage (9c) (tried 2026-12-24, not kept): stage 8 (v5) trained 200 more steps on stage 8's mixture with its 600 turning
 # demonstrations replaced by the same 600 layouts (seeds 50000 on) where the expert turns on the way down instead of
 # above the fruit (palm-collect --turn-descending). v5 hovers above the first fruit turning; stage 8's expert only
 # descends once its yaw error is under YAW_REACHED (palm/sim/expert.py), so its demonstrations hold ~10 steps per

@@ -1,23 +1,24 @@
 #!/usr/bin/env bash
 # The keypoint-CNN recipe of the shipped checkpoint, every step in order: the demonstrations, the
-# eight training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
+# nine training stages (configs/fruit-tiny-cnn*.yaml, whose headers say why each one exists), the
 # serving export. With --no-progress it trains the "PALM (no progress)" ablation instead: the same
 # data, stages, steps, batch and seeds in its own chain (configs/*-no-progress.yaml), no progress
-# target and the whole-task instruction; its DAgger episodes (seeds 40000 on, as the recipe's) are
-# driven by its own stage-2 policy, so it needs nothing of the recipe's runs.
+# target and the whole-task instruction; its stage-4 DAgger episodes (seeds 40000 on, as the recipe's)
+# are driven by its own stage-2 policy, and stage 9's, which both chains share, by the shipped chain's
+# stage 8 (its committed copy in training/ when that run is not there).
 #
 # Run from the repository root. Safe to stop and re-run: a dataset with its dataset.json
 # (collected or merged) is kept, and palm-train resumes a stage from its last
 # checkpoint (a finished stage only reloads its caches). On this project's 2-core CPU the data take
-# about 1.9 h and the stages about 6 h (README, "The shipped checkpoint"). --from-stage N goes on
+# about 2.3 h and the stages about 6.5 h (README, "The shipped checkpoint"). --from-stage N goes on
 # after a stage whose weights are committed in training/ (a fresh machine keeps only git): stages
 # before N are not trained, and a skipped stage's run (best and ckpt) is copied from its committed
 # copy training/fruit-tiny-cnn<stage> when the run is not there; the data are collected as always.
 #
-#   scripts/cnn_recipe.sh                 # data, then the eight stages, then the export to runs/fruit-tiny-cnn-turn-within-repeat3/export
+#   scripts/cnn_recipe.sh                 # data, then the nine stages, then the export to runs/fruit-tiny-cnn-turn-descend-dagger/export
 #   scripts/cnn_recipe.sh --no-progress   # the ablation (the expert data are shared with the first form)
 #   scripts/cnn_recipe.sh --no-progress --from-stage 5   # the ablation from its committed stage 4
-#   scripts/cnn_recipe.sh --from-stage 7  # stages 7 and 8 from the committed stage 6 (how v5 was made)
+#   scripts/cnn_recipe.sh --from-stage 9  # stage 9 from the committed stage 8 (how v6 was made)
 #   scripts/cnn_recipe.sh --dry-run       # print the commands only
 set -euo pipefail
 
@@ -32,11 +33,11 @@ while [ $# -gt 0 ]; do
       from_stage=${2:-}
       shift
       case "$from_stage" in
-        [1-8]) ;;
-        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-8, got '$from_stage'" >&2; exit 2 ;;
+        [1-9]) ;;
+        *) echo "cnn_recipe.sh: --from-stage expects a stage number 1-9, got '$from_stage'" >&2; exit 2 ;;
       esac
       ;;
-    -h | --help) sed -n '2,23p' "$0"; exit 0 ;;
+    -h | --help) sed -n '2,22p' "$0"; exit 0 ;;
     *) echo "cnn_recipe.sh: unknown argument '$1' (expected --no-progress, --from-stage N, --dry-run)" >&2; exit 2 ;;
   esac
   shift
@@ -107,6 +108,19 @@ merge data/fruit-turn-mixed data/fruit-turn-within600 "data/fruit-dagger200$abla
   data/fruit-recovery300 data/fruit1000
 stage -turn-within
 stage -turn-within-repeat3  # turn_repeat: 3
+# stage 9: 300 DAgger episodes whose detours stage 8 drives, labelled by an expert that turns on the way down, beside
+# stage 7's 600 turning episodes re-collected on the same seeds by that expert (docs/fruit-tiny.md, "Where the first
+# pick fails"). One mixture serves both chains, as stage 7's does: its DAgger episodes are driven by the shipped chain's
+# stage 8 (the ablation's chain reads its committed copy when that run is not there), as on 2026-12-24.
+collect data/fruit-turn-descend600 --episodes 600 --workers 2 --seed 50000 --nearest-yaw --turn-within 0.04 \
+  --detour-rate 0.1 --detour-turn --turn-descending --variant paper
+stage8=runs/fruit-tiny-cnn-turn-within-repeat3/ckpt
+if [ -n "$ablation" ] && [ ! -f "$stage8/config.json" ]; then stage8=training/fruit-tiny-cnn-turn-within-repeat3; fi
+collect data/fruit-turn-descend-dagger300 --episodes 300 --workers 2 --seed 60000 --nearest-yaw --turn-within 0.04 \
+  --turn-descending --detour-rate 0.15 --detour-max-steps 16 --detour-policy "$stage8"
+merge data/fruit-turn-descend-dagger-mixed data/fruit-turn-descend-dagger300 data/fruit-turn-descend600 \
+  "data/fruit-dagger200$ablation" data/fruit-detour300 data/fruit-recovery300 data/fruit1000
+stage -turn-descend-dagger
 # the serving export carries what it is served with: sampling noise 0.5 (docs/fruit-tiny.md, "Sampling noise 0.5 places more
 # fruit": zero noise stalls at the fruit, 1 scatters the arm) and, with progress, the switch at 0.8 on one Act, the
 # last subtask (the episode's end) on two (docs/fruit-tiny.md, "The switch rule was the wall after the pick")

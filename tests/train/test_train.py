@@ -381,7 +381,8 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
     # each stage of the keypoint-CNN recipe starts from the one before it
     before = {"hidden-xy": "", "detours": "-hidden-xy", "dagger": "-detours", "dagger2": "-dagger", "lag": "-dagger", "lag-actions": "-dagger",
               "history2": "-dagger", "history2-800": "-history2", "turn-within": "-history2-800",
-              "turn-within-repeat": "-turn-within", "turn-within-repeat3": "-turn-within"}
+              "turn-within-repeat": "-turn-within", "turn-within-repeat3": "-turn-within",
+              "turn-descend-dagger": "-turn-within-repeat3"}
     for stage, earlier in before.items():
         later = loaded[f"fruit-tiny-cnn-{stage}"]
         assert Path(later.init_from).parent == Path(loaded[f"fruit-tiny-cnn{earlier}"].out), stage
@@ -423,21 +424,27 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    assert len(configs) == 8 and all((repo / c).is_file() for c in configs)
+    assert len(configs) == 9 and all((repo / c).is_file() for c in configs)
     assert all(c.endswith("-no-progress.yaml") == bool(flags) for c in configs)
     for earlier, later in zip(configs, configs[1:]):  # each stage trains from the one the script ran before it
         init = load_train_config(str(repo / later), []).init_from
         assert Path(init).parent == Path(load_train_config(str(repo / earlier), []).out)
     merged = [line.split("--out ")[1].split()[0] for line in lines if line.startswith("+ python -m palm.data.merge")]
     # stage 4 trains on the DAgger mix, and so do stages 5 and 6 (the two-observation window); stages 7 and 8 on the
-    # mix with the turning demonstrations, which holds the same DAgger episodes
-    assert [load_train_config(str(repo / c), []).data for c in configs[3:6]] == [merged[-2]] * 3
-    assert [load_train_config(str(repo / c), []).data for c in configs[6:]] == [merged[-1]] * 2
-    turn_merge = next(line for line in lines if f"--out {merged[-1]} " in line)
-    assert f"data/fruit-dagger200{'-no-progress' if flags else ''} " in turn_merge
-    assert load_train_config(str(repo / configs[-1]), []).turn_repeat == 3
-    driver = next(line for line in lines if "--detour-policy" in line).split("--detour-policy ")[1]
-    assert Path(driver).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
+    # mix with the turning demonstrations, stage 9 on the one with the DAgger episodes stage 8 drives; both of the
+    # later mixes hold the chain's first DAgger episodes
+    assert [load_train_config(str(repo / c), []).data for c in configs[3:6]] == [merged[-3]] * 3
+    assert [load_train_config(str(repo / c), []).data for c in configs[6:8]] == [merged[-2]] * 2
+    assert load_train_config(str(repo / configs[8]), []).data == merged[-1]
+    for turn_mix in merged[-2:]:
+        turn_merge = next(line for line in lines if f"--out {turn_mix} " in line)
+        assert f"data/fruit-dagger200{'-no-progress' if flags else ''} " in turn_merge
+    assert [load_train_config(str(repo / c), []).turn_repeat for c in configs[-2:]] == [3, 3]
+    first, second = [line.split("--detour-policy ")[1].split()[0] for line in lines if "--detour-policy" in line]
+    assert Path(first).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
+    # stage 9's DAgger episodes are driven by the shipped chain's stage 8, in the ablation's chain by its committed copy
+    shipped_stage8 = load_train_config(str(repo / "configs/fruit-tiny-cnn-turn-within-repeat3.yaml"), []).out
+    assert second == ("training/fruit-tiny-cnn-turn-within-repeat3" if flags else f"{shipped_stage8}/ckpt")
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
     rule = "--progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2"
     assert "--noise-scale 0.5" in export and (rule in export) != bool(flags)
@@ -450,7 +457,7 @@ def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    stages = ("detours", "dagger", "history2", "history2-800", "turn-within", "turn-within-repeat3")
+    stages = ("detours", "dagger", "history2", "history2-800", "turn-within", "turn-within-repeat3", "turn-descend-dagger")
     assert configs == [f"configs/fruit-tiny-cnn-{stage}-no-progress.yaml" for stage in stages]
     copied = [line for line in lines if line.startswith("+ cp -r")]
     assert copied == [
@@ -469,9 +476,9 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
     script = recipe("--no-progress", "--from-stage", "3")
     assert script.returncode == 2
     assert "training/fruit-tiny-cnn-hidden-xy-no-progress" in script.stderr and "palm-train" not in script.stdout
-    for bad in (["--from-stage", "9"], ["--from-stage"]):
+    for bad in (["--from-stage", "10"], ["--from-stage"]):
         script = recipe(*bad)
-        assert script.returncode == 2 and "--from-stage expects a stage number 1-8" in script.stderr, bad
+        assert script.returncode == 2 and "--from-stage expects a stage number 1-9" in script.stderr, bad
 
 
 @pytest.mark.parametrize(
@@ -488,6 +495,8 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
         "fruit-tiny-cnn-history2-800-no-progress",
         "fruit-tiny-cnn-turn-within-repeat3",
         "fruit-tiny-cnn-turn-within-repeat3-no-progress",
+        "fruit-tiny-cnn-turn-descend-dagger",
+        "fruit-tiny-cnn-turn-descend-dagger-no-progress",
     ],
 )
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
