@@ -22,6 +22,14 @@ Reports, in --out DIR (results.json, results.md, PNGs):
 targets and without threshold switching. Reset carries the whole instruction and no subtask
 list, so the instruction never switches and the server's progress tracker (and its episode_done)
 is ignored; the episode runs until the simulator says done or the step budget ends.
+
+--switch simulator is a diagnostic that separates the switch rule's cost from the policy's: the
+simulator's detectors switch the instruction instead of the server's progress. Each subtask runs
+as its own server episode whose only subtask is that one (the history window starts afresh at
+each switch), so the server's own switch never moves the instruction; its progress is still
+reported, and the server subtask in the logs is the simulator's plus the server's own count
+(Switch Ahead then reads: the server would have switched before the simulator). Only the last
+subtask's episode_done ends the episode.
 """
 
 from __future__ import annotations
@@ -132,6 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--no-stop-on-done", action="store_true", help="keep running after the server declares the episode done"
     )
+    run.add_argument(
+        "--switch",
+        choices=("server", "simulator"),
+        default="server",
+        help="who switches the subtask instruction: the server's progress rule (default) or the simulator's "
+        "detectors (a diagnostic, see above)",
+    )
     add_execution_args(run)
     out = p.add_argument_group("output")
     out.add_argument("--out", default="out/eval", help="output directory (default out/eval)")
@@ -190,6 +205,8 @@ def _check_args(args: argparse.Namespace) -> None:
         raise UsageError(
             None, "give exactly one of --server URL, --ckpt DIR or --preset PRESET --random-init (or --policy expert)"
         )
+    if args.switch == "simulator" and (args.no_progress or args.policy == "expert"):
+        raise UsageError("--switch", "simulator needs a progress model served (not --no-progress or --policy expert)")
 
 
 def evaluate(args: argparse.Namespace) -> dict:
@@ -206,6 +223,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         replan=args.replan,
         ensemble=args.ensemble,
         noise_seed=args.noise_seed,
+        switch=args.switch,
     )
     server = client = None
     name, url, max_batch = "scripted expert", None, None
@@ -283,6 +301,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "max_steps": args.max_steps,
             "no_progress": args.no_progress,
             "stop_on_done": opts.stop_on_done,
+            "switch": args.switch,
             "replan": args.replan,
             "image_size": size,
             "workers": args.workers,

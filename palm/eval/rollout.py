@@ -52,6 +52,7 @@ class EpisodeOptions:
     replan: str = "chunk"
     ensemble: bool = False
     noise_seed: int = 0  # 0: the policy's Reset seed is the episode seed; N > 0: another draw (`policy_seed`)
+    switch: str = "server"  # "simulator": the simulator's detectors switch the instruction (palm/eval/cli.py)
 
 
 def policy_seed(seed: int, noise_seed: int) -> int:
@@ -70,6 +71,25 @@ def _held_fruit(env: Any) -> str | None:
         if is_grasped(env.index, env.data, f.name):
             return f.name
     return None
+
+
+def _open_episode(client: Any, variant: Any, seed: int, opts: EpisodeOptions, subtask: int) -> tuple[Any, Any]:
+    """A server episode and its chunk executor: the whole task, or under the simulator's switch only
+    subtask `subtask` (its own noise seed, so each subtask's episode draws afresh)."""
+    from palm_client import ChunkExecutor
+
+    noise = policy_seed(seed, opts.noise_seed)
+    if opts.switch == "simulator":
+        one = [variant.subtask_instructions[subtask]]
+        episode = client.reset(variant.instruction, subtasks=one, seed=(noise + subtask) % 2**64)
+    else:
+        subtasks = variant.subtask_instructions if opts.progress else None
+        episode = client.reset(variant.instruction, subtasks=subtasks, seed=noise)
+    try:
+        return episode, ChunkExecutor(episode, replan=opts.replan, ensemble=opts.ensemble)
+    except ValueError as exc:  # e.g. replan "step" with a model trained on strided history
+        episode.end()
+        raise UsageError("--replan", str(exc).removeprefix("replan: ")) from None
 
 
 def run_episode(
@@ -93,15 +113,8 @@ def run_episode(
     if client is None:
         expert = ScriptedExpert(env, seed)
     else:
-        from palm_client import ChunkExecutor
-
-        subtasks = variant.subtask_instructions if opts.progress else None
-        episode = client.reset(variant.instruction, subtasks=subtasks, seed=policy_seed(seed, opts.noise_seed))
-        try:
-            executor = ChunkExecutor(episode, replan=opts.replan, ensemble=opts.ensemble)
-        except ValueError as exc:  # e.g. replan "step" with a model trained on strided history
-            episode.end()
-            raise UsageError("--replan", str(exc).removeprefix("replan: ")) from None
+        episode, executor = _open_episode(client, variant, seed, opts, 0)
+    opened = 0  # the subtask the server episode was opened for, under the simulator's switch
     tcp, grip, held, sub, pred, srv, target = [], [], [], [], [], [], []
     events: list[dict[str, Any]] = []
     server_done: int | None = None
@@ -125,8 +138,9 @@ def run_episode(
             else:
                 action = executor.step(obs["images"], obs["state"])
                 r = executor.last
-                progress, subtask_pred = executor.progress, int(r.subtask_index)
-                if r.episode_done and server_done is None:
+                progress, subtask_pred = executor.progress, opened + int(r.subtask_index)
+                last_subtask = opened == len(variant.subtasks) - 1
+                if r.episode_done and server_done is None and (opts.switch == "server" or last_subtask):
                     server_done = t
             pred.append(np.nan if progress is None else progress)
             srv.append(-1 if subtask_pred is None else subtask_pred)
@@ -143,6 +157,10 @@ def run_episode(
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated or (opts.stop_on_done and server_done is not None):
                 break
+            if opts.switch == "simulator" and env.subtask_index != opened:
+                episode.end()
+                opened = env.subtask_index
+                episode, executor = _open_episode(client, variant, seed, opts, opened)
     finally:
         if episode is not None:
             try:

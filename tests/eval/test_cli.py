@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -10,6 +11,7 @@ pytest.importorskip("mujoco")
 
 from palm.eval.cli import main
 from palm.eval.report import markdown
+from palm.sim.task import PAPER_VARIANT
 from palm_client.serve_process import ServeProcess
 
 
@@ -116,10 +118,29 @@ def test_starts_and_stops_its_own_server(tmp_path):
     assert "serving" in log and "event=stopped" in log
 
 
+def test_the_simulators_switch_opens_one_server_episode_per_subtask(tmp_path):
+    """--switch simulator: each subtask is its own server episode with only that subtask's instruction, opened when
+    the simulator's detectors complete the one before, its noise seed the episode's plus the subtask's index."""
+    shipped = Path(__file__).resolve().parents[2] / "palm" / "assets" / "checkpoints" / "fruit-tiny"
+    out = tmp_path / "ev"
+    argv = ["--ckpt", str(shipped), "--episodes", "1", "--seed", "30", "--max-steps", "90", "--switch", "simulator"]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    episode = res["conditions"]["none"]["episodes_detail"][0]
+    assert res["switch"] == "simulator"
+    assert 1 <= episode["completed"] < 6, "seed 30 should complete a subtask in 90 steps with the shipped policy"
+    resets = [line for line in (out / "server.log").read_text().splitlines() if "event=reset " in line]
+    instructions = PAPER_VARIANT.subtask_instructions
+    assert len(resets) == episode["completed"] + 1
+    for k, line in enumerate(resets):
+        assert f" seed={30 + k} subtasks=1 instruction='{instructions[k]}'" in line, line
+
+
 def test_help_and_argument_errors():
     r = subprocess.run([sys.executable, "-m", "palm.eval.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "Avg. Len." in r.stdout and "--no-progress" in r.stdout and "Premature Stop" in r.stdout
     assert main(["--episodes", "1"]) == 2
+    assert main(["--preset", "tiny", "--random-init", "--no-progress", "--switch", "simulator"]) == 2
     with pytest.raises(SystemExit) as exc:
         main(["--policy", "expert", "--perturb", "earthquake"])
     assert exc.value.code == 2
