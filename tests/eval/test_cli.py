@@ -3,12 +3,12 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 pytest.importorskip("mujoco")
 
+from palm.checkpoint import DEFAULT_CHECKPOINT
 from palm.eval.cli import main
 from palm.eval.report import markdown
 from palm.sim.task import PAPER_VARIANT
@@ -121,9 +121,8 @@ def test_starts_and_stops_its_own_server(tmp_path):
 def test_the_simulators_switch_opens_one_server_episode_per_subtask(tmp_path):
     """--switch simulator: each subtask is its own server episode with only that subtask's instruction, opened when
     the simulator's detectors complete the one before, its noise seed the episode's plus the subtask's index."""
-    shipped = Path(__file__).resolve().parents[2] / "palm" / "assets" / "checkpoints" / "fruit-tiny"
     out = tmp_path / "ev"
-    argv = ["--ckpt", str(shipped), "--episodes", "1", "--seed", "30", "--max-steps", "90", "--switch", "simulator"]
+    argv = ["--ckpt", str(DEFAULT_CHECKPOINT), "--episodes", "1", "--seed", "30", "--max-steps", "90", "--switch", "simulator"]
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     episode = res["conditions"]["none"]["episodes_detail"][0]
