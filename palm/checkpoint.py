@@ -29,7 +29,7 @@ import torch
 from pydantic import ValidationError
 from safetensors.torch import load_file, save_file
 
-from palm.config import MAX_SAMPLE_DRAWS, PALMConfig, SwitchConfig
+from palm.config import INSTRUCTION_MODES, MAX_SAMPLE_DRAWS, InstructionMode, PALMConfig, SwitchConfig
 from palm.model.palm import PALM
 from palm.model.text import TextEncoder, build_text_encoder
 from palm.model.vision import load_mae_into
@@ -194,6 +194,18 @@ def load_checkpoint(directory: str | Path, with_heads: bool = False, vision_weig
     if with_heads and (directory / HEADS_FILE).is_file():
         model.heads.load_state_dict(load_file(str(directory / HEADS_FILE)), strict=True)
     return model.eval(), meta
+
+
+def trained_instruction_mode(meta: dict) -> InstructionMode:
+    """The instruction the checkpoint's model was trained on (its training record's `instruction_mode`): "subtask"
+    or "task" (palm.config.InstructionMode). Without a training record: "subtask" for a model that predicts
+    progress, "task" for one that does not (nothing could switch its instruction)."""
+    progress = (meta.get("config") or {}).get("predict_progress", True)
+    mode = (meta.get("train") or {}).get("instruction_mode", "subtask" if progress else "task")
+    if mode not in INSTRUCTION_MODES:
+        raise ValueError(f"ckpt: {CONFIG_FILE} train.instruction_mode: expected one of {', '.join(INSTRUCTION_MODES)}, "
+                         f"got {str(mode)[:40]!r}")
+    return mode
 
 
 def weights_hash(directory: str | Path) -> str:

@@ -16,6 +16,12 @@ from palm_client.contract import CAMERA_NAMES, CONTROL_HZ
 
 CNN_STRIDES = (2, 2, 1, 2)  # the cnn_keypoints encoder's 4 conv layers; the keypoints read the map after the third
 CNN_STRIDE = math.prod(CNN_STRIDES)  # its output map is 1/8 of its input side
+# what a model's text token carries, in training and serving: "subtask", the active subtask's instruction (palm-serve
+# switches it when the progress completes a subtask); "task", the whole task's (palm-serve counts the subtasks from the
+# progress and never switches it: the paper's real-robot task, "driven by a single high-level instruction")
+InstructionMode = Literal["subtask", "task"]
+INSTRUCTION_MODES: tuple[str, ...] = ("subtask", "task")
+
 MAX_SAMPLE_DRAWS = 32  # chunks one Act may sample (dit.sample_draws): each costs a DiT pass over the ten DDIM steps
 
 

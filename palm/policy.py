@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from palm.checkpoint import load_checkpoint, load_text_encoder, weights_hash
-from palm.config import PALMConfig, SwitchConfig, preset
+from palm.checkpoint import load_checkpoint, load_text_encoder, trained_instruction_mode, weights_hash
+from palm.config import InstructionMode, PALMConfig, SwitchConfig, preset
 from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
 from palm.hardware import native_bf16
 from palm.model.palm import PALM
@@ -61,6 +61,8 @@ class PolicySpec:
     state_max: tuple[float, ...] = ()
     # the checkpoint's subtask switch rule (palm.config.SwitchConfig fields), palm-serve's defaults
     switch: dict[str, float | int] = field(default_factory=lambda: SwitchConfig().model_dump())
+    # the instruction the model was trained on (palm.config.InstructionMode): "task" keeps the whole task's all episode
+    instruction_mode: InstructionMode = "subtask"
 
 
 def state_range(model: PALM) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -114,10 +116,12 @@ def bf16_matmul_weights(model: PALM) -> PALM:
 class PALMPolicy:
     def __init__(self, model: PALM, text_encoder: TextEncoder, device: str = "cpu", dtype: str = "fp32",
                  use_cache: bool = True, model_name: str | None = None, checkpoint_hash: str = "random-init",
-                 encoder_runtime: str = "torch", encoder_cache: str | Path | None = None):
+                 encoder_runtime: str = "torch", encoder_cache: str | Path | None = None,
+                 instruction_mode: InstructionMode = "subtask"):
         """`encoder_runtime`: "torch" (the model's own ViT), "onnx" (the frozen ViT exported once to
         `encoder_cache` and run by ONNX Runtime, fp32 on the CPU: palm.encoder_runtime) or "onnx-int8"
-        (the same with int8 matmul weights)."""
+        (the same with int8 matmul weights). `instruction_mode`: the instruction the model was trained on
+        (a checkpoint's training record, palm.checkpoint.trained_instruction_mode)."""
         if dtype not in DTYPES:
             raise ValueError(f"dtype: expected one of {list(DTYPES)}, got {str(dtype)[:40]!r}")
         if device.startswith("cuda") and not torch.cuda.is_available():
@@ -156,7 +160,7 @@ class PALMPolicy:
             cameras=[(name, size, size) for name in c.cameras], state_dim=c.pose_dim + 1, action_dim=c.action_dim,
             chunk=c.chunk, history=c.history, control_hz=c.control_hz, max_stages=c.max_stages,
             predicts_progress=c.predict_progress, state_min=state_min, state_max=state_max,
-            history_stride=c.history_stride, switch=c.switch.model_dump(),
+            history_stride=c.history_stride, switch=c.switch.model_dump(), instruction_mode=instruction_mode,
         )
 
     # construction ---------------------------------------------------------------------------
@@ -170,7 +174,7 @@ class PALMPolicy:
         model, meta = load_checkpoint(path, with_heads=False, vision_weights=vision_weights, text_dir=text_dir,
                                       confine=confine)
         return cls(model, load_text_encoder(model.cfg), device, dtype, use_cache, meta["model_name"], weights_hash(path),
-                   encoder_runtime, encoder_cache)
+                   encoder_runtime, encoder_cache, trained_instruction_mode(meta))
 
     @classmethod
     def random_init(cls, preset_name: str, device: str = "cpu", dtype: str = "fp32", seed: int = 0, use_cache: bool = True,

@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from palm.config import InstructionMode
 from palm.data.format import EpisodeDataset
-from palm.data.sampler import InstructionMode, LagProgress, WindowSampler
+from palm.data.sampler import LagProgress, WindowSampler
 
 TARGETS = ("global_mask", "local_heatmap", "dynamic_mask", "spatial_points", "spatial_valid", "future_frame")
 TARGET_DTYPES = {

@@ -29,7 +29,7 @@ class PolicyDriver:
 
     def instruction(self, info: dict) -> str:
         """What the policy is told in the simulator's state `info` (the env's info dict)."""
-        return info["subtask_instruction"] if self.policy.cfg.predict_progress else info["instruction"]
+        return info["subtask_instruction"] if self.policy.spec.instruction_mode == "subtask" else info["instruction"]
 
     def reset(self, seed: int, instruction: str) -> None:
         self.episode, self.chunk, self.t = self.policy.new_episode(instruction, seed=seed), None, 0

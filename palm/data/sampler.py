@@ -24,10 +24,10 @@ from typing import Any, Literal
 
 import numpy as np
 
+from palm.config import INSTRUCTION_MODES, InstructionMode
 from palm.data.format import EpisodeDataset, EpisodeFile
 from palm.data.labels import normalize_points, resize_stack
 
-InstructionMode = Literal["subtask", "task"]
 # a switch-lag window's progress target past the switch: 1 (the previous subtask is done) or none
 LagProgress = Literal["complete", "unsupervised"]
 
@@ -70,8 +70,8 @@ class WindowSampler:
         for name, v in (("history", history), ("chunk", chunk), ("stride", stride), ("map_size", map_size), ("max_points", max_points)):
             if int(v) < 1:
                 raise ValueError(f"{name}: expected a positive int, got {v}")
-        if instruction_mode not in ("subtask", "task"):
-            raise ValueError(f"instruction_mode: expected 'subtask' or 'task', got {instruction_mode!r}")
+        if instruction_mode not in INSTRUCTION_MODES:
+            raise ValueError(f"instruction_mode: expected one of {', '.join(INSTRUCTION_MODES)}, got {instruction_mode!r}")
         self.history, self.chunk, self.map_size, self.max_points = int(history), int(chunk), int(map_size), int(max_points)
         self.stride = int(stride)
         self.cameras = list(cameras) if cameras is not None else self.ds.cameras

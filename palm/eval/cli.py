@@ -226,7 +226,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         switch=args.switch,
     )
     server = client = None
-    name, url, max_batch = "scripted expert", None, None
+    name, url, max_batch, instruction_mode = "scripted expert", None, None, None
     try:
         if args.policy == "server":
             url = args.server
@@ -245,6 +245,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             name = f"{m.get('model_name', 'PALM')} ({m.get('preset', '?')}, {str(m.get('checkpoint_hash', ''))[:12]})"
             size = int(client.cameras.get("base", (IMAGE_SIZE, IMAGE_SIZE))[0])
             max_batch = m.get("max_batch")  # 1: reproducible roll-outs; above, batched Acts part them
+            instruction_mode = m.get("instruction_mode")  # "task": the server counts the subtasks, never switches
             if args.workers > 1 and isinstance(max_batch, int) and max_batch > 1:
                 print(
                     f"{PROG}: note: the server batches up to {max_batch} Acts, so these --workers {args.workers} "
@@ -302,6 +303,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "no_progress": args.no_progress,
             "stop_on_done": opts.stop_on_done,
             "switch": args.switch,
+            "instruction_mode": instruction_mode,
             "replan": args.replan,
             "image_size": size,
             "workers": args.workers,

@@ -9,7 +9,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 
-from palm.data.sampler import InstructionMode, LagProgress
+from palm.config import InstructionMode
+from palm.data.sampler import LagProgress
 from palm.hardware import native_bf16
 
 

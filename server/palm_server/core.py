@@ -175,7 +175,7 @@ class PolicyCore:
             "history_stride": int(s.history_stride), "progress_confirm_acts": int(self.switch["progress_confirm_acts"]),
             "done_confirm_acts": int(self.switch["done_confirm_acts"]),
             "stall_acts": int(self.switch["stall_acts"]), "stall_noise_scale": float(self.switch["stall_noise_scale"]),
-            "replica_id": self.replica_id,
+            "replica_id": self.replica_id, "instruction_mode": s.instruction_mode,
         }
 
     def get_metadata(self, request: dict | None = None) -> Future:
@@ -214,7 +214,9 @@ class PolicyCore:
             episode_id = self.store.reserve(request.get("episode_id"), credential)
         except PolicyError as err:
             return _failed(err)
-        tracker = SubtaskTracker(count, self.switch["progress_threshold"], self.switch["min_subtask_steps"], subtasks,
+        # a model trained on the whole-task instruction keeps it: the subtasks given are counted, never switched to
+        switched = subtasks if self.spec.instruction_mode == "subtask" else []
+        tracker = SubtaskTracker(count, self.switch["progress_threshold"], self.switch["min_subtask_steps"], switched,
                                  confirm_acts=self.switch["progress_confirm_acts"],
                                  done_confirm_acts=self.switch["done_confirm_acts"])
         first = tracker.instruction(instruction)

@@ -1,13 +1,13 @@
 """palm-collect on the real simulator and scripted expert (small images, few episodes)."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("mujoco")
 
+from palm.checkpoint import DEFAULT_CHECKPOINT
 from palm.data import EpisodeDataset, WindowSampler
 from palm.data.collect import PROGRESS_ANCHORS, main, opencv_camera, pick_variant
 from palm.data.labels import project_points
@@ -170,7 +170,7 @@ def test_detour_rate_errors_name_the_flag(tmp_path, capsys):
     assert "--detour-rate" in capsys.readouterr().err
 
 
-SHIPPED = str(Path(__file__).resolve().parents[2] / "palm" / "assets" / "checkpoints" / "fruit-tiny")
+SHIPPED = str(DEFAULT_CHECKPOINT)
 
 
 def test_a_policy_drives_the_detours_and_the_labels_stay_the_experts(tmp_path):

@@ -126,7 +126,7 @@ def test_the_simulators_switch_opens_one_server_episode_per_subtask(tmp_path):
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     episode = res["conditions"]["none"]["episodes_detail"][0]
-    assert res["switch"] == "simulator"
+    assert (res["switch"], res["instruction_mode"]) == ("simulator", "subtask")  # the shipped model's, from Metadata
     assert 1 <= episode["completed"] < 6, "seed 30 should complete a subtask in 90 steps with the shipped policy"
     resets = [line for line in (out / "server.log").read_text().splitlines() if "event=reset " in line]
     instructions = PAPER_VARIANT.subtask_instructions

@@ -156,6 +156,26 @@ def test_checkpoint_export_flags_name_a_bad_switch_value(micro_cfg, tmp_path, ca
     assert (rule["progress_threshold"], rule["min_subtask_steps"], rule["done_confirm_acts"]) == (0.8, 4, 2)
 
 
+def test_the_served_instruction_mode_is_the_one_the_model_was_trained_on(micro_cfg, tmp_path):
+    """A checkpoint's training record says which instruction its text token carried; the policy serves that one
+    (palm-serve advertises it and, for "task", never switches the instruction); an export keeps it."""
+    from palm.checkpoint import export_for_serving
+    from palm.data.policy_driver import PolicyDriver
+
+    model, text = PALM(micro_cfg), HashTextEncoder(micro_cfg.text.dim)
+    save_checkpoint(model, tmp_path / "task", text, train_config={"instruction_mode": "task"})
+    save_checkpoint(model, tmp_path / "plain", text)  # no training record: the subtask's instruction, as before
+    assert PALMPolicy.from_checkpoint(tmp_path / "task").spec.instruction_mode == "task"
+    assert PALMPolicy.from_checkpoint(tmp_path / "plain").spec.instruction_mode == "subtask"
+    assert PALMPolicy.from_checkpoint(export_for_serving(tmp_path / "task", tmp_path / "serve")).spec.instruction_mode == "task"
+    info = {"instruction": "put the fruits away", "subtask_instruction": "pick up the pineapple"}
+    assert PolicyDriver(tmp_path / "task").instruction(info) == "put the fruits away"  # what DAgger collection tells it
+    assert PolicyDriver(tmp_path / "plain").instruction(info) == "pick up the pineapple"
+    save_checkpoint(model, tmp_path / "bad", text, train_config={"instruction_mode": "sub" * 40})
+    with pytest.raises(ValueError, match=r"train\.instruction_mode: expected one of subtask, task, got 'subsub"):
+        PALMPolicy.from_checkpoint(tmp_path / "bad")
+
+
 def test_tampered_vision_file_is_refused(micro_cfg, tmp_path):
     save_checkpoint(PALM(micro_cfg), tmp_path / "c", HashTextEncoder(micro_cfg.text.dim))
     with open(tmp_path / "c" / "vision_encoder.safetensors", "r+b") as f:

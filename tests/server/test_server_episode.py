@@ -106,6 +106,7 @@ def test_subtasks_switch_and_episode_done(policy, make_obs):
     subtasks = ["pick up the pineapple", "place it on the white plate", "pick up the grape"]
     with running_server(policy, progress_threshold=0.0, min_subtask_steps=1, progress_confirm_acts=1) as server:
         client = PolicyClient.connect(server.urls["grpc"])
+        assert client.metadata["instruction_mode"] == "subtask"
         ep = client.reset("put the fruits away", subtasks=subtasks, seed=0)
         assert ep.subtask_count == 3 and ep.subtask_instruction == subtasks[0]
         seen = []
@@ -122,6 +123,27 @@ def test_subtasks_switch_and_episode_done(policy, make_obs):
         ep2 = client.reset("put the fruits away", num_subtasks=2)
         assert [ep2.act(*make_obs(i)).episode_done for i in range(2)] == [False, True]
         assert ep2.last.subtask_instruction == ""
+
+
+def test_a_whole_task_model_keeps_its_instruction_while_the_subtasks_are_counted(policy, make_obs):
+    """A model trained on the whole-task instruction (instruction_mode "task") is never switched to a subtask's
+    text: Reset's subtasks set the count, the progress completes them in order, the last ends the episode."""
+    import copy
+    import dataclasses
+
+    subtasks = ["pick up the pineapple", "place it on the white plate"]
+    task = copy.copy(policy)
+    task.spec = dataclasses.replace(policy.spec, instruction_mode="task")
+    with running_server(task, progress_threshold=0.0, min_subtask_steps=1, progress_confirm_acts=1) as server:
+        for url in (server.urls["grpc"], server.urls["zmq"]):
+            client = PolicyClient.connect(url)
+            assert client.metadata["instruction_mode"] == "task"
+            ep = client.reset("put the pineapple on the plate", subtasks=subtasks, seed=0)
+            assert (ep.subtask_count, ep.subtask_instruction) == (2, "put the pineapple on the plate")
+            replies = [ep.act(*make_obs(i)) for i in range(2)]
+            assert [(r.subtask_index, r.episode_done) for r in replies] == [(1, False), (2, True)]
+            assert replies[0].subtask_instruction == "put the pineapple on the plate"
+            assert server.core.store.get(ep.episode_id).policy_state.instruction == "put the pineapple on the plate"
 
 
 def test_the_checkpoint_carries_its_switch_rule(policy, make_obs):

@@ -71,7 +71,7 @@ class GetMetadataRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts", "replica_id", "done_confirm_acts", "stall_acts", "stall_noise_scale")
+    __slots__ = ("protocol_version", "server_version", "model_name", "preset", "checkpoint_hash", "cameras", "image_encodings", "state_names", "action_names", "state_dim", "action_dim", "chunk", "history", "control_hz", "progress_threshold", "max_stages", "max_batch", "max_message_bytes", "max_instruction_chars", "min_subtask_steps", "history_stride", "state_min", "state_max", "progress_confirm_acts", "replica_id", "done_confirm_acts", "stall_acts", "stall_noise_scale", "instruction_mode")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -100,6 +100,7 @@ class Metadata(_message.Message):
     DONE_CONFIRM_ACTS_FIELD_NUMBER: _ClassVar[int]
     STALL_ACTS_FIELD_NUMBER: _ClassVar[int]
     STALL_NOISE_SCALE_FIELD_NUMBER: _ClassVar[int]
+    INSTRUCTION_MODE_FIELD_NUMBER: _ClassVar[int]
     protocol_version: str
     server_version: str
     model_name: str
@@ -128,7 +129,8 @@ class Metadata(_message.Message):
     done_confirm_acts: int
     stall_acts: int
     stall_noise_scale: float
-    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ..., replica_id: _Optional[str] = ..., done_confirm_acts: _Optional[int] = ..., stall_acts: _Optional[int] = ..., stall_noise_scale: _Optional[float] = ...) -> None: ...
+    instruction_mode: str
+    def __init__(self, protocol_version: _Optional[str] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_hash: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., image_encodings: _Optional[_Iterable[_Union[ImageEncoding, str]]] = ..., state_names: _Optional[_Iterable[str]] = ..., action_names: _Optional[_Iterable[str]] = ..., state_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., chunk: _Optional[int] = ..., history: _Optional[int] = ..., control_hz: _Optional[float] = ..., progress_threshold: _Optional[float] = ..., max_stages: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_instruction_chars: _Optional[int] = ..., min_subtask_steps: _Optional[int] = ..., history_stride: _Optional[int] = ..., state_min: _Optional[_Iterable[float]] = ..., state_max: _Optional[_Iterable[float]] = ..., progress_confirm_acts: _Optional[int] = ..., replica_id: _Optional[str] = ..., done_confirm_acts: _Optional[int] = ..., stall_acts: _Optional[int] = ..., stall_noise_scale: _Optional[float] = ..., instruction_mode: _Optional[str] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("instruction", "subtasks", "episode_id", "seed", "num_subtasks")
