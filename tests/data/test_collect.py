@@ -218,7 +218,7 @@ def test_the_policy_driver_tells_a_model_without_progress_the_whole_task(tmp_pat
     env.close()
     assert info["instruction"] != info["subtask_instruction"]
     assert ablation.instruction(info) == info["instruction"]
-    assert PolicyDriver(SHIPPED).instruction(info) == info["subtask_instruction"]
+    assert PolicyDriver(SHIPPED).instruction(info) == info["instruction"]  # v7 is trained on the whole-task instruction
 
 
 def test_detour_policy_errors_name_the_flag(tmp_path, capsys):

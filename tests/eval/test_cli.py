@@ -3,12 +3,12 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 pytest.importorskip("mujoco")
 
-from palm.checkpoint import DEFAULT_CHECKPOINT
 from palm.eval.cli import main
 from palm.eval.report import markdown
 from palm.sim.task import PAPER_VARIANT
@@ -120,14 +120,17 @@ def test_starts_and_stops_its_own_server(tmp_path):
 
 def test_the_simulators_switch_opens_one_server_episode_per_subtask(tmp_path):
     """--switch simulator: each subtask is its own server episode with only that subtask's instruction, opened when
-    the simulator's detectors complete the one before, its noise seed the episode's plus the subtask's index."""
+    the simulator's detectors complete the one before, its noise seed the episode's plus the subtask's index. On v6,
+    the last checkpoint trained on the subtask instructions (the shipped v7 keeps the whole task's, so every Reset
+    would log that one)."""
     out = tmp_path / "ev"
-    argv = ["--ckpt", str(DEFAULT_CHECKPOINT), "--episodes", "1", "--seed", "30", "--max-steps", "90", "--switch", "simulator"]
+    v6 = Path(__file__).resolve().parents[2] / "training" / "fruit-tiny-cnn-turn-descend-dagger"
+    argv = ["--ckpt", str(v6), "--episodes", "1", "--seed", "30", "--max-steps", "90", "--switch", "simulator"]
     assert main([*argv, "--out", str(out), "--quiet"]) == 0
     res = json.loads((out / "results.json").read_text())
     episode = res["conditions"]["none"]["episodes_detail"][0]
-    assert (res["switch"], res["instruction_mode"]) == ("simulator", "subtask")  # the shipped model's, from Metadata
-    assert 1 <= episode["completed"] < 6, "seed 30 should complete a subtask in 90 steps with the shipped policy"
+    assert (res["switch"], res["instruction_mode"]) == ("simulator", "subtask")  # v6's, from Metadata
+    assert 1 <= episode["completed"] < 6, "seed 30 should complete a subtask in 90 steps with v6"
     resets = [line for line in (out / "server.log").read_text().splitlines() if "event=reset " in line]
     instructions = PAPER_VARIANT.subtask_instructions
     assert len(resets) == episode["completed"] + 1

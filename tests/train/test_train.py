@@ -402,6 +402,13 @@ def test_every_shipped_config_loads_and_the_cnn_stages_chain():
         own_dagger = stage in ("-dagger", "-history2", "-history2-800")
         assert ablation.data == (full.data + "-no-progress" if own_dagger else full.data), stage
         assert {k: v for k, v in ablation.model.items() if k != "predict_progress"} == full.model, stage
+    # stage 10 of the whole-task chain: from its stage 9, with the progress target added or not, nothing else apart
+    task, task_ablation = loaded["fruit-tiny-cnn-task-progress"], loaded["fruit-tiny-cnn-task-no-progress"]
+    stage9 = loaded["fruit-tiny-cnn-turn-descend-dagger-no-progress"]
+    for config, progress in ((task, True), (task_ablation, False)):
+        assert Path(config.init_from) == Path(stage9.out) / "ckpt" and config.data == stage9.data
+        assert config.instruction_mode == "task" and config.model["predict_progress"] is progress and config.steps == 400
+    assert task.model_dump(exclude={"out", "model"}) == task_ablation.model_dump(exclude={"out", "model"})
 
 
 def _recipe_in(tmp_path, committed):
@@ -417,15 +424,19 @@ def _recipe_in(tmp_path, committed):
     )
 
 
-@pytest.mark.parametrize("flags", [[], ["--no-progress"]])
+@pytest.mark.parametrize("flags", [[], ["--no-progress"], ["--subtask"]])
 def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_path):
     repo = Path(__file__).resolve().parents[2]
     script = _recipe_in(tmp_path, [])(*flags)  # on a copy: datasets and runs of this checkout would be skipped
     assert script.returncode == 0, script.stderr
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
-    assert len(configs) == 9 and all((repo / c).is_file() for c in configs)
-    assert all(c.endswith("-no-progress.yaml") == bool(flags) for c in configs)
+    assert all((repo / c).is_file() for c in configs)
+    whole_task = flags != ["--subtask"]  # the shipped form and its ablation: stages 1-9 on the whole-task instruction
+    # stage 10 of the whole-task chain adds the progress target (the shipped form) or goes on without it (the ablation)
+    stage10 = {(): ["configs/fruit-tiny-cnn-task-progress.yaml"], ("--no-progress",): ["configs/fruit-tiny-cnn-task-no-progress.yaml"]}
+    assert configs[9:] == stage10.get(tuple(flags), [])
+    assert len(configs[:9]) == 9 and all(c.endswith("-no-progress.yaml") == whole_task for c in configs[:9])
     for earlier, later in zip(configs, configs[1:]):  # each stage trains from the one the script ran before it
         init = load_train_config(str(repo / later), []).init_from
         assert Path(init).parent == Path(load_train_config(str(repo / earlier), []).out)
@@ -438,16 +449,18 @@ def test_the_recipe_script_names_the_stage_configs_in_their_chain(flags, tmp_pat
     assert load_train_config(str(repo / configs[8]), []).data == merged[-1]
     for turn_mix in merged[-2:]:
         turn_merge = next(line for line in lines if f"--out {turn_mix} " in line)
-        assert f"data/fruit-dagger200{'-no-progress' if flags else ''} " in turn_merge
-    assert [load_train_config(str(repo / c), []).turn_repeat for c in configs[-2:]] == [3, 3]
+        assert f"data/fruit-dagger200{'-no-progress' if whole_task else ''} " in turn_merge
+    assert [load_train_config(str(repo / c), []).turn_repeat for c in configs[7:9]] == [3, 3]
     first, second = [line.split("--detour-policy ")[1].split()[0] for line in lines if "--detour-policy" in line]
     assert Path(first).parent == Path(load_train_config(str(repo / configs[1]), []).out)  # driven by its own stage 2
-    # stage 9's DAgger episodes are driven by the shipped chain's stage 8, in the ablation's chain by its committed copy
-    shipped_stage8 = load_train_config(str(repo / "configs/fruit-tiny-cnn-turn-within-repeat3.yaml"), []).out
-    assert second == ("training/fruit-tiny-cnn-turn-within-repeat3" if flags else f"{shipped_stage8}/ckpt")
+    # stage 9's DAgger episodes are driven by the subtask chain's stage 8, in the whole-task chain by its committed copy
+    subtask_stage8 = load_train_config(str(repo / "configs/fruit-tiny-cnn-turn-within-repeat3.yaml"), []).out
+    assert second == ("training/fruit-tiny-cnn-turn-within-repeat3" if whole_task else f"{subtask_stage8}/ckpt")
     export = next(line for line in lines if line.startswith("+ python -m palm.checkpoint"))
-    rule = "--progress-threshold 0.8 --progress-confirm-acts 1 --done-confirm-acts 2"
-    assert "--noise-scale 0.5" in export and (rule in export) != bool(flags)
+    # the switch rule: on the subtask instruction one confirming Act, on the whole-task one (a count) two; none without progress
+    rule = {(): " --progress-confirm-acts 2 --done-confirm-acts 2", ("--subtask",): " --progress-confirm-acts 1 --done-confirm-acts 2"}
+    assert "--noise-scale 0.5" in export and ("--progress-threshold" in export) == (flags != ["--no-progress"])
+    assert export.endswith(rule.get(tuple(flags), "--noise-scale 0.5"))
     assert export.split()[4] == f"{load_train_config(str(repo / configs[-1]), []).out}/ckpt"  # the last stage's
 
 
@@ -458,7 +471,7 @@ def test_the_recipe_goes_on_from_a_committed_stage(tmp_path):
     lines = script.stdout.splitlines()
     configs = [line.split("--config ")[1] for line in lines if line.startswith("+ palm-train policy")]
     stages = ("detours", "dagger", "history2", "history2-800", "turn-within", "turn-within-repeat3", "turn-descend-dagger")
-    assert configs == [f"configs/fruit-tiny-cnn-{stage}-no-progress.yaml" for stage in stages]
+    assert configs == [*(f"configs/fruit-tiny-cnn-{stage}-no-progress.yaml" for stage in stages), "configs/fruit-tiny-cnn-task-no-progress.yaml"]
     copied = [line for line in lines if line.startswith("+ cp -r")]
     assert copied == [
         f"+ cp -r training/fruit-tiny-cnn-hidden-xy-no-progress runs/fruit-tiny-cnn-hidden-xy-no-progress/{kind}"
@@ -476,9 +489,11 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
     script = recipe("--no-progress", "--from-stage", "3")
     assert script.returncode == 2
     assert "training/fruit-tiny-cnn-hidden-xy-no-progress" in script.stderr and "palm-train" not in script.stdout
-    for bad in (["--from-stage", "10"], ["--from-stage"]):
+    for bad in (["--from-stage", "11"], ["--from-stage"]):
         script = recipe(*bad)
-        assert script.returncode == 2 and "--from-stage expects a stage number 1-9" in script.stderr, bad
+        assert script.returncode == 2 and "--from-stage expects a stage number 1-10" in script.stderr, bad
+    script = recipe("--subtask", "--from-stage", "10")
+    assert script.returncode == 2 and "--subtask has nine stages" in script.stderr
 
 
 @pytest.mark.parametrize(
@@ -497,6 +512,8 @@ def test_the_recipe_refuses_a_stage_whose_weights_are_nowhere(tmp_path):
         "fruit-tiny-cnn-turn-within-repeat3-no-progress",
         "fruit-tiny-cnn-turn-descend-dagger",
         "fruit-tiny-cnn-turn-descend-dagger-no-progress",
+        "fruit-tiny-cnn-task-progress",
+        "fruit-tiny-cnn-task-no-progress",
     ],
 )
 def test_the_checkpoints_carried_in_training_load_and_answer(name):
