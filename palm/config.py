@@ -8,7 +8,7 @@ names the field.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, field_validator, model_validator
 
@@ -20,7 +20,7 @@ CNN_STRIDE = math.prod(CNN_STRIDES)  # its output map is 1/8 of its input side
 # switches it when the progress completes a subtask); "task", the whole task's (palm-serve counts the subtasks from the
 # progress and never switches it: the paper's real-robot task, "driven by a single high-level instruction")
 InstructionMode = Literal["subtask", "task"]
-INSTRUCTION_MODES: tuple[str, ...] = ("subtask", "task")
+INSTRUCTION_MODES: tuple[str, ...] = get_args(InstructionMode)
 
 MAX_SAMPLE_DRAWS = 32  # chunks one Act may sample (dit.sample_draws): each costs a DiT pass over the ten DDIM steps
 
