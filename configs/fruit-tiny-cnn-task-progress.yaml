@@ -14,7 +14,7 @@
 # --done-confirm-acts 2), palm-eval --episodes 100 --workers 2 --seed S [--noise-seed 1]: 2.79 (seeds 0-99), 2.83
 # (100-199), 3.21 (0-99, noise seed 1): 2.94 over 300 against v6's 2.41 on the same (+0.51, SE 0.18): shipped as v7
 # (the same bf16 weights in palm/assets/checkpoints/fruit-tiny; with heads in training/fruit-tiny-cnn-task-progress).
-# Its ablation: 3.16 over 200 against v7's 2.81 there (docs/fruit-tiny.md, "v7").
+# Its ablation: 3.07 over the same 300 (docs/fruit-tiny.md, "v7").
 extends: fruit-tiny-cnn-turn-descend-dagger.yaml
 out: runs/fruit-tiny-cnn-task-progress
 init_from: runs/fruit-tiny-cnn-turn-descend-dagger-no-progress/ckpt
