@@ -78,7 +78,11 @@ def replay(
 ) -> list[int]:
     """The count after each Act under one rule (palm-serve's SubtaskTracker, fed the logged progress)."""
     tracker = SubtaskTracker(count, threshold, dwell, [], confirm_acts=confirm, done_confirm_acts=done_confirm)
-    return [(tracker.update(np.array([p])), tracker.index)[1] for p in progress]
+    after = []
+    for p in progress:
+        tracker.update(np.array([p]))
+        after.append(tracker.index)
+    return after
 
 
 def final_count(episode: dict, threshold: float, confirm: int, dwell: int, done_confirm: int) -> int:
