@@ -197,6 +197,9 @@ class LossWeights(_Strict):
     """Weights of each loss term in the total."""
 
     action: float = Field(1.0, ge=0, description="epsilon MSE of the DiT")
+    progress: float = Field(1.0, ge=0, description="weight of the DiT's progress channel in its epsilon MSE, relative to each action "
+                            "channel (1: the paper's joint objective); below 1 a progress channel added to a model trained without it "
+                            "(init_from) takes less of the shared DiT's gradient while it is new")
     stage: float = Field(0.1, ge=0, description="cross-entropy of the stage head")
     global_: float = Field(0.1, ge=0, alias="global", description="focal + Dice on the future object mask")
     local: float = Field(0.1, ge=0, description="focal + KL on the future contact heatmap")

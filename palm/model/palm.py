@@ -258,7 +258,9 @@ class PALM(nn.Module):
         k = self.cfg.dit.train_draws
         y = self.chunk_target(batch["actions"], batch["progress"]).flatten(0, 1)  # (b*T, chunk, y_dim)
         noisy, eps, td = self.diffusion.add_noise(y.repeat(k, 1, 1))  # (k*b*T, chunk, y_dim): k draws per target
-        weight = torch.ones_like(eps[:, :1])  # (k*b*T, 1, y_dim): the channels that are targets
+        weight = torch.ones_like(eps[:, :1])  # (k*b*T, 1, y_dim): each channel's weight, 0 where it is no target
+        if self.cfg.predict_progress:
+            weight[..., -1] = w.progress
         if self.cfg.predict_progress and "progress_known" in batch:
             # a step without a progress target (a switch-lag window's): its progress channel enters
             # as pure noise, as at sampling's start, and is not scored, so only its actions train

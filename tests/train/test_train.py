@@ -299,15 +299,22 @@ def test_switch_lag_windows_reach_the_model_under_the_previous_instruction(exper
     assert np.isfinite(tr.fit()[0]["total"])
 
 
+def _model_whose_dit_reads_y(tr: Trainer) -> tuple:
+    """The trainer's model in eval mode with its DiT moved off adaLN-Zero's start (where its output ignores the noised
+    chunk y), and a batch of four training windows."""
+    batch = tr.model_batch(tr.train_rows[:4], with_heads=False)
+    model = tr.model.eval()
+    with torch.no_grad():
+        for p in model.dit.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+    return model, batch
+
+
 def test_a_step_without_a_progress_target_trains_its_actions_only(expert_dataset, tmp_path):
     tr = Trainer(_config(expert_dataset, tmp_path / "free", steps=1, switch_lag_rate=1.0, switch_lag_steps=3,
                          switch_lag_progress="unsupervised"))
     assert np.isfinite(tr.fit()[0]["total"])
-    batch = tr.model_batch(tr.train_rows[:4], with_heads=False)
-    model = tr.model.eval()
-    with torch.no_grad():  # the DiT's output layer starts at zero (adaLN-zero): give its answer a dependence on y
-        for p in model.dit.parameters():
-            p.add_(0.02 * torch.randn_like(p))
+    model, batch = _model_whose_dit_reads_y(tr)
 
     def loss(b):
         torch.manual_seed(0)  # the same noise draws and timesteps
@@ -321,6 +328,22 @@ def test_a_step_without_a_progress_target_trains_its_actions_only(expert_dataset
         torch.testing.assert_close(loss(unknown), loss({**moved, "progress_known": unknown["progress_known"]}))
         other = {**unknown, "actions": batch["actions"] + 0.5}
         assert not torch.equal(loss(unknown), loss(other))  # the actions still count
+
+
+def test_the_progress_weight_scales_the_progress_channel_of_the_dit_loss(expert_dataset, tmp_path):
+    model, batch = _model_whose_dit_reads_y(Trainer(_config(expert_dataset, tmp_path / "weighted", steps=1)))
+
+    def loss(weight):
+        model.cfg.loss.progress = weight
+        torch.manual_seed(0)  # the same noise draws and timesteps
+        with torch.no_grad():
+            return float(model.loss(batch)[1]["action"])
+
+    a = model.cfg.action_dim
+    actions_only, joint = loss(0.0), loss(1.0)  # the mean over the action channels, over all a + 1
+    progress = (a + 1) * joint - a * actions_only  # the progress channel's squared error
+    assert progress > 0
+    assert loss(0.2) == pytest.approx((a * actions_only + 0.2 * progress) / (a + 0.2), rel=1e-5)
 
 
 def test_init_from_with_a_shorter_or_longer_history_or_progress_on_or_off_carries_the_weights_over(expert_dataset, tmp_path):
