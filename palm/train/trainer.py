@@ -354,13 +354,15 @@ class Trainer:
 
     # batches ------------------------------------------------------------------------------------
     def model_batch(
-        self, rows: np.ndarray, with_heads: bool = True, still: np.ndarray | None = None, lag: np.ndarray | None = None
+        self, rows: np.ndarray, with_heads: bool = True, still: np.ndarray | None = None, lag: np.ndarray | None = None,
+        progress_dropped: np.ndarray | None = None,
     ) -> dict[str, torch.Tensor]:
         """The windows ending at dataset rows `rows` (b,), as the model's batch (see `PALM.loss`).
 
         still (b,) bool: windows whose history is made still, as at an episode's first step (the
         padding repeats the newest frame, state and instruction); their past steps are not supervised.
         lag (b,) bool: windows shown as served before the switch (`TrainingArrays.batch`, switch_lag_steps).
+        progress_dropped (b,) bool: windows without a progress target at any step (progress_dropout).
         """
         m = self.mcfg
         finetune = self.cfg.stage == "finetune"
@@ -378,6 +380,8 @@ class Trainer:
             for k in ("frame_index", "state", "text_id"):  # (b, T, ...): every past step becomes the newest
                 raw[k][still, :-1] = raw[k][still, -1:]
             raw["valid"][still, :-1] = False
+        if progress_dropped is not None:
+            raw["progress_known"][progress_dropped] = False
         b: dict[str, torch.Tensor] = {
             "text_emb": self.text_table[torch.from_numpy(raw["text_id"])],  # (b, T, Dt): each step's own instruction
             **{
@@ -421,7 +425,10 @@ class Trainer:
                 lag = None
                 if self.cfg.switch_lag_rate > 0:
                     lag = np.random.default_rng([self.cfg.seed, step, 1]).random(len(positions)) < self.cfg.switch_lag_rate
-                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0, still, lag)
+                dropped = None
+                if self.cfg.progress_dropout > 0:
+                    dropped = np.random.default_rng([self.cfg.seed, step, 2]).random(len(positions)) < self.cfg.progress_dropout
+                job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0, still, lag, dropped)
                 if pending is not None:
                     yield pending.result()
                 pending = job

@@ -330,6 +330,18 @@ def test_a_step_without_a_progress_target_trains_its_actions_only(expert_dataset
         assert not torch.equal(loss(unknown), loss(other))  # the actions still count
 
 
+def test_progress_dropout_takes_the_progress_target_from_a_seeded_share_of_the_windows(expert_dataset, tmp_path):
+    tr = Trainer(_config(expert_dataset, tmp_path / "dropout", steps=3, batch_size=64, progress_dropout=0.5))
+    rows = tr.train_rows[:4]
+    dropped = np.array([True, False, True, False])
+    known = tr.model_batch(rows, with_heads=False, progress_dropped=dropped)["progress_known"]  # (b, T)
+    assert not known[torch.from_numpy(dropped)].any() and known[torch.from_numpy(~dropped)].all()
+    shares = [float((~batch["progress_known"][:, -1]).float().mean()) for batch in tr.batches()]
+    assert len(shares) == 3 and all(0.3 < share < 0.7 for share in shares), shares
+    assert shares == [float((~batch["progress_known"][:, -1]).float().mean()) for batch in tr.batches()]  # seeded
+    assert np.isfinite(tr.fit()[0]["total"])
+
+
 def test_the_progress_weight_scales_the_progress_channel_of_the_dit_loss(expert_dataset, tmp_path):
     model, batch = _model_whose_dit_reads_y(Trainer(_config(expert_dataset, tmp_path / "weighted", steps=1)))
 
