@@ -96,8 +96,8 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     target = new.state_dict()
     if cfg.predict_progress != model.cfg.predict_progress:  # the progress channel dropped (the ablation) or added (learned late)
         # the fresh init's tensors with the trained action slice copied in: an added channel's input column starts as a
-        # fresh init's (a zero one would get no gradient while the output row is zero too), its output row at zero
-        # (adaLN-Zero), so the actions are the trained ones at the start
+        # fresh init's (from a zero one the progress is learnt far slower: held-out MAE 0.50 after 200 steps against
+        # 0.06, docs/fruit-tiny.md "v7's progress channel"), its output row at zero (adaLN-Zero)
         a = cfg.action_dim
         for key, dim in (("dit.y_in.weight", 1), ("dit.final.linear.weight", 0), ("dit.final.linear.bias", 0)):
             fresh = target[key].clone()  # (W, 7 [+ 1]) / (7 [+ 1], W) / (7 [+ 1],)
