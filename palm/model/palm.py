@@ -261,12 +261,12 @@ class PALM(nn.Module):
         weight = torch.ones_like(eps[:, :1])  # (k*b*T, 1, y_dim): each channel's weight, 0 where it is no target
         if self.cfg.predict_progress:
             weight[..., -1] = w.progress
-        if self.cfg.predict_progress and "progress_known" in batch:
-            # a step without a progress target (a switch-lag window's): its progress channel enters
-            # as pure noise, as at sampling's start, and is not scored, so only its actions train
-            unknown = ~batch["progress_known"].reshape(-1).bool().repeat(k)  # (k*b*T,)
-            noisy[..., -1] = torch.where(unknown[:, None], eps[..., -1], noisy[..., -1])
-            weight[unknown, 0, -1] = 0.0
+            if "progress_known" in batch:
+                # a step without a progress target (a switch-lag or progress_dropout window's): its progress channel
+                # enters as pure noise, as at sampling's start, and is not scored, so only its actions train
+                unknown = ~batch["progress_known"].reshape(-1).bool().repeat(k)  # (k*b*T,)
+                noisy[..., -1] = torch.where(unknown[:, None], eps[..., -1], noisy[..., -1])
+                weight[unknown, 0, -1] = 0.0
         cond, tokens = self.dit_condition(out.action.flatten(0, 1), logits)
         eps_hat = self.dit(noisy.to(cond.dtype), td, cond.repeat(k, 1), tokens.repeat(k, 1, 1))
         squared = (eps_hat.float() - eps) ** 2 * weight  # (k*b*T, chunk, y_dim)

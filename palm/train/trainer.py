@@ -413,21 +413,23 @@ class Trainer:
         return np.stack([np.stack([self.ds.episode(int(e)).images(c, fi) for c in self.mcfg.cameras], axis=1)
                          for e, fi in zip(episode, frame_index)])
 
+    def _seeded_share(self, rate: float, n: int, step: int, *stream: int) -> np.ndarray | None:
+        """(n,) bool, a share `rate` of one step's windows drawn from (seed, step, *stream): a resumed run draws the
+        same windows; None at rate 0."""
+        if rate <= 0:
+            return None
+        return np.random.default_rng([self.cfg.seed, step, *stream]).random(n) < rate
+
     def batches(self):
         """Batches from `self.step` on; the next one is gathered while the model works on this one."""
         plan = BatchPlan(len(self.train_rows), self.cfg.batch_size, self.cfg.steps, self.cfg.seed, self.step, self.rank, self.world)
         with ThreadPoolExecutor(1) as pool:
             pending = None
             for step, positions in zip(range(self.step, self.cfg.steps), plan):
-                still = None
-                if self.cfg.history_dropout > 0:  # seeded by the step: a resumed run draws the same windows
-                    still = np.random.default_rng([self.cfg.seed, step]).random(len(positions)) < self.cfg.history_dropout
-                lag = None
-                if self.cfg.switch_lag_rate > 0:
-                    lag = np.random.default_rng([self.cfg.seed, step, 1]).random(len(positions)) < self.cfg.switch_lag_rate
-                dropped = None
-                if self.cfg.progress_dropout > 0:
-                    dropped = np.random.default_rng([self.cfg.seed, step, 2]).random(len(positions)) < self.cfg.progress_dropout
+                n = len(positions)
+                still = self._seeded_share(self.cfg.history_dropout, n, step)
+                lag = self._seeded_share(self.cfg.switch_lag_rate, n, step, 1)
+                dropped = self._seeded_share(self.cfg.progress_dropout, n, step, 2)
                 job = pool.submit(self.model_batch, self.train_rows[positions], (step + 1) % self.cfg.heads_every == 0, still, lag, dropped)
                 if pending is not None:
                     yield pending.result()
