@@ -21,6 +21,8 @@ CNN_STRIDE = math.prod(CNN_STRIDES)  # its output map is 1/8 of its input side
 # progress and never switches it: the paper's real-robot task, "driven by a single high-level instruction")
 InstructionMode = Literal["subtask", "task"]
 INSTRUCTION_MODES: tuple[str, ...] = get_args(InstructionMode)
+# what decodes a model's progress (PALMConfig.progress_decoder)
+ProgressDecoder = Literal["dit", "head"]
 
 MAX_SAMPLE_DRAWS = 32  # chunks one Act may sample (dit.sample_draws): each costs a DiT pass over the ten DDIM steps
 
@@ -197,9 +199,10 @@ class LossWeights(_Strict):
     """Weights of each loss term in the total."""
 
     action: float = Field(1.0, ge=0, description="epsilon MSE of the DiT")
-    progress: float = Field(1.0, ge=0, description="weight of the DiT's progress channel in its epsilon MSE, relative to each action "
-                            "channel (1: the paper's joint objective); below 1 a progress channel added to a model trained without it "
-                            "(init_from) takes less of the shared DiT's gradient while it is new")
+    progress: float = Field(1.0, ge=0, description="weight of the progress in the action loss, relative to each action channel (1: the "
+                            "paper's joint objective): of the DiT's progress channel in its epsilon MSE, or of the progress head's "
+                            "squared error in the same [-1, 1] units (progress_decoder head); below 1 a progress added to a model trained "
+                            "without it (init_from) takes less of the shared gradient while it is new")
     stage: float = Field(0.1, ge=0, description="cross-entropy of the stage head")
     global_: float = Field(0.1, ge=0, alias="global", description="focal + Dice on the future object mask")
     local: float = Field(0.1, ge=0, description="focal + KL on the future contact heatmap")
@@ -249,7 +252,10 @@ class PALMConfig(_Strict):
                                    "(along a straight reach, the tool's xy from the start pose gives the direction: a copycat shortcut)")
     max_stages: PositiveInt = Field(8, description="stage head classes: the most subtasks one instruction may have")
     control_hz: float = Field(CONTROL_HZ, gt=0, description="control rate the policy was trained at")
-    predict_progress: bool = Field(True, description="the DiT also predicts one progress value per step (False: the paper's 'no progress' ablation)")
+    predict_progress: bool = Field(True, description="the model also predicts one progress value per step (False: the paper's 'no progress' ablation)")
+    progress_decoder: ProgressDecoder = Field("dit", description="what decodes the progress: dit, the DiT jointly with the actions (the paper: "
+                                              "one more channel of the denoised chunk); head, a small MLP on each action-progress query's "
+                                              "output, trained beside the DiT, which then denoises the actions alone")
     vision: VisionConfig = Field(default_factory=VisionConfig)
     text: TextConfig = Field(default_factory=TextConfig)
     resampler: ResamplerConfig = Field(default_factory=ResamplerConfig)

@@ -10,6 +10,7 @@ Data flow of one window of T = history steps (shapes for one sample):
     + one learned embedding per window position --GPT-2 backbone, structured mask--> outputs
     affordance outputs of step t --stage head--> stage probabilities --> stage embedding
     action-progress outputs of step t + stage embedding --DiT (DDIM, 10 steps)--> (chunk, 7 + 1)
+        (progress_decoder "head": the DiT denoises (chunk, 7) and an MLP reads each query's progress)
 
 The text encoder is not part of this module: it is frozen, loaded from its own files, and its
 embedding is cached per instruction by the caller (`palm.policy`, the trainer).
@@ -62,7 +63,9 @@ class PALM(nn.Module):
         d = cfg.backbone.width
         n_cams = len(cfg.cameras)
         self.layout = StepLayout(cfg.context_tokens, cfg.affordance.queries_per_group, cfg.action_query_tokens)
-        self.y_dim = cfg.action_dim + (1 if cfg.predict_progress else 0)
+        # the progress is one more channel of the DiT's chunk, or decoded by its own head (cfg.progress_decoder)
+        self.dit_progress = cfg.predict_progress and cfg.progress_decoder == "dit"
+        self.y_dim = cfg.action_dim + (1 if self.dit_progress else 0)
 
         # encoders ----------------------------------------------------------------------------
         self.vision = make_image_encoder(cfg.vision)
@@ -89,6 +92,7 @@ class PALM(nn.Module):
         self.stage_head = nn.Sequential(nn.Linear(cfg.affordance_tokens * d, d), nn.GELU(), nn.Linear(d, cfg.max_stages))
         self.stage_embed = nn.Embedding(cfg.max_stages, cfg.dit.width)
         self.dit = DiT(cfg.dit, self.y_dim, cfg.chunk, d)
+        self.progress_head = MLP(d, d, 1) if cfg.predict_progress and not self.dit_progress else None
         self.diffusion = ChunkDiffusion(cfg.dit)
         self.normalizer = Normalizer(cfg.action_dim, cfg.pose_dim)
 
@@ -205,12 +209,19 @@ class PALM(nn.Module):
         if draws > 1:
             y = medoid_draw(y.unflatten(0, (-1, draws)))  # (b, draws, chunk, y_dim) -> (b, chunk, y_dim)
         actions = self.normalizer.unnormalize_action(y[..., : self.cfg.action_dim])
-        if self.cfg.predict_progress:
+        if self.dit_progress:
             progress = ((y[..., self.cfg.action_dim] + 1) / 2).clamp(0, 1)
+        elif self.progress_head is not None:
+            progress = ((self.head_progress(act).float() + 1) / 2).clamp(0, 1)  # (b, chunk)
         else:
             progress = torch.zeros(y.shape[:2], device=y.device)
         probs = logits.float().softmax(-1)
         return {"actions": actions, "progress": progress, "stage": probs.argmax(-1), "stage_probs": probs}
+
+    def head_progress(self, action_q: torch.Tensor) -> torch.Tensor:
+        """The progress head (progress_decoder "head"): action-progress outputs (n, chunk, D) -> progress (n, chunk) in the
+        DiT channel's units, 2 * progress - 1."""
+        return self.progress_head(action_q).squeeze(-1)
 
     # ------------------------------------------------------------------------------------------
     # training
@@ -218,7 +229,7 @@ class PALM(nn.Module):
     def chunk_target(self, actions: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
         """actions (..., chunk, 7), progress (..., chunk) -> normalized y (..., chunk, y_dim) in [-1, 1]."""
         y = self.normalizer.normalize_action(actions).clamp(-1, 1)
-        if self.cfg.predict_progress:
+        if self.dit_progress:
             y = torch.cat([y, (2 * progress - 1)[..., None]], dim=-1)
         return y
 
@@ -259,7 +270,8 @@ class PALM(nn.Module):
         y = self.chunk_target(batch["actions"], batch["progress"]).flatten(0, 1)  # (b*T, chunk, y_dim)
         noisy, eps, td = self.diffusion.add_noise(y.repeat(k, 1, 1))  # (k*b*T, chunk, y_dim): k draws per target
         weight = torch.ones_like(eps[:, :1])  # (k*b*T, 1, y_dim): each channel's weight, 0 where it is no target
-        if self.cfg.predict_progress:
+        known = batch["progress_known"].reshape(-1).float() if "progress_known" in batch else torch.ones_like(valid)  # (b*T,)
+        if self.dit_progress:
             weight[..., -1] = w.progress
             if "progress_known" in batch:
                 # a step without a progress target (a switch-lag or progress_dropout window's): its progress channel
@@ -272,6 +284,13 @@ class PALM(nn.Module):
         squared = (eps_hat.float() - eps) ** 2 * weight  # (k*b*T, chunk, y_dim)
         per_draw = (squared.flatten(1).sum(1) / (weight.sum((1, 2)) * eps.shape[1])).view(k, -1)  # (k, b*T)
         action_loss = masked_mean(per_draw.mean(0))
+        if self.progress_head is not None:
+            # the head's squared error in the DiT channel's units, weighted as that channel would be against the actions
+            target = 2 * batch["progress"].flatten(0, 1).float() - 1  # (b*T, chunk)
+            per_row = ((self.head_progress(out.action.flatten(0, 1)).float() - target) ** 2).mean(-1)  # (b*T,)
+            progress_loss = (per_row * valid * known).sum() / (valid * known).sum().clamp_min(1)
+            info["progress"] = progress_loss.item()
+            action_loss = action_loss + w.progress * progress_loss / self.cfg.action_dim
         info["action"] = action_loss.item()
         total = w.action * action_loss + w.stage * stage_loss
 

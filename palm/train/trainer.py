@@ -73,13 +73,14 @@ def load_vision_weights(model: PALM, path: str) -> dict | None:
 
 def with_overrides(model: PALM, overrides: dict) -> PALM:
     """The model rebuilt with `overrides` of its config and its weights carried over (`init_from`
-    with `model.*` overrides). Only two overrides may change a weight's shape: a shorter history keeps
+    with `model.*` overrides). Only these overrides may change a weight's shape: a shorter history keeps
     the newest positions' step embeddings, the ones a full window gives its newest steps; a longer one
     keeps them as its newest and starts each older position as the oldest trained one plus the fresh
     init's noise (std 0.02, seeded), so the older steps begin near what the model knows yet apart from
     it; and `predict_progress` drops the DiT's progress channel (false) or adds a fresh one (true, from a model trained
-    without it: its input column as a fresh init's, its output row zero). A new `vision.kind` (the same token
-    shape) starts its encoder from scratch and carries everything else over."""
+    without it: its input column as a fresh init's, its output row zero), or with `progress_decoder: head` a fresh
+    progress head instead (the DiT unchanged). A new `vision.kind` (the same token shape) starts its encoder from
+    scratch and carries everything else over."""
     cfg = PALMConfig.model_validate(deep_merge(model.cfg.model_dump(by_alias=True), overrides))
     new = PALM(cfg, with_heads=model.heads is not None)
     state = model.state_dict()
@@ -94,7 +95,7 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
     else:
         state["step_embed"] = trained[model.cfg.history - cfg.history :]  # (T', D): the newest T' positions
     target = new.state_dict()
-    if cfg.predict_progress != model.cfg.predict_progress:  # the progress channel dropped (the ablation) or added (learned late)
+    if new.y_dim != model.y_dim:  # the DiT's progress channel dropped (the ablation, a progress head) or added (learned late)
         # the fresh init's tensors with the trained action slice copied in: an added channel's input column starts as a
         # fresh init's (from a zero one the progress is learnt far slower: held-out MAE 0.50 after 200 steps against
         # 0.06, docs/fruit-tiny.md "v7's progress channel"), its output row at zero (adaLN-Zero)
@@ -107,10 +108,15 @@ def with_overrides(model: PALM, overrides: dict) -> PALM:
         if key in target and target[key].shape != value.shape:
             raise ValueError(f"model: the overrides {sorted(overrides)} change the shape of weight {key} "
                              f"({tuple(value.shape)} in the init_from checkpoint, {tuple(target[key].shape)} now); "
-                             "only model.history and model.predict_progress may change a weight's shape with init_from")
+                             "only model.history, model.predict_progress and model.progress_decoder may change a weight's shape "
+                             "with init_from")
     missing, unexpected = new.load_state_dict(state, strict=False)
     if new_encoder:
         missing = [k for k in missing if not k.startswith("vision.")]
+    if model.progress_head is None:  # a progress head added: it starts as a fresh init's
+        missing = [k for k in missing if not k.startswith("progress_head.")]
+    if new.progress_head is None:  # a progress head dropped
+        unexpected = [k for k in unexpected if not k.startswith("progress_head.")]
     if missing or unexpected:
         raise ValueError(f"model: the overrides {sorted(overrides)} change the model's weights: missing {missing[:5]}, unexpected {unexpected[:5]}")
     return new

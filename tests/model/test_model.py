@@ -192,6 +192,45 @@ def test_no_progress_ablation_predicts_actions_only():
     assert pol.model.y_dim == 7 and (res.progress == 0).all()
 
 
+def test_a_progress_head_decodes_the_progress_and_the_dit_the_actions_alone(tmp_path):
+    from palm.checkpoint import export_for_serving
+
+    cfg = micro_config(progress_decoder="head")
+    torch.manual_seed(0)
+    model = PALM(cfg)
+    assert model.y_dim == cfg.action_dim and model.progress_head is not None
+    batch = random_batch(cfg)
+
+    def loss(b):
+        torch.manual_seed(0)  # the same noise draws and timesteps
+        return model.loss(b)
+
+    total, info = loss(batch)
+    assert info["progress"] > 0
+    moved = {**batch, "progress": 1 - batch["progress"]}
+    assert loss(moved)[1]["progress"] != info["progress"]
+    unknown = {"progress_known": torch.zeros_like(batch["valid"])}
+    assert loss({**batch, **unknown})[1]["progress"] == 0 == loss({**moved, **unknown})[1]["progress"]
+    # the progress term reaches the action-progress queries through the backbone, and not the DiT
+    model.zero_grad()
+    (loss(moved)[0] - total).backward()
+    assert model.progress_head.fc2.weight.grad.abs().sum() > 0 and model.action_queries.grad.abs().sum() > 0
+    assert model.dit.y_in.weight.grad is None or not model.dit.y_in.weight.grad.any()
+    # served: the head's progress, in [0, 1], from the checkpoint as saved
+    save_checkpoint(model, tmp_path / "c", HashTextEncoder(cfg.text.dim))
+    pol = PALMPolicy.from_checkpoint(export_for_serving(tmp_path / "c", tmp_path / "serve"))
+    stored = {k: v.to(torch.bfloat16).float() for k, v in model.progress_head.state_dict().items()}  # export stores bf16
+    torch.testing.assert_close({k: v.float() for k, v in pol.model.progress_head.state_dict().items()}, stored)
+    ep = pol.new_episode("put the pineapple on the plate", 0)
+    res = pol.step(ep, *random_obs(cfg, np.random.default_rng(0)))
+    assert res.actions.shape == (3, 7) and res.progress.shape == (3,) and ((res.progress >= 0) & (res.progress <= 1)).all()
+    with torch.no_grad():
+        pol.model.progress_head.fc2.bias.add_(0.5)
+    again = pol.step(pol.new_episode("put the pineapple on the plate", 0), *random_obs(cfg, np.random.default_rng(0)))
+    np.testing.assert_array_equal(again.actions, res.actions)  # the actions do not read the head
+    assert not np.array_equal(again.progress, res.progress)
+
+
 @pytest.mark.parametrize("name", ["tiny", "paper"])
 def test_preset_output_shapes(name):
     """Both presets build and step (paper: random frozen ViT-B and a hash text encoder)."""

@@ -380,6 +380,16 @@ def test_init_from_with_a_shorter_or_longer_history_or_progress_on_or_off_carrie
     assert not late.model.dit.final.linear.weight[a:].any() and not late.model.dit.final.linear.bias[a:].any()
     assert late.model.dit.y_in.weight[:, a:].abs().sum() > 0  # the progress loss reaches it from the first step
     assert np.isfinite(late.fit()[0]["total"])
+    # or a fresh progress head, the ablation's DiT as it is
+    head = Trainer(_config(expert_dataset, tmp_path / "head", init_from=str(tmp_path / "ablation" / "ckpt"),
+                           model={"predict_progress": True, "progress_decoder": "head"}, steps=1))
+    torch.testing.assert_close(head.model.dit.state_dict(), trained.state_dict())
+    assert head.model.progress_head is not None and head.model.y_dim == a
+    history = head.fit()
+    assert np.isfinite(history[0]["total"]) and history[0]["progress"] > 0
+    # and from the head back to the DiT's channel: the head dropped
+    dit = Trainer(_config(expert_dataset, tmp_path / "dit", init_from=str(tmp_path / "head" / "ckpt"), model={"progress_decoder": "dit"}))
+    assert dit.model.progress_head is None and dit.model.y_dim == a + 1
     with pytest.raises(ValueError, match=r"backbone\.|history"):
         Trainer(_config(expert_dataset, tmp_path / "wide", init_from=str(tmp_path / "full" / "ckpt"), model={"backbone": {"width": 64}}))
     longer = Trainer(_config(expert_dataset, tmp_path / "longer", init_from=str(tmp_path / "short" / "ckpt"), model={"history": 3}, steps=1))
