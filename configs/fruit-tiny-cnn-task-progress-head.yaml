@@ -4,7 +4,7 @@
 # seed and budget as v7 and its ablation (stage 9's "PALM (no progress)" + 400 steps, whole-task instruction).
 #   mkdir -p runs/fruit-tiny-cnn-turn-descend-dagger-no-progress && cp -r training/fruit-tiny-cnn-turn-descend-dagger-no-progress runs/fruit-tiny-cnn-turn-descend-dagger-no-progress/ckpt
 #   palm-train policy --config configs/fruit-tiny-cnn-task-progress-head.yaml
-# Measured (2026-12-25, AMD EPYC with AVX-512 BF16, bf16 autocast, 2 threads): 400 steps in about 22 min; held out at
+# Measured (2026-12-25, AMD EPYC with AVX-512 BF16, bf16 autocast, 2 threads): 400 steps in 23 min; held out at
 # steps 100 / 200 / 300 / 400 reach_cos 0.855 / 0.843 / 0.877 / 0.873 (v7 0.845 and its ablation 0.882 at 400),
 # progress MAE 0.062 / 0.049 / 0.046 / 0.046 (v7 0.344 at 100, 0.045 at 400). Exported with v7's serving flags
 # (python -m palm.checkpoint runs/fruit-tiny-cnn-task-progress-head/ckpt runs/fruit-tiny-cnn-task-progress-head/export
