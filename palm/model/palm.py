@@ -270,7 +270,6 @@ class PALM(nn.Module):
         y = self.chunk_target(batch["actions"], batch["progress"]).flatten(0, 1)  # (b*T, chunk, y_dim)
         noisy, eps, td = self.diffusion.add_noise(y.repeat(k, 1, 1))  # (k*b*T, chunk, y_dim): k draws per target
         weight = torch.ones_like(eps[:, :1])  # (k*b*T, 1, y_dim): each channel's weight, 0 where it is no target
-        known = batch["progress_known"].reshape(-1).float() if "progress_known" in batch else torch.ones_like(valid)  # (b*T,)
         if self.dit_progress:
             weight[..., -1] = w.progress
             if "progress_known" in batch:
@@ -287,6 +286,7 @@ class PALM(nn.Module):
         if self.progress_head is not None:
             # the head's squared error in the DiT channel's units, weighted as that channel would be against the actions
             target = 2 * batch["progress"].flatten(0, 1).float() - 1  # (b*T, chunk)
+            known = batch["progress_known"].reshape(-1).float() if "progress_known" in batch else torch.ones_like(valid)  # (b*T,)
             per_row = ((self.head_progress(out.action.flatten(0, 1)).float() - target) ** 2).mean(-1)  # (b*T,)
             progress_loss = (per_row * valid * known).sum() / (valid * known).sum().clamp_min(1)
             info["progress"] = progress_loss.item()
