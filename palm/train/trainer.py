@@ -489,6 +489,9 @@ class Trainer:
         (what the closed loop starts from); reach_cos_first: on the very first step, the one only the
         images can answer (a policy that reads the reach direction off the state fails it). The DiT samples from fixed noise, as the server would.
         """
+        if not len(self.val_rows):
+            raise ValueError(f"val_episodes: validation needs held-out episodes, got {self.cfg.val_episodes} "
+                             "(set val_episodes >= 1: the dataset's last episodes are held out)")
         n = min(self.cfg.val_windows, len(self.val_rows))
         rows = self.val_rows[np.linspace(0, len(self.val_rows) - 1, n).astype(np.int64)]
         pred, batch = self._predict(rows)

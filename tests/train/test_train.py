@@ -88,6 +88,8 @@ def test_held_out_validation_keeps_the_best_and_heads_run_every_nth_step(expert_
     assert (tmp_path / "v" / "best" / "model.safetensors").is_file()
     with pytest.raises(ValueError, match="val_episodes"):
         Trainer(_config(expert_dataset, tmp_path / "w", val_episodes=2))
+    with pytest.raises(ValueError, match="val_episodes: validation needs held-out episodes, got 0"):
+        Trainer(_config(expert_dataset, tmp_path / "n")).validate()  # none held out: a clear error, not a reshape
 
 
 def test_closed_loop_evaluation_keeps_the_best_checkpoint(expert_dataset, tmp_path):
