@@ -8,9 +8,10 @@ palm-bench (in the torch-free client) runs this as its own process and reads one
 -> {"matmul_gflops": {"fp32", "bf16"}, "model": {"flops_per_act", "weight_bytes_per_act", "spec", "cameras"},
     "gpu": NAME|null, "runs": [one palm_client.bench.runs.summarize(...) per (concurrency, variant)]}
 
-A variant is DTYPE[-uncached][-onnx] (palm_client.bench.runs.parse_variant): a serving precision
-(fp32, bf16, int8, int8-dynamic), "uncached" re-encodes all 7 frames every step (the baseline of
-the feature cache), "onnx" runs the frozen ViT in ONNX Runtime (palm.encoder_runtime). Every
+A variant is DTYPE[-uncached][-compiled][-onnx] (palm_client.bench.runs.parse_variant): a serving
+precision (fp32, bf16, int8, int8-dynamic), "uncached" re-encodes all 7 frames every step (the
+baseline of the feature cache), "compiled" runs the DiT's denoising steps through torch.compile
+(PALMPolicy.compile_sampling), "onnx" runs the frozen ViT in ONNX Runtime (palm.encoder_runtime). Every
 variant is built on one fp32 model, and the variants of one concurrency are stepped in turn, one
 step each round (interleaved), so a busy moment of a shared machine falls on all of them alike.
 Each run also reports the bytes of weights one step (one batch) reads, `weight_bytes_per_act`,
@@ -66,13 +67,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", default=None)
     p.add_argument("--dtype", choices=SERVING_DTYPES, default="fp32", help="the served precision")
     p.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="torch", help="the served encoder runtime")
+    p.add_argument(
+        "--compile-sampling",
+        action="store_true",
+        help="the served model's DiT steps compiled (palm-serve --compile-sampling)",
+    )
     p.add_argument("--encoder-cache", default=None, help="folder of the exported encoder (onnx variants)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--concurrency", default="1", help="comma list")
-    p.add_argument("--variants", default=None, help="comma list of DTYPE[-uncached][-onnx] (default: the served one)")
+    p.add_argument(
+        "--variants", default=None, help="comma list of DTYPE[-uncached][-compiled][-onnx] (default: the served one)"
+    )
     p.add_argument("--no-runs", action="store_true", help="only the matmul throughput and the FLOPs of one step")
     return p
 
@@ -110,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def variant(name: str) -> PALMPolicy:
         if name not in built:
-            dtype, cached, runtime = parse_variant(name)
+            dtype, cached, runtime, compiled = parse_variant(name)
             built[name] = (
                 base
                 if name == "fp32"
@@ -124,9 +132,12 @@ def main(argv: list[str] | None = None) -> int:
                     encoder_cache=args.encoder_cache,
                 )
             )
+            if compiled:  # compiled here, before any timing: warmup compiles batch 1 and the dynamic batch
+                built[name].compile_sampling()
+                built[name].warmup()
         return built[name]
 
-    served_name = variant_name(args.dtype, args.encoder_runtime)
+    served_name = variant_name(args.dtype, args.encoder_runtime, args.compile_sampling)
     names = args.variants.split(",") if args.variants else [served_name]
     try:
         for name in names:
@@ -158,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         pol = variant(v)
         mode = "inproc" if v == served_name else f"inproc-{v}"
         modes[mode] = pol
-        dtype, cached, _ = parse_variant(v)
+        dtype, cached, _, _ = parse_variant(v)
         flops[mode] = {  # uncached steps re-encode every frame: more FLOPs
             "flops_per_act": out["model"]["flops_per_act"] if cached else step_flops(variant("fp32-uncached")),
             "matmul_gflops": mm[probe_key(dtype)] if on_cpu else None,

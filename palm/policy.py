@@ -275,10 +275,24 @@ class PALMPolicy:
         return self.step_batch([ep], [images], [state])[0]
 
     def warmup(self) -> None:
+        """One step at batch 1; with compiled sampling also one at batch 2, which compiles the graph of every
+        batch size above 1 (torch.compile specializes on 1), so no Act waits for a compile."""
         size = self.cfg.vision.image_size
         images = {cam: np.zeros((size, size, 3), np.uint8) for cam in self.cfg.cameras}
-        ep = self.new_episode("warm up", seed=0)
-        self.step(ep, images, np.zeros(self.spec.state_dim, np.float32))
+        state = np.zeros(self.spec.state_dim, np.float32)
+        for batch in (1, 2) if self.model.sampling_dit is not None else (1,):
+            eps = [self.new_episode("warm up", seed=0) for _ in range(batch)]
+            self.step_batch(eps, [images] * batch, [state] * batch)
+
+    def compile_sampling(self) -> None:
+        """Compile the DiT's denoising steps (PALM.compile_sampling; palm-serve --compile-sampling). fp32 and bf16
+        only: the int8 precisions' quantized layers are not compiled here."""
+        if self.dtype not in ("fp32", "bf16"):
+            raise ValueError(f"compile_sampling: runs with dtype fp32 or bf16, got {self.dtype!r}")
+        # a shallow copy: the same weights, but the compiled DiT is this policy's alone (an fp32 policy
+        # shares its model with whoever built it, e.g. palm-bench's eager variant)
+        self.model = copy.copy(self.model)
+        self.model.compile_sampling()
 
     # the step ---------------------------------------------------------------------------------
     def _autocast(self):

@@ -3,7 +3,7 @@
     python -m palm.precision_budget --ckpt palm/assets/checkpoints/fruit-tiny --acts 100
     python -m palm.precision_budget --preset paper --acts 20 --variants int8,int8-dynamic
 
-Every variant (DTYPE[-onnx|-onnx-int8], as palm-bench's) and the fp32 eager reference step the same fixed
+Every variant (DTYPE[-compiled][-onnx|-onnx-int8], as palm-bench's) and the fp32 eager reference step the same fixed
 episodes (`--acts` Acts in episodes of `--episode-len`: seeded random camera images, states drawn
 around the checkpoint's normalizer mean, the same DiT noise), and the report gives, per variant,
 the max and mean absolute difference of the actions (and of the progress) over all Acts (and the
@@ -68,7 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--ckpt", help="checkpoint directory")
     src.add_argument("--preset", choices=["tiny", "paper"], help="random weights of this preset")
-    p.add_argument("--variants", default="int8,int8-dynamic,fp32-onnx", help="DTYPE[-onnx|-onnx-int8] comma list")
+    p.add_argument(
+        "--variants", default="int8,int8-dynamic,fp32-onnx", help="DTYPE[-compiled][-onnx|-onnx-int8] comma list"
+    )
     p.add_argument("--acts", type=int, default=100, help="Acts compared (default: 100)")
     p.add_argument("--episode-len", type=int, default=20, help="Acts per episode (default: 20)")
     p.add_argument("--threads", type=int, default=1)
@@ -100,8 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"{report['source']}: {args.acts} Acts vs fp32 eager; fp32 actions' std (mean over dims) {spread:.4f}")
     for v in args.variants.split(","):
-        dtype, _, runtime = parse_variant(v)
+        dtype, _, runtime, compiled = parse_variant(v)
         policy = PALMPolicy(base.model, base.text_encoder, dtype=dtype, encoder_runtime=runtime)
+        if compiled:
+            policy.compile_sampling()
         row = budget(reference, episode_outputs(policy, args.acts, args.episode_len))
         if runtime != "torch":
             images = next(observations(base, 1))[0]

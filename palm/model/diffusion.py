@@ -21,6 +21,12 @@ class ChunkDiffusion:
         self.sampler = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0, timestep_spacing="trailing")
         self.sampler.set_timesteps(cfg.sampling_steps)
         self.train_timesteps = cfg.train_timesteps
+        # per sampling step (t, alpha_bar_t, alpha_bar_prev), read off the scheduler once: `ddim_step`
+        # runs the step in five tensor ops, where the scheduler's own step costs 0.1 ms of Python each
+        alphas, gap = self.sampler.alphas_cumprod, cfg.train_timesteps // cfg.sampling_steps
+        final = float(self.sampler.final_alpha_cumprod)
+        self.schedule = [(int(t), float(alphas[int(t)]), float(alphas[int(t) - gap]) if int(t) >= gap else final)
+                         for t in self.sampler.timesteps]
 
     def add_noise(self, y: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """y (b, k, d) -> (noisy y, epsilon, timesteps (b,))."""
@@ -31,11 +37,17 @@ class ChunkDiffusion:
     def sample(self, noise: torch.Tensor, eps_model: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> torch.Tensor:
         """Deterministic DDIM (eta 0) from the given initial noise (b, k, d); returns the clean sample in fp32."""
         y = noise.float()
-        for t in self.sampler.timesteps:
-            tt = torch.full((y.shape[0],), int(t), device=y.device, dtype=torch.long)
-            eps = eps_model(y, tt).float()
-            y = self.sampler.step(eps, int(t), y).prev_sample
+        for t, alpha, alpha_prev in self.schedule:
+            tt = torch.full((y.shape[0],), t, device=y.device, dtype=torch.long)
+            y = ddim_step(y, eps_model(y, tt).float(), alpha, alpha_prev)
         return y
+
+
+def ddim_step(y: torch.Tensor, eps: torch.Tensor, alpha: float, alpha_prev: float) -> torch.Tensor:
+    """One deterministic DDIM step (eta 0) from cumulative alphas: y_t and its predicted noise -> y_prev
+    (what diffusers' DDIMScheduler.step gives with clip_sample on, range 1, epsilon prediction)."""
+    x0 = ((y - (1 - alpha) ** 0.5 * eps) / alpha**0.5).clamp(-1, 1)  # the predicted clean sample, clipped
+    return alpha_prev**0.5 * x0 + (1 - alpha_prev) ** 0.5 * eps
 
 
 def medoid_draw(y: torch.Tensor) -> torch.Tensor:

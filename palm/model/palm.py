@@ -94,6 +94,7 @@ class PALM(nn.Module):
         self.dit = DiT(cfg.dit, self.y_dim, cfg.chunk, d)
         self.progress_head = MLP(d, d, 1) if cfg.predict_progress and not self.dit_progress else None
         self.diffusion = ChunkDiffusion(cfg.dit)
+        self.sampling_dit = None  # `compile_sampling`: the DiT's forward compiled for the denoising steps
         self.normalizer = Normalizer(cfg.action_dim, cfg.pose_dim)
 
         # training-only heads -------------------------------------------------------------------
@@ -203,9 +204,10 @@ class PALM(nn.Module):
         cond, tokens = self.dit_condition(act, logits)
         if draws > 1:
             cond, tokens = cond.repeat_interleave(draws, 0), tokens.repeat_interleave(draws, 0)  # (b*draws, ...)
-        mods = iter(self.dit.modulations(cond, [int(t) for t in self.diffusion.sampler.timesteps]))
+        mods = iter(self.dit.modulations(cond, [t for t, _, _ in self.diffusion.schedule]))
         # sample() calls the model once per timestep, in that order: each call takes the next step's modulations
-        y = self.diffusion.sample(noise, lambda y, t: self.dit(y.to(cond.dtype), t, cond, tokens, next(mods)))  # (b*draws, chunk, y_dim)
+        dit = self.sampling_dit or self.dit
+        y = self.diffusion.sample(noise, lambda y, t: dit(y.to(cond.dtype), t, cond, tokens, next(mods)))  # (b*draws, chunk, y_dim)
         if draws > 1:
             y = medoid_draw(y.unflatten(0, (-1, draws)))  # (b, draws, chunk, y_dim) -> (b, chunk, y_dim)
         actions = self.normalizer.unnormalize_action(y[..., : self.cfg.action_dim])
@@ -217,6 +219,16 @@ class PALM(nn.Module):
             progress = torch.zeros(y.shape[:2], device=y.device)
         probs = logits.float().softmax(-1)
         return {"actions": actions, "progress": progress, "stage": probs.argmax(-1), "stage_probs": probs}
+
+    def compile_sampling(self) -> None:
+        """Run the denoising steps' DiT through torch.compile (inductor), one graph for every batch size.
+
+        At a small width the DiT's ten calls per chunk cost more in per-op dispatch than in matmuls (the
+        tiny DiT: about 100 ops of 3 tokens per call); inductor fuses the norms, modulations and
+        activations. Compiling takes 20 s or more per shape on the first calls (batch 1, then one
+        dynamic batch size), from a cold inductor cache.
+        """
+        self.sampling_dit = torch.compile(self.dit.forward, dynamic=True)
 
     def head_progress(self, action_q: torch.Tensor) -> torch.Tensor:
         """The progress head (progress_decoder "head"): action-progress outputs (n, chunk, D) -> progress (n, chunk) in the

@@ -33,6 +33,9 @@ class ServerConfig(BaseModel):
                                                        "call); the onnx ones need palm-serving[onnx]")
     encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx / onnx-int8; "
                                       "unset: a private folder in the temp dir")
+    compile_sampling: bool = Field(False, description="run the DiT's denoising steps through torch.compile "
+                                   "(inductor; fp32 and bf16): faster at a small DiT width, 20-60 s more at start "
+                                   "from a cold compile cache; README \"Serving precision and the encoder runtime\"")
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")
     text_dir: str | None = Field(None, description="the CLIP text model directory, for a checkpoint that records one")

@@ -147,6 +147,31 @@ def test_int8_actions_stay_within_the_budget(frozen_vit, dtype, max_tol, mean_to
     assert diff.max() > 0  # it is a different computation (the test could fail)
 
 
+def test_compiled_sampling_matches_eager_at_batch_1_and_above(shipped):
+    """palm-serve --compile-sampling: the DiT's denoising steps through inductor, within 1e-4 of eager
+    on one fixed episode and on a batch of three (the dynamic-batch graph that warmup compiles)."""
+    fast = PALMPolicy(shipped.model, shipped.text_encoder)
+    fast.compile_sampling()
+    assert shipped.model.sampling_dit is None  # the shared model's own sampling stays eager
+    fast.warmup()  # batch 1, then batch 2: the two graphs
+    diff = np.abs(episode(fast) - episode(shipped))
+    assert 0 < diff.max() < 1e-4, diff.max()  # above 0: the compiled kernels ran (fused ops round differently)
+    rng = np.random.default_rng(3)
+    size = shipped.spec.cameras[0][1]
+    cams = shipped.spec.cameras
+    images = [{name: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for name, _, _ in cams} for _ in range(3)]
+    states = [rng.normal(0, 0.05, 7).astype(np.float32) for _ in range(3)]
+
+    def batch_actions(policy: PALMPolicy) -> np.ndarray:
+        eps = [policy.new_episode("pick up the apple", seed) for seed in range(3)]
+        return np.stack([r.actions for r in policy.step_batch(eps, images, states)])
+
+    eager, compiled = batch_actions(shipped), batch_actions(fast)
+    np.testing.assert_allclose(compiled, eager, atol=1e-4)
+    with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16"):
+        PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8").compile_sampling()
+
+
 def test_quantize_model_names_the_field_on_a_bad_dtype(shipped):
     with pytest.raises(ValueError, match="^dtype: expected one of"):
         quantize_model(shipped.model, "int4")
@@ -185,11 +210,12 @@ def test_palm_bench_variants_are_checked_before_any_work(capsys):
     from palm_client.bench.cli import main
     from palm_client.bench.runs import parse_variant
 
-    assert parse_variant("int8-dynamic-uncached-onnx") == ("int8-dynamic", False, "onnx")
-    assert parse_variant("fp32") == ("fp32", True, "torch")
-    assert parse_variant("int8-dynamic-onnx-int8") == ("int8-dynamic", True, "onnx-int8")
-    assert parse_variant("fp32-uncached-onnx") == ("fp32", False, "onnx")
+    assert parse_variant("int8-dynamic-uncached-onnx") == ("int8-dynamic", False, "onnx", False)
+    assert parse_variant("fp32") == ("fp32", True, "torch", False)
+    assert parse_variant("int8-dynamic-onnx-int8") == ("int8-dynamic", True, "onnx-int8", False)
+    assert parse_variant("fp32-uncached-onnx") == ("fp32", False, "onnx", False)
+    assert parse_variant("bf16-uncached-compiled-onnx") == ("bf16", False, "onnx", True)
     with pytest.raises(SystemExit) as stop:  # argparse's one-line usage error
         main(["--modes", "inproc", "--inproc-variants", "fp32,int4-onnx"])
     assert stop.value.code == 2
-    assert "DTYPE[-uncached][-onnx|-onnx-int8]" in capsys.readouterr().err
+    assert "DTYPE[-uncached][-compiled][-onnx|-onnx-int8]" in capsys.readouterr().err

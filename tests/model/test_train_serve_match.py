@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from palm.config import ResamplerConfig, VisionConfig
-from palm.model.diffusion import ChunkDiffusion
+from palm.model.diffusion import ChunkDiffusion, ddim_step
 from palm.model.palm import PALM
 from palm.model.text import HashTextEncoder
 from palm.policy import PALMPolicy
@@ -78,3 +78,19 @@ def test_sampling_starts_at_the_last_training_timestep():
     d = ChunkDiffusion(cfg)
     ts = [int(t) for t in d.sampler.timesteps]
     assert ts[0] == cfg.train_timesteps - 1 and len(ts) == cfg.sampling_steps and ts == sorted(ts, reverse=True)
+
+
+def test_ddim_step_is_the_schedulers_step():
+    """ChunkDiffusion.sample steps with its own DDIM update: the same sample as diffusers' DDIMScheduler.step."""
+    cfg = micro_config().dit
+    d = ChunkDiffusion(cfg)
+    assert [t for t, _, _ in d.schedule] == [int(t) for t in d.sampler.timesteps]
+    torch.manual_seed(0)
+    y, eps = torch.randn(4, 3, 8) * 2, torch.randn(4, 3, 8)
+    for t, alpha, alpha_prev in d.schedule:
+        expected = d.sampler.step(eps, t, y).prev_sample
+        torch.testing.assert_close(ddim_step(y, eps, alpha, alpha_prev), expected, atol=1e-6, rtol=1e-5)
+    ref = y
+    for t in d.sampler.timesteps:  # the whole chain, against the scheduler's, with a noise model that depends on y
+        ref = d.sampler.step(torch.tanh(ref), int(t), ref).prev_sample
+    torch.testing.assert_close(d.sample(y, lambda x, t: torch.tanh(x)), ref, atol=1e-5, rtol=1e-5)

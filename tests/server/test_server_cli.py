@@ -170,3 +170,15 @@ def test_noise_scale_flag_reaches_the_served_policy():
     assert load_policy(load_config([*served, "--sample-draws", "4"])).cfg.dit.sample_draws == 4
     with pytest.raises(UsageError, match="--sample-draws: input should be greater than or equal to 1, got 0"):
         load_config(["--sample-draws", "0"])
+
+
+def test_compile_sampling_flag_reaches_the_served_policy():
+    """--compile-sampling compiles the served DiT's steps (their outputs: tests/bench/test_fast_paths.py);
+    an int8 precision refuses it naming the option."""
+    from palm_server.cli import load_policy
+
+    served = ["--preset", "tiny", "--random-init"]
+    assert load_policy(load_config(served)).model.sampling_dit is None
+    assert load_policy(load_config([*served, "--compile-sampling"])).model.sampling_dit is not None
+    with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16, got 'int8'"):
+        load_policy(load_config([*served, "--compile-sampling", "--dtype", "int8"]))

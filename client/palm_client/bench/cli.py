@@ -128,7 +128,7 @@ def _modes(text: str) -> list[str]:
 def _variants(text: str) -> list[str]:
     out = [v.strip() for v in text.split(",") if v.strip()]
     if not out:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of DTYPE[-uncached][-onnx|-onnx-int8], got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of DTYPE[-uncached][-compiled][-onnx|-onnx-int8], got {text!r}")
     for v in out:
         try:
             runs.parse_variant(v)
@@ -148,15 +148,19 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="torch",
                       help="what runs the served frozen ViT: torch, onnx (ONNX Runtime, CPU) or onnx-int8 (the same with "
                            "int8 matmul weights; default: torch)")
+    what.add_argument("--compile-sampling", action="store_true",
+                      help="serve with the DiT's denoising steps compiled (palm-serve --compile-sampling; inproc: "
+                           "the served variant DTYPE-compiled)")
     what.add_argument("--device", default="cpu", help="torch device for the server and inproc (default: cpu)")
     what.add_argument("--threads", type=int, default=None,
                       help="torch threads for the server and inproc (default: what palm-serve takes: the usable "
                            "cores, less one for the I/O threads from 3 cores up)")
     what.add_argument("--inproc-variants", type=_variants, default=None, metavar="LIST",
                       help="inproc configurations to time, stepped in turn (interleaved), each DTYPE[-uncached]"
-                           "[-onnx|-onnx-int8], e.g. fp32,int8,fp32-onnx,int8-dynamic-onnx-int8 (default: the served "
-                           "one); 'uncached' re-encodes all 7 frames every step (the baseline of the cache), 'onnx' "
-                           "runs the frozen ViT in ONNX Runtime, 'onnx-int8' with int8 matmul weights")
+                           "[-compiled][-onnx|-onnx-int8], e.g. fp32,fp32-compiled,int8,fp32-onnx,int8-dynamic-onnx-int8 "
+                           "(default: the served one); 'uncached' re-encodes all 7 frames every step (the baseline of "
+                           "the cache), 'compiled' runs the DiT's denoising steps through torch.compile, 'onnx' runs "
+                           "the frozen ViT in ONNX Runtime, 'onnx-int8' with int8 matmul weights")
     srv = p.add_argument_group("server")
     srv.add_argument("--server", action="append", default=[], metavar="URL",
                      help="a running server instead of our own: grpc://H:P, zmq://H:P, ws://H:P (repeatable), "
@@ -207,7 +211,7 @@ def _run_inproc(args, threads: int, with_runs: bool) -> tuple[dict | None, str]:
     import subprocess
 
     cmd = [sys.executable, "-m", "palm.bench_inproc", "--preset", args.preset, "--dtype", args.dtype,
-           "--encoder-runtime", args.encoder_runtime,
+           "--encoder-runtime", args.encoder_runtime, *(["--compile-sampling"] if args.compile_sampling else []),
            "--device", args.device, "--threads", str(threads), "--steps", str(args.steps), "--warmup", str(args.warmup),
            "--concurrency", ",".join(str(n) for n in args.concurrency)]
     cmd += ["--ckpt", args.ckpt] if args.ckpt else []
@@ -240,7 +244,7 @@ def bench(argv: list[str] | None = None) -> int:
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "host": platform.node(),
         "cpu": report.cpu_name(), "cores": os.cpu_count(), "load_avg_start": list(os.getloadavg()),
         "threads": threads, "device": args.device, "preset": args.preset, "ckpt": args.ckpt, "dtype": args.dtype,
-        "encoder_runtime": args.encoder_runtime,
+        "encoder_runtime": args.encoder_runtime, "compile_sampling": args.compile_sampling,
         "encoding": args.encoding, "steps": args.steps, "warmup": args.warmup, "concurrency": args.concurrency,
         "modes": args.modes, "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms},
         "runs": [], "echo": {}, "notes": notes}

@@ -26,27 +26,32 @@ STAGES = ("queue", "decode", "encode", "backbone", "sampling", "total")
 PROMPT = "put the pineapple on the white plate"
 
 
-def parse_variant(name: str) -> tuple[str, bool, str]:
-    """An inproc variant DTYPE[-uncached][-RUNTIME] -> (dtype, cached, encoder runtime), e.g.
-    "int8-dynamic-onnx" -> ("int8-dynamic", True, "onnx"), "fp32-onnx-int8" -> ("fp32", True,
-    "onnx-int8"); ValueError when it is not one."""
+def parse_variant(name: str) -> tuple[str, bool, str, bool]:
+    """An inproc variant DTYPE[-uncached][-compiled][-RUNTIME] -> (dtype, cached, encoder runtime,
+    compiled sampling), e.g. "int8-dynamic-onnx" -> ("int8-dynamic", True, "onnx", False),
+    "fp32-compiled" -> ("fp32", True, "torch", True); ValueError when it is not one."""
     rest, cached, runtime = name, True, "torch"
     for candidate in sorted(ENCODER_RUNTIMES, key=len, reverse=True):  # "-onnx-int8" before "-onnx"
         if candidate != "torch" and rest.endswith("-" + candidate):
             rest, runtime = rest.removesuffix("-" + candidate), candidate
             break
+    compiled = rest.endswith("-compiled")
+    rest = rest.removesuffix("-compiled")
     if rest.endswith("-uncached"):
         rest, cached = rest.removesuffix("-uncached"), False
     if rest not in SERVING_DTYPES:
         raise ValueError(
-            f"expected DTYPE[-uncached][-onnx|-onnx-int8] with DTYPE one of {', '.join(SERVING_DTYPES)}, got {name[:60]!r}"
+            f"expected DTYPE[-uncached][-compiled][-onnx|-onnx-int8] with DTYPE one of {', '.join(SERVING_DTYPES)}, "
+            f"got {name[:60]!r}"
         )
-    return rest, cached, runtime
+    return rest, cached, runtime, compiled
 
 
-def variant_name(dtype: str, encoder_runtime: str = "torch") -> str:
-    """The inproc variant of a served configuration (its dtype and encoder runtime)."""
-    return dtype + ("" if encoder_runtime == "torch" else "-" + encoder_runtime)
+def variant_name(dtype: str, encoder_runtime: str = "torch", compiled: bool = False) -> str:
+    """The inproc variant of a served configuration (its dtype, sampling compiled or not, encoder runtime)."""
+    return dtype + ("-compiled" if compiled else "") + ("" if encoder_runtime == "torch" else "-" + encoder_runtime)
+
+
 PEER_SCRIPT = Path(__file__).with_name("openpi_peer.py")
 
 
