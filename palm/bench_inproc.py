@@ -97,6 +97,12 @@ def step_weight_bytes(policy) -> dict[str, int]:
     return parts
 
 
+def eager_twin(name: str) -> str:
+    """The variant without compiled sampling: the same weights read per step, counted by module hooks,
+    which a compiled graph does not run."""
+    return name.replace("-compiled", "")
+
+
 def probe_key(dtype: str) -> str:
     """The matmul probe a precision is compared with: bf16's own; fp32's for the rest (int8 included)."""
     return "bf16" if dtype == "bf16" else "fp32"
@@ -154,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         "model": {
             # the model's FLOPs, on fp32 torch (the counter does not see fbgemm's or ONNX Runtime's ops)
             "flops_per_act": step_flops(base),
-            "weight_bytes_per_act": step_weight_bytes(served),
+            "weight_bytes_per_act": step_weight_bytes(variant(eager_twin(served_name))),
             "spec": repr(served.spec),
             "cameras": {name: h for name, h, _ in served.spec.cameras},
         },
@@ -174,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             "flops_per_act": out["model"]["flops_per_act"] if cached else step_flops(variant("fp32-uncached")),
             "matmul_gflops": mm[probe_key(dtype)] if on_cpu else None,
         }
-        weights[mode] = sum(step_weight_bytes(pol).values())
+        weights[mode] = sum(step_weight_bytes(variant(eager_twin(v))).values())
     for n in [] if args.no_runs else [int(c) for c in args.concurrency.split(",")]:
         print(f"inproc {','.join(names)} x{n} (interleaved)", file=sys.stderr, flush=True)
         for run in run_inproc(modes, n, args.steps, args.warmup, flops):

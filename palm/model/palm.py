@@ -223,12 +223,20 @@ class PALM(nn.Module):
     def compile_sampling(self) -> None:
         """Run the denoising steps' DiT through torch.compile (inductor), one graph for every batch size.
 
-        At a small width the DiT's ten calls per chunk cost more in per-op dispatch than in matmuls (the
-        tiny DiT: about 100 ops of 3 tokens per call); inductor fuses the norms, modulations and
-        activations. Compiling takes 20 s or more per shape on the first calls (batch 1, then one
-        dynamic batch size), from a cold inductor cache.
+        At a small width the DiT's ten calls per chunk cost more in per-call overhead than in arithmetic
+        (the tiny DiT: about 100 ops on 3 tokens per call, its matmuls 36 us each in oneDNN at M = 3).
+        Inductor fuses the norms, modulations and activations; on the CPU its own C++ GEMM kernels for
+        these small matmuls need max-autotune and frozen weights (constants in the graph), which the
+        inductor config sets process-wide (palm-serve compiles nothing else). The first calls compile:
+        40-90 s on 2 cores for the tiny DiT (batch 1, then every batch above), less from a warm inductor
+        cache.
         """
-        self.sampling_dit = torch.compile(self.dit.forward, dynamic=True)
+        if self.attn_mask.device.type == "cpu":
+            import torch._inductor.config as inductor_config
+
+            inductor_config.freezing = True  # weights as constants: what the C++ GEMM template needs
+            inductor_config.max_autotune_gemm_backends = "CPP,ATEN"  # autotune picks the faster per matmul
+        self.sampling_dit = torch.compile(self.dit.forward, dynamic=True, mode="max-autotune-no-cudagraphs")
 
     def head_progress(self, action_q: torch.Tensor) -> torch.Tensor:
         """The progress head (progress_decoder "head"): action-progress outputs (n, chunk, D) -> progress (n, chunk) in the
