@@ -138,9 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                     encoder_cache=args.encoder_cache,
                 )
             )
-            if compiled:  # compiled here, before any timing: warmup compiles batch 1 and the dynamic batch
+            if compiled:  # compiles now (batch 1 and the dynamic batch), before any timing
                 built[name].compile_sampling()
-                built[name].warmup()
         return built[name]
 
     served_name = variant_name(args.dtype, args.encoder_runtime, args.compile_sampling)

@@ -274,25 +274,28 @@ class PALMPolicy:
     def step(self, ep: EpisodeState, images: dict[str, np.ndarray], state: np.ndarray) -> StepResult:
         return self.step_batch([ep], [images], [state])[0]
 
-    def warmup(self) -> None:
-        """One step at batch 1; with compiled sampling also one at batch 2, which compiles the graph of every
-        batch size above 1 (torch.compile specializes on 1), so no Act waits for a compile."""
+    def warmup(self, batches: tuple[int, ...] = (1,)) -> None:
+        """One throwaway step at each batch size."""
         size = self.cfg.vision.image_size
         images = {cam: np.zeros((size, size, 3), np.uint8) for cam in self.cfg.cameras}
         state = np.zeros(self.spec.state_dim, np.float32)
-        for batch in (1, 2) if self.model.sampling_dit is not None else (1,):
+        for batch in batches:
             eps = [self.new_episode("warm up", seed=0) for _ in range(batch)]
             self.step_batch(eps, [images] * batch, [state] * batch)
 
     def compile_sampling(self) -> None:
-        """Compile the DiT's denoising steps (PALM.compile_sampling; palm-serve --compile-sampling). fp32 and bf16
-        only: the int8 precisions' quantized layers are not compiled here."""
+        """Compile the DiT's denoising steps (PALM.compile_sampling; palm-serve --compile-sampling) and run
+        the compiles now: a step at batch 1, then one at batch 2, which compiles the graph of every batch
+        above 1 (torch.compile specializes on 1), in the served precision and grad mode, so no Act waits
+        for a compile. fp32 and bf16 only: the int8 precisions' quantized layers are not compiled here."""
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"compile_sampling: runs with dtype fp32 or bf16, got {self.dtype!r}")
         # a shallow copy: the same weights, but the compiled DiT is this policy's alone (an fp32 policy
         # shares its model with whoever built it, e.g. palm-bench's eager variant)
         self.model = copy.copy(self.model)
         self.model.compile_sampling()
+        with self.model.sampling_compile_settings():
+            self.warmup(batches=(1, 2))
 
     # the step ---------------------------------------------------------------------------------
     def _autocast(self):

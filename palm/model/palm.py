@@ -18,6 +18,7 @@ embedding is cached per instruction by the caller (`palm.policy`, the trainer).
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -226,17 +227,27 @@ class PALM(nn.Module):
         At a small width the DiT's ten calls per chunk cost more in per-call overhead than in arithmetic
         (the tiny DiT: about 100 ops on 3 tokens per call, its matmuls 36 us each in oneDNN at M = 3).
         Inductor fuses the norms, modulations and activations; on the CPU its own C++ GEMM kernels for
-        these small matmuls need max-autotune and frozen weights (constants in the graph), which the
-        inductor config sets process-wide (palm-serve compiles nothing else). The first calls compile:
-        40-90 s on 2 cores for the tiny DiT (batch 1, then every batch above), less from a warm inductor
-        cache.
+        these small matmuls need max-autotune and frozen weights (`sampling_compile_settings`, which
+        must hold while the first calls compile: PALMPolicy.compile_sampling runs them). Compiling the
+        tiny DiT takes 40-90 s on 2 cores (batch 1, then every batch above), less from a warm cache.
         """
-        if self.attn_mask.device.type == "cpu":
-            import torch._inductor.config as inductor_config
+        self.sampling_dit = torch.compile(self.dit.forward, dynamic=True, mode="max-autotune-no-cudagraphs")
 
+    @contextmanager
+    def sampling_compile_settings(self):
+        """Inductor's settings for compiling `sampling_dit` on the CPU, set while the block runs and then
+        restored: they are process-wide, read when a graph compiles (torch.compile's `options` did not
+        reach the C++ GEMM choice: 0.73-0.87 ms a tiny DiT call against 0.38-0.43 with these)."""
+        import torch._inductor.config as inductor_config
+
+        before = inductor_config.freezing, inductor_config.max_autotune_gemm_backends
+        if self.attn_mask.device.type == "cpu":
             inductor_config.freezing = True  # weights as constants: what the C++ GEMM template needs
             inductor_config.max_autotune_gemm_backends = "CPP,ATEN"  # autotune picks the faster per matmul
-        self.sampling_dit = torch.compile(self.dit.forward, dynamic=True, mode="max-autotune-no-cudagraphs")
+        try:
+            yield
+        finally:
+            inductor_config.freezing, inductor_config.max_autotune_gemm_backends = before
 
     def head_progress(self, action_q: torch.Tensor) -> torch.Tensor:
         """The progress head (progress_decoder "head"): action-progress outputs (n, chunk, D) -> progress (n, chunk) in the

@@ -171,7 +171,7 @@ def load_policy(cfg: ServerConfig):
     if cfg.sample_draws is not None:
         policy.set_sample_draws(cfg.sample_draws)
     if cfg.compile_sampling:
-        policy.compile_sampling()  # the compiles themselves run in the server's warmup, before it is ready
+        policy.compile_sampling()  # compiles now, before the server binds its ports
     return policy
 
 

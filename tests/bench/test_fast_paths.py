@@ -151,9 +151,11 @@ def test_compiled_sampling_matches_eager_at_batch_1_and_above(shipped):
     """palm-serve --compile-sampling: the DiT's denoising steps through inductor, within 1e-4 of eager
     on one fixed episode and on a batch of three (the dynamic-batch graph that warmup compiles)."""
     fast = PALMPolicy(shipped.model, shipped.text_encoder)
-    fast.compile_sampling()
+    fast.compile_sampling()  # compiles batch 1, then batch 2: the two graphs
     assert shipped.model.sampling_dit is None  # the shared model's own sampling stays eager
-    fast.warmup()  # batch 1, then batch 2: the two graphs
+    import torch._inductor.config as inductor_config
+
+    assert not inductor_config.freezing  # the process-wide compile settings are restored
     diff = np.abs(episode(fast) - episode(shipped))
     assert 0 < diff.max() < 1e-4, diff.max()  # above 0: the compiled kernels ran (fused ops round differently)
     rng = np.random.default_rng(3)
