@@ -173,12 +173,11 @@ def test_noise_scale_flag_reaches_the_served_policy():
 
 
 def test_compile_sampling_flag_reaches_the_served_policy():
-    """--compile-sampling compiles the served DiT's steps (their outputs: tests/bench/test_fast_paths.py);
-    an int8 precision refuses it naming the option."""
+    """--compile-sampling reaches PALMPolicy.compile_sampling (its outputs and compiles:
+    tests/bench/test_fast_paths.py): off by default, and an int8 precision refuses it naming the option."""
     from palm_server.cli import load_policy
 
-    served = ["--preset", "tiny", "--random-init"]
-    assert load_policy(load_config(served)).model.sampling_dit is None
-    assert load_policy(load_config([*served, "--compile-sampling"])).model.sampling_dit is not None
+    assert load_config([]).compile_sampling is False
+    assert load_config(["--compile-sampling"]).compile_sampling is True
     with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16, got 'int8'"):
-        load_policy(load_config([*served, "--compile-sampling", "--dtype", "int8"]))
+        load_policy(load_config(["--preset", "tiny", "--random-init", "--compile-sampling", "--dtype", "int8"]))
