@@ -17,7 +17,7 @@ import copy
 import logging
 import time
 from collections import deque
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -111,6 +111,24 @@ def bf16_matmul_weights(model: PALM) -> PALM:
         if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
             module.to(torch.bfloat16)
     return model
+
+
+@contextmanager
+def cpu_gemm_compile_settings(device: torch.device):
+    """Inductor's settings for compiling small matmuls on the CPU (frozen weights, its C++ GEMM kernels),
+    set while the block runs and then restored: they are process-wide config values, read when a graph
+    compiles (torch.compile's `options` did not reach the C++ GEMM choice: 0.73-0.87 ms a tiny DiT call
+    against 0.38-0.43 with these)."""
+    import torch._inductor.config as inductor_config
+
+    before = inductor_config.freezing, inductor_config.max_autotune_gemm_backends
+    if device.type == "cpu":
+        inductor_config.freezing = True  # weights as constants: what the C++ GEMM template needs
+        inductor_config.max_autotune_gemm_backends = "CPP,ATEN"  # autotune picks the faster per matmul
+    try:
+        yield
+    finally:
+        inductor_config.freezing, inductor_config.max_autotune_gemm_backends = before
 
 
 class PALMPolicy:
@@ -284,17 +302,24 @@ class PALMPolicy:
             self.step_batch(eps, [images] * batch, [state] * batch)
 
     def compile_sampling(self) -> None:
-        """Compile the DiT's denoising steps (PALM.compile_sampling; palm-serve --compile-sampling) and run
-        the compiles now: a step at batch 1, then one at batch 2, which compiles the graph of every batch
-        above 1 (torch.compile specializes on 1), in the served precision and grad mode, so no Act waits
-        for a compile. fp32 and bf16 only: the int8 precisions' quantized layers are not compiled here."""
+        """Run the DiT's denoising steps through torch.compile (inductor; palm-serve --compile-sampling),
+        compiled now: a step at batch 1, then one at batch 2, which compiles the graph of every batch above
+        1 (torch.compile specializes on 1), in the served precision and grad mode, so no Act waits for a
+        compile. fp32 and bf16 only: the int8 precisions' quantized layers are not compiled here.
+
+        At a small width the DiT's ten calls per chunk cost more in per-call overhead than in arithmetic
+        (the tiny DiT: about 100 ops on 3 tokens per call, its matmuls 36 us each in oneDNN at M = 3).
+        Inductor fuses the norms, modulations and activations; on the CPU its own C++ GEMM kernels for
+        these small matmuls need max-autotune and frozen weights (`cpu_gemm_compile_settings`). Compiling
+        the tiny DiT takes 40-90 s on 2 cores, less from a warm inductor cache.
+        """
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"compile_sampling: runs with dtype fp32 or bf16, got {self.dtype!r}")
         # a shallow copy: the same weights, but the compiled DiT is this policy's alone (an fp32 policy
         # shares its model with whoever built it, e.g. palm-bench's eager variant)
         self.model = copy.copy(self.model)
-        self.model.compile_sampling()
-        with self.model.sampling_compile_settings():
+        self.model.sampling_dit = torch.compile(self.model.dit.forward, dynamic=True, mode="max-autotune-no-cudagraphs")
+        with cpu_gemm_compile_settings(self.device):
             self.warmup(batches=(1, 2))
 
     # the step ---------------------------------------------------------------------------------

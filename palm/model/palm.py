@@ -18,7 +18,6 @@ embedding is cached per instruction by the caller (`palm.policy`, the trainer).
 
 from __future__ import annotations
 
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -95,7 +94,7 @@ class PALM(nn.Module):
         self.dit = DiT(cfg.dit, self.y_dim, cfg.chunk, d)
         self.progress_head = MLP(d, d, 1) if cfg.predict_progress and not self.dit_progress else None
         self.diffusion = ChunkDiffusion(cfg.dit)
-        self.sampling_dit = None  # `compile_sampling`: the DiT's forward compiled for the denoising steps
+        self.sampling_dit = None  # the DiT's forward compiled for the denoising steps (PALMPolicy.compile_sampling)
         self.normalizer = Normalizer(cfg.action_dim, cfg.pose_dim)
 
         # training-only heads -------------------------------------------------------------------
@@ -220,34 +219,6 @@ class PALM(nn.Module):
             progress = torch.zeros(y.shape[:2], device=y.device)
         probs = logits.float().softmax(-1)
         return {"actions": actions, "progress": progress, "stage": probs.argmax(-1), "stage_probs": probs}
-
-    def compile_sampling(self) -> None:
-        """Run the denoising steps' DiT through torch.compile (inductor), one graph for every batch size.
-
-        At a small width the DiT's ten calls per chunk cost more in per-call overhead than in arithmetic
-        (the tiny DiT: about 100 ops on 3 tokens per call, its matmuls 36 us each in oneDNN at M = 3).
-        Inductor fuses the norms, modulations and activations; on the CPU its own C++ GEMM kernels for
-        these small matmuls need max-autotune and frozen weights (`sampling_compile_settings`, which
-        must hold while the first calls compile: PALMPolicy.compile_sampling runs them). Compiling the
-        tiny DiT takes 40-90 s on 2 cores (batch 1, then every batch above), less from a warm cache.
-        """
-        self.sampling_dit = torch.compile(self.dit.forward, dynamic=True, mode="max-autotune-no-cudagraphs")
-
-    @contextmanager
-    def sampling_compile_settings(self):
-        """Inductor's settings for compiling `sampling_dit` on the CPU, set while the block runs and then
-        restored: they are process-wide, read when a graph compiles (torch.compile's `options` did not
-        reach the C++ GEMM choice: 0.73-0.87 ms a tiny DiT call against 0.38-0.43 with these)."""
-        import torch._inductor.config as inductor_config
-
-        before = inductor_config.freezing, inductor_config.max_autotune_gemm_backends
-        if self.attn_mask.device.type == "cpu":
-            inductor_config.freezing = True  # weights as constants: what the C++ GEMM template needs
-            inductor_config.max_autotune_gemm_backends = "CPP,ATEN"  # autotune picks the faster per matmul
-        try:
-            yield
-        finally:
-            inductor_config.freezing, inductor_config.max_autotune_gemm_backends = before
 
     def head_progress(self, action_q: torch.Tensor) -> torch.Tensor:
         """The progress head (progress_decoder "head"): action-progress outputs (n, chunk, D) -> progress (n, chunk) in the
