@@ -10,7 +10,7 @@ palm-bench (in the torch-free client) runs this as its own process and reads one
 
 A variant is DTYPE[-uncached][-compiled][-onnx] (palm_client.bench.runs.parse_variant): a serving
 precision (fp32, bf16, int8, int8-dynamic), "uncached" re-encodes all 7 frames every step (the
-baseline of the feature cache), "compiled" runs the DiT's denoising steps through torch.compile
+baseline of the feature cache), "compiled" runs the DiT's denoising step compiled ahead of time
 (PALMPolicy.compile_sampling), "onnx" runs the frozen ViT in ONNX Runtime (palm.encoder_runtime). Every
 variant is built on one fp32 model, and the variants of one concurrency are stepped in turn, one
 step each round (interleaved), so a busy moment of a shared machine falls on all of them alike.
@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the served model's DiT steps compiled (palm-serve --compile-sampling)",
     )
     p.add_argument("--encoder-cache", default=None, help="folder of the exported encoder (onnx variants)")
+    p.add_argument("--compile-cache", default=None, help="folder of the compiled DiT step (compiled variants)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--steps", type=int, default=50)
@@ -139,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
             if compiled:  # compiles now (batch 1 and the dynamic batch), before any timing
-                built[name].compile_sampling()
+                built[name].compile_sampling(args.compile_cache)
         return built[name]
 
     served_name = variant_name(args.dtype, args.encoder_runtime, args.compile_sampling)

@@ -27,15 +27,13 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import logging
-import os
-import stat
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from palm.artifact_cache import default_cache_dir, private_dir, publish, temporary_path
 from palm.hardware import native_int8_dot
 from palm.model.cnn_encoder import make_image_encoder
 from palm.model.vision import ViTEncoder
@@ -68,20 +66,6 @@ def check_encoder_runtime(runtime: str, device: str = "cpu") -> None:
             )
 
 
-def default_cache_dir() -> Path:
-    return Path(tempfile.gettempdir()) / f"palm-encoder-cache-{os.getuid()}"
-
-
-def _private_dir(path: Path) -> Path:
-    """`path`, created 0700; refused when another user owns it or can write to it (a planted
-    model file would give wrong features)."""
-    path.mkdir(mode=0o700, parents=True, exist_ok=True)
-    st = path.stat()
-    if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
-        raise ValueError(f"encoder_cache: {path} must be owned by this user and writable by nobody else")
-    return path
-
-
 def encoder_key(encoder: ViTEncoder) -> str:
     """A hash of what the exported files depend on: weights, config, the torch, onnx and onnxruntime
     versions (the last quantizes for onnx-int8)."""
@@ -102,7 +86,7 @@ def export_onnx(encoder: ViTEncoder, path: Path) -> Path:
     size = encoder.cfg.image_size
     example = torch.zeros(2, size, size, 3, dtype=torch.uint8)
     fp32 = encoder if all(p.dtype == torch.float32 for p in encoder.parameters()) else _fp32_copy(encoder)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp = temporary_path(path)
     batch = torch.export.Dim("batch", min=1, max=4096)
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -117,7 +101,7 @@ def export_onnx(encoder: ViTEncoder, path: Path) -> Path:
             external_data=False,
             verbose=False,
         )
-    return _publish(tmp, path, "encoder_export runtime=onnx", t0)
+    return publish(tmp, path, "encoder_export runtime=onnx", t0)
 
 
 def quantize_onnx(src: Path, path: Path, reduce_range: bool | None = None) -> Path:
@@ -129,7 +113,7 @@ def quantize_onnx(src: Path, path: Path, reduce_range: bool | None = None) -> Pa
     if reduce_range is None:
         reduce_range = not native_int8_dot()
 
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp = temporary_path(path)
     t0 = time.perf_counter()
     root = logging.getLogger()
     level = root.level
@@ -145,15 +129,7 @@ def quantize_onnx(src: Path, path: Path, reduce_range: bool | None = None) -> Pa
         )
     finally:
         root.setLevel(level)
-    return _publish(tmp, path, "encoder_quantize runtime=onnx-int8", t0)
-
-
-def _publish(tmp: Path, path: Path, event: str, t0: float) -> Path:
-    """Move the finished `tmp` to `path` in one step (a reader never sees half a file) and log it."""
-    os.replace(tmp, path)
-    mb = path.stat().st_size / 1e6
-    log.info("event=%s file=%s mb=%.0f seconds=%.1f", event, path, mb, time.perf_counter() - t0)
-    return path
+    return publish(tmp, path, "encoder_quantize runtime=onnx-int8", t0)
 
 
 def _fp32_copy(encoder: ViTEncoder) -> ViTEncoder:
@@ -178,7 +154,7 @@ class OnnxEncoder:
             raise ValueError(f"encoder_runtime: OnnxEncoder runs 'onnx' or 'onnx-int8', got {runtime!r}")
         import onnxruntime as ort
 
-        directory = _private_dir(Path(cache_dir) if cache_dir else default_cache_dir())
+        directory = private_dir(Path(cache_dir) if cache_dir else default_cache_dir("encoder"), "encoder_cache")
         fp32_path = directory / f"vit-{encoder_key(encoder)}.onnx"
         reduce_range = not native_int8_dot()
         suffix = "-int8r7.onnx" if reduce_range else "-int8.onnx"  # 7-bit weights where the CPU lacks VNNI

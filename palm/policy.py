@@ -17,7 +17,7 @@ import copy
 import logging
 import time
 from collections import deque
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from palm.checkpoint import load_checkpoint, load_text_encoder, trained_instruction_mode, weights_hash
+from palm.compiled_sampling import compiled_denoise_step
 from palm.config import InstructionMode, PALMConfig, SwitchConfig, preset
 from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
 from palm.hardware import native_bf16
@@ -111,24 +112,6 @@ def bf16_matmul_weights(model: PALM) -> PALM:
         if isinstance(module, (torch.nn.Linear, torch.nn.Conv2d)):
             module.to(torch.bfloat16)
     return model
-
-
-@contextmanager
-def cpu_gemm_compile_settings(device: torch.device):
-    """Inductor's settings for compiling small matmuls on the CPU (frozen weights, its C++ GEMM kernels),
-    set while the block runs and then restored: they are process-wide config values, read when a graph
-    compiles (torch.compile's `options` did not reach the C++ GEMM choice: 0.73-0.87 ms a tiny DiT call
-    against 0.38-0.43 with these)."""
-    import torch._inductor.config as inductor_config
-
-    before = inductor_config.freezing, inductor_config.max_autotune_gemm_backends
-    if device.type == "cpu":
-        inductor_config.freezing = True  # weights as constants: what the C++ GEMM template needs
-        inductor_config.max_autotune_gemm_backends = "CPP,ATEN"  # autotune picks the faster per matmul
-    try:
-        yield
-    finally:
-        inductor_config.freezing, inductor_config.max_autotune_gemm_backends = before
 
 
 class PALMPolicy:
@@ -301,26 +284,37 @@ class PALMPolicy:
             eps = [self.new_episode("warm up", seed=0) for _ in range(batch)]
             self.step_batch(eps, [images] * batch, [state] * batch)
 
-    def compile_sampling(self) -> None:
-        """Run the DiT's denoising steps through torch.compile (inductor; palm-serve --compile-sampling),
-        compiled now: a step at batch 1, then one at batch 2, which compiles the graph of every batch above
-        1 (torch.compile specializes on 1), in the served precision and grad mode, so no Act waits for a
-        compile. fp32 and bf16 only: the int8 precisions' quantized layers are not compiled here.
-
-        At a small width the DiT's ten calls per chunk cost more in per-call overhead than in arithmetic
-        (the tiny DiT: about 100 ops on 3 tokens per call, its matmuls 36 us each in oneDNN at M = 3).
-        Inductor fuses the norms, modulations and activations; on the CPU its own C++ GEMM kernels for
-        these small matmuls need max-autotune and frozen weights (`cpu_gemm_compile_settings`). Compiling
-        the tiny DiT takes 40-90 s on 2 cores, less from a warm inductor cache.
-        """
+    def compile_sampling(self, cache_dir: str | Path | None = None) -> None:
+        """Run the DiT's denoising steps compiled ahead of time (palm.compiled_sampling; palm-serve
+        --compile-sampling): loaded from `cache_dir` (palm-serve --compile-cache) when an earlier start
+        compiled the same step, else compiled now (about a minute for the tiny DiT on 2 cores), so no Act
+        waits for a compile. One graph serves every batch size. fp32 and bf16 only: the int8 precisions'
+        quantized layers are not compiled here."""
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"compile_sampling: runs with dtype fp32 or bf16, got {self.dtype!r}")
         # a shallow copy: the same weights, but the compiled DiT is this policy's alone (an fp32 policy
         # shares its model with whoever built it, e.g. palm-bench's eager variant)
         self.model = copy.copy(self.model)
-        self.model.sampling_dit = torch.compile(self.model.dit.forward, dynamic=True, mode="max-autotune-no-cudagraphs")
-        with cpu_gemm_compile_settings(self.device):
-            self.warmup(batches=(1, 2))
+        example = self._denoise_step_arguments()
+        with torch.inference_mode():
+            self.model.sampling_dit = compiled_denoise_step(self.model.dit, example, self.dtype, self.device, cache_dir)
+        self.warmup(batches=(1,))
+
+    def _denoise_step_arguments(self) -> tuple:
+        """(y, tokens, mods) of the first DiT call of an eager step at batch 2: what the sampler passes."""
+        seen: list[tuple] = []
+
+        def record(y, t, cond, tokens, mods):
+            if not seen:
+                seen.append((y.clone(), tokens.clone(), [m.clone() for m in mods]))
+            return self.model.dit(y, t, cond, tokens, mods)
+
+        self.model.sampling_dit = record
+        try:
+            self.warmup(batches=(2,))
+        finally:
+            self.model.sampling_dit = None
+        return seen[0]
 
     # the step ---------------------------------------------------------------------------------
     def _autocast(self):

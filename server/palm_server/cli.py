@@ -72,6 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "encoder_cache", metavar="DIR")
     what.add_argument("--compile-sampling", dest="compile_sampling", action="store_true", default=None,
                       help=f"{f['compile_sampling'].description} (default: off)")
+    add(what, "compile_cache", metavar="DIR")
     add(what, "vision_weights", metavar="FILE")
     add(what, "text_dir", metavar="DIR")
     add(what, "noise_scale", type=float, metavar="S")
@@ -171,7 +172,7 @@ def load_policy(cfg: ServerConfig):
     if cfg.sample_draws is not None:
         policy.set_sample_draws(cfg.sample_draws)
     if cfg.compile_sampling:
-        policy.compile_sampling()  # compiles now, before the server binds its ports
+        policy.compile_sampling(cfg.compile_cache)  # compiled (or loaded) now, before the server binds its ports
     return policy
 
 
@@ -184,16 +185,16 @@ def serve(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     from palm_server.server import PolicyServer
 
-    try:
-        policy = load_policy(cfg)
-    except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback
-        raise UsageError(None, flag_first(" ".join(str(exc).split())[:500] or type(exc).__name__)) from None
-    if cfg.device == "cpu":  # set once the model has loaded, before server.start() warms it up on these threads
+    if cfg.device == "cpu":  # set before the model loads: a compiled sampling step's kernels are built for this count
         import torch
 
         threads, why = torch_threads(cfg)
         torch.set_num_threads(threads)
         logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
+    try:
+        policy = load_policy(cfg)
+    except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback
+        raise UsageError(None, flag_first(" ".join(str(exc).split())[:500] or type(exc).__name__)) from None
     try:
         server = PolicyServer(policy, cfg)
     except (ValueError, OSError) as exc:  # a token file or key that cannot be read

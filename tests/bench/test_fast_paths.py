@@ -14,6 +14,7 @@ One fixed episode (12 Acts, fixed images and states):
 bounds leave a few times that.) No timing here: palm-bench measures speed.
 """
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ import pytest
 import torch
 
 from palm.checkpoint import default_checkpoint_dir
+from palm.compiled_sampling import step_key
 from palm.encoder_runtime import missing_onnx_packages
 from palm.hardware import native_int8_dot
 from palm.model.quant import Int8WeightOnlyLinear, quantize_model
@@ -147,15 +149,15 @@ def test_int8_actions_stay_within_the_budget(frozen_vit, dtype, max_tol, mean_to
     assert diff.max() > 0  # it is a different computation (the test could fail)
 
 
-def test_compiled_sampling_matches_eager_at_batch_1_and_above(shipped):
-    """palm-serve --compile-sampling: the DiT's denoising steps through inductor, within 1e-4 of eager
-    on one fixed episode and on a batch of three (the dynamic-batch graph that warmup compiles)."""
+def test_compiled_sampling_matches_eager_at_batch_1_and_above_and_loads_from_its_cache(shipped, tmp_path):
+    """palm-serve --compile-sampling: the DiT's denoising step compiled ahead of time (one graph, the
+    batch dynamic) is within 1e-4 of eager on one fixed episode and on a batch of three; the package it
+    wrote to the cache folder is what a second policy loads, with the same outputs."""
     fast = PALMPolicy(shipped.model, shipped.text_encoder)
-    fast.compile_sampling()  # compiles batch 1, then batch 2: the two graphs
+    fast.compile_sampling(tmp_path)
     assert shipped.model.sampling_dit is None  # the shared model's own sampling stays eager
-    import torch._inductor.config as inductor_config
-
-    assert not inductor_config.freezing  # the process-wide compile settings are restored
+    assert fast.model.sampling_dit.from_cache is False
+    assert [p.name for p in tmp_path.iterdir()] == [fast.model.sampling_dit.path.name]  # the package, no temp file
     diff = np.abs(episode(fast) - episode(shipped))
     assert 0 < diff.max() < 1e-4, diff.max()  # above 0: the compiled kernels ran (fused ops round differently)
     rng = np.random.default_rng(3)
@@ -170,8 +172,40 @@ def test_compiled_sampling_matches_eager_at_batch_1_and_above(shipped):
 
     eager, compiled = batch_actions(shipped), batch_actions(fast)
     np.testing.assert_allclose(compiled, eager, atol=1e-4)
+    again = PALMPolicy(shipped.model, shipped.text_encoder)
+    again.compile_sampling(tmp_path)
+    assert again.model.sampling_dit.from_cache is True
+    np.testing.assert_array_equal(batch_actions(again), compiled)
     with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16"):
-        PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8").compile_sampling()
+        PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8").compile_sampling(tmp_path)
+
+
+def test_compiled_step_key_follows_the_weights_and_the_precision(shipped):
+    """The cached package's name changes with what its code depends on, so a stale one is never loaded."""
+    dit = shipped.model.dit
+    example = shipped._denoise_step_arguments()
+    cpu = torch.device("cpu")
+    key = step_key(dit, example, "fp32", cpu)
+    assert key == step_key(dit, example, "fp32", cpu)
+    assert key != step_key(dit, example, "bf16", cpu)
+    changed = copy.deepcopy(dit)
+    with torch.no_grad():
+        changed.final.linear.bias[0] += 1e-3
+    assert key != step_key(changed, example, "fp32", cpu)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(threads + 1)
+    try:
+        assert key != step_key(dit, example, "fp32", cpu)  # the kernels' thread count is compiled in
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_compile_cache_refuses_a_folder_others_can_write(shipped, tmp_path):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    with pytest.raises(ValueError, match=r"^compile_cache: .*shared must be owned by this user and writable by nobody"):
+        PALMPolicy(shipped.model, shipped.text_encoder).compile_sampling(shared)
 
 
 def test_quantize_model_names_the_field_on_a_bad_dtype(shipped):

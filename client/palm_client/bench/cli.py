@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="inproc configurations to time, stepped in turn (interleaved), each DTYPE[-uncached]"
                            "[-compiled][-onnx|-onnx-int8], e.g. fp32,fp32-compiled,int8,fp32-onnx,int8-dynamic-onnx-int8 "
                            "(default: the served one); 'uncached' re-encodes all 7 frames every step (the baseline of "
-                           "the cache), 'compiled' runs the DiT's denoising steps through torch.compile, 'onnx' runs "
+                           "the cache), 'compiled' runs the DiT's denoising step compiled ahead of time (AOTInductor), 'onnx' runs "
                            "the frozen ViT in ONNX Runtime, 'onnx-int8' with int8 matmul weights")
     srv = p.add_argument_group("server")
     srv.add_argument("--server", action="append", default=[], metavar="URL",
