@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                     encoder_cache=args.encoder_cache,
                 )
             )
-            if compiled:  # compiles now (batch 1 and the dynamic batch), before any timing
+            if compiled:  # compiled (or loaded from the compile cache) now, before any timing
                 built[name].compile_sampling(args.compile_cache)
         return built[name]
 
