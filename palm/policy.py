@@ -130,6 +130,9 @@ class PALMPolicy:
         if dtype == "int8-dynamic" and not device.startswith("cpu"):
             raise ValueError(f"dtype: int8-dynamic runs on the CPU only (fbgemm), got device {device!r}; use int8")
         check_encoder_runtime(encoder_runtime, device)
+        if model.sampling_dit is not None:  # a compiled step belongs to the policy that compiled it: this one starts eager
+            model = copy.copy(model)
+            model.sampling_dit = None
         self.cfg: PALMConfig = model.cfg
         # built from the fp32 encoder, before any precision change below
         self.onnx_encoder = (

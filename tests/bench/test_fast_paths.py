@@ -176,6 +176,8 @@ def test_compiled_sampling_matches_eager_at_batch_1_and_above_and_loads_from_its
     again.compile_sampling(tmp_path)
     assert again.model.sampling_dit.from_cache is True
     np.testing.assert_array_equal(batch_actions(again), compiled)
+    for dtype in ("fp32", "bf16"):  # a policy built on a compiled policy's model starts eager (bf16 copies the model)
+        assert PALMPolicy(fast.model, shipped.text_encoder, dtype=dtype).model.sampling_dit is None
     with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16"):
         PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8").compile_sampling(tmp_path)
 
