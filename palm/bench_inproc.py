@@ -10,8 +10,8 @@ palm-bench (in the torch-free client) runs this as its own process and reads one
 
 A variant is DTYPE[-uncached][-compiled][-onnx] (palm_client.bench.runs.parse_variant): a serving
 precision (fp32, bf16, int8, int8-dynamic), "uncached" re-encodes all 7 frames every step (the
-baseline of the feature cache), "compiled" runs the DiT's denoising step compiled ahead of time
-(PALMPolicy.compile_sampling), "onnx" runs the frozen ViT in ONNX Runtime (palm.encoder_runtime). Every
+baseline of the feature cache), "compiled" runs the DiT's denoising step and the frame encoder compiled
+ahead of time (PALMPolicy.compile_stages), "onnx" runs the frozen ViT in ONNX Runtime (palm.encoder_runtime). Every
 variant is built on one fp32 model, and the variants of one concurrency are stepped in turn, one
 step each round (interleaved), so a busy moment of a shared machine falls on all of them alike.
 Each run also reports the bytes of weights one step (one batch) reads, `weight_bytes_per_act`,
@@ -68,12 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=SERVING_DTYPES, default="fp32", help="the served precision")
     p.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="torch", help="the served encoder runtime")
     p.add_argument(
-        "--compile-sampling",
+        "--compile",
         action="store_true",
-        help="the served model's DiT steps compiled (palm-serve --compile-sampling)",
+        help="the served model's DiT step and frame encoder compiled (palm-serve --compile)",
     )
     p.add_argument("--encoder-cache", default=None, help="folder of the exported encoder (onnx variants)")
-    p.add_argument("--compile-cache", default=None, help="folder of the compiled DiT step (compiled variants)")
+    p.add_argument("--compile-cache", default=None, help="folder of the compiled stages (compiled variants)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--steps", type=int, default=50)
@@ -140,10 +140,10 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
             if compiled:  # compiled (or loaded from the compile cache) now, before any timing
-                built[name].compile_sampling(args.compile_cache)
+                built[name].compile_stages(args.compile_cache)
         return built[name]
 
-    served_name = variant_name(args.dtype, args.encoder_runtime, args.compile_sampling)
+    served_name = variant_name(args.dtype, args.encoder_runtime, args.compile)
     names = args.variants.split(",") if args.variants else [served_name]
     try:
         for name in names:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from palm.checkpoint import load_checkpoint, load_text_encoder, trained_instruction_mode, weights_hash
-from palm.compiled_sampling import compiled_denoise_step
+from palm.compiled_stages import DenoiseStep, FrameEncoder, compiled_stage
 from palm.config import InstructionMode, PALMConfig, SwitchConfig, preset
 from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
 from palm.hardware import native_bf16
@@ -141,6 +141,7 @@ class PALMPolicy:
             else None
         )
         self.encoder_runtime = encoder_runtime
+        self.compiled_encode = None  # the frame encoder compiled ahead of time (compile_stages)
         if dtype == "bf16":
             if not native_bf16(device):
                 logging.getLogger("palm.policy").warning(
@@ -287,37 +288,55 @@ class PALMPolicy:
             eps = [self.new_episode("warm up", seed=0) for _ in range(batch)]
             self.step_batch(eps, [images] * batch, [state] * batch)
 
-    def compile_sampling(self, cache_dir: str | Path | None = None) -> None:
-        """Run the DiT's denoising steps compiled ahead of time (palm.compiled_sampling; palm-serve
-        --compile-sampling): loaded from `cache_dir` (palm-serve --compile-cache) when an earlier start
-        compiled the same step, else compiled now (about a minute for the tiny DiT on 2 cores), so no Act
-        waits for a compile. One graph serves every batch size. fp32 and bf16 only: the int8 precisions'
-        quantized layers are not compiled here."""
+    def compile_stages(self, cache_dir: str | Path | None = None) -> None:
+        """Run the DiT's denoising step and the frame encoder compiled ahead of time (palm.compiled_stages;
+        palm-serve --compile): loaded from `cache_dir` (palm-serve --compile-cache) when an earlier start
+        compiled the same stage, else compiled now (about a minute each for the tiny model on 2 cores), so
+        no Act waits for a compile. One graph per stage serves every batch size. fp32 and bf16 only (the
+        int8 precisions' quantized layers are not compiled); with an ONNX encoder runtime only the DiT's
+        step is compiled."""
         if self.dtype not in ("fp32", "bf16"):
-            raise ValueError(f"compile_sampling: runs with dtype fp32 or bf16, got {self.dtype!r}")
+            raise ValueError(f"compile: runs with dtype fp32 or bf16, got {self.dtype!r}")
         # a shallow copy: the same weights, but the compiled DiT is this policy's alone (an fp32 policy
         # shares its model with whoever built it, e.g. palm-bench's eager variant)
         self.model = copy.copy(self.model)
-        example = self._denoise_step_arguments()
-        with torch.inference_mode():
-            self.model.sampling_dit = compiled_denoise_step(self.model.dit, example, self.dtype, self.device, cache_dir)
+        step_args, frame_args = self._stage_arguments()
+        with self.grad_mode():
+            self.model.sampling_dit = compiled_stage("sampling", DenoiseStep(self.model.dit, self.dtype, self.device),
+                                                     step_args, self.dtype, self.device, cache_dir)
+            if self.onnx_encoder is None:
+                self.compiled_encode = compiled_stage("encode", FrameEncoder(self.model, self.dtype, self.device),
+                                                      frame_args, self.dtype, self.device, cache_dir)
         self.warmup(batches=(1,))
 
-    def _denoise_step_arguments(self) -> tuple:
-        """(y, tokens, mods) of the first DiT call of an eager step at batch 2: what the sampler passes."""
-        seen: list[tuple] = []
+    def _stage_arguments(self) -> tuple[tuple, tuple]:
+        """The arguments of the first DiT call, (y, tokens, mods), and of the frame encoder, (images, cond),
+        in an eager step at batch 2: what the step passes the compiled stages."""
+        seen: dict[str, tuple] = {}
 
-        def record(y, t, cond, tokens, mods):
-            if not seen:
-                seen.append((y.clone(), tokens.clone(), [m.clone() for m in mods]))
-            return self.model.dit(y, t, cond, tokens, mods)
+        def record_step(y, tokens, mods):
+            seen.setdefault("sampling", (y.clone(), tokens.clone(), [m.clone() for m in mods]))
+            return self.model.dit(y, None, None, tokens, mods)
 
-        self.model.sampling_dit = record
+        def record_frames(images, cond):
+            seen.setdefault("encode", (images.clone(), cond.clone()))
+            return self._eager_frames(images, cond)
+
+        self.model.sampling_dit, self.compiled_encode = record_step, record_frames
         try:
             self.warmup(batches=(2,))
         finally:
-            self.model.sampling_dit = None
-        return seen[0]
+            self.model.sampling_dit, self.compiled_encode = None, None
+        return seen["sampling"], seen["encode"]
+
+    def _encode_frames(self, images: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """uint8 frames (n, C, H, W, 3) and their steps' condition (n, D) -> context tokens (n, Nf, D)."""
+        if self.compiled_encode is not None:
+            return self.compiled_encode(images, cond)
+        return self._eager_frames(images, cond)
+
+    def _eager_frames(self, images: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.model.frame_tokens(self.vision_features(images), cond)
 
     # the step ---------------------------------------------------------------------------------
     def _autocast(self):
@@ -384,7 +403,7 @@ class PALMPolicy:
             state_tok = m.state_token(state)  # (B, T, D)
             cond = m.step_condition(text_tok, state_tok)  # (B, T, D)
             if self.use_cache:
-                new_tokens = m.frame_tokens(self.vision_features(new_images), cond[:, -1])  # (B, Nf, D)
+                new_tokens = self._encode_frames(new_images, cond[:, -1])  # (B, Nf, D)
                 for ep, tok in zip(eps, new_tokens):
                     ep.frames.append(tok)
                 frame_tok = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, Nf, D)
@@ -392,8 +411,7 @@ class PALMPolicy:
                 for ep, im in zip(eps, new_images):
                     ep.frames.append(im)
                 raw = torch.stack([torch.stack(self._window(ep.frames, h)) for ep in eps])  # (B, T, C, H, W, 3)
-                feats = self.vision_features(raw.flatten(0, 1))  # (B*T, C, 1+P, Dv)
-                frame_tok = m.frame_tokens(feats, cond.flatten(0, 1)).unflatten(0, raw.shape[:2])  # (B, T, Nf, D)
+                frame_tok = self._encode_frames(raw.flatten(0, 1), cond.flatten(0, 1)).unflatten(0, raw.shape[:2])  # (B, T, Nf, D)
             self._sync()
             t1 = time.perf_counter()
             out = m.run_window(text_tok, state_tok, frame_tok)

@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         dtype, _, runtime, compiled = parse_variant(v)
         policy = PALMPolicy(base.model, base.text_encoder, dtype=dtype, encoder_runtime=runtime)
         if compiled:
-            policy.compile_sampling()
+            policy.compile_stages()
         row = budget(reference, episode_outputs(policy, args.acts, args.episode_len))
         if runtime != "torch":
             images = next(observations(base, 1))[0]

@@ -94,7 +94,7 @@ class PALM(nn.Module):
         self.dit = DiT(cfg.dit, self.y_dim, cfg.chunk, d)
         self.progress_head = MLP(d, d, 1) if cfg.predict_progress and not self.dit_progress else None
         self.diffusion = ChunkDiffusion(cfg.dit)
-        self.sampling_dit = None  # the DiT's forward compiled for the denoising steps (PALMPolicy.compile_sampling)
+        self.sampling_dit = None  # the DiT's denoising step compiled, (y, tokens, mods) -> eps (PALMPolicy.compile_stages)
         self.normalizer = Normalizer(cfg.action_dim, cfg.pose_dim)
 
         # training-only heads -------------------------------------------------------------------
@@ -206,8 +206,12 @@ class PALM(nn.Module):
             cond, tokens = cond.repeat_interleave(draws, 0), tokens.repeat_interleave(draws, 0)  # (b*draws, ...)
         mods = iter(self.dit.modulations(cond, [t for t, _, _ in self.diffusion.schedule]))
         # sample() calls the model once per timestep, in that order: each call takes the next step's modulations
-        dit = self.sampling_dit or self.dit
-        y = self.diffusion.sample(noise, lambda y, t: dit(y.to(cond.dtype), t, cond, tokens, next(mods)))  # (b*draws, chunk, y_dim)
+        def step(y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            if self.sampling_dit is not None:  # compiled: the condition is in the modulations
+                return self.sampling_dit(y.to(cond.dtype), tokens, next(mods))
+            return self.dit(y.to(cond.dtype), t, cond, tokens, next(mods))
+
+        y = self.diffusion.sample(noise, step)  # (b*draws, chunk, y_dim)
         if draws > 1:
             y = medoid_draw(y.unflatten(0, (-1, draws)))  # (b, draws, chunk, y_dim) -> (b, chunk, y_dim)
         actions = self.normalizer.unnormalize_action(y[..., : self.cfg.action_dim])

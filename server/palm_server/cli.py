@@ -70,8 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     add(what, "dtype", choices=list(SERVING_DTYPES))
     add(what, "encoder_runtime", choices=list(ENCODER_RUNTIMES))
     add(what, "encoder_cache", metavar="DIR")
-    what.add_argument("--compile-sampling", dest="compile_sampling", action="store_true", default=None,
-                      help=f"{f['compile_sampling'].description} (default: off)")
+    what.add_argument("--compile", dest="compile", action="store_true", default=None,
+                      help=f"{f['compile'].description} (default: off)")
     add(what, "compile_cache", metavar="DIR")
     add(what, "vision_weights", metavar="FILE")
     add(what, "text_dir", metavar="DIR")
@@ -171,8 +171,8 @@ def load_policy(cfg: ServerConfig):
         policy.set_noise_scale(cfg.noise_scale)
     if cfg.sample_draws is not None:
         policy.set_sample_draws(cfg.sample_draws)
-    if cfg.compile_sampling:
-        policy.compile_sampling(cfg.compile_cache)  # compiled (or loaded) now, before the server binds its ports
+    if cfg.compile:
+        policy.compile_stages(cfg.compile_cache)  # compiled (or loaded) now, before the server binds its ports
     return policy
 
 

@@ -33,11 +33,11 @@ class ServerConfig(BaseModel):
                                                        "call); the onnx ones need palm-serving[onnx]")
     encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx / onnx-int8; "
                                       "unset: a private folder in the temp dir")
-    compile_sampling: bool = Field(False, description="run the DiT's denoising step compiled ahead of time "
-                                   "(AOTInductor; fp32 and bf16): about 3x faster sampling at a small DiT width; "
-                                   "the first start compiles (about a minute), later ones load the package from "
-                                   "compile_cache; README \"Compiled sampling\"")
-    compile_cache: str | None = Field(None, description="folder for the compiled DiT step of compile_sampling; "
+    compile: bool = Field(False, description="run the DiT's denoising step and the frame encoder compiled ahead "
+                          "of time (AOTInductor; fp32 and bf16): the tiny Act about 2x faster; the first start "
+                          "compiles (a minute or two), later ones load the packages from compile_cache; README "
+                          "\"Compiled stages\"")
+    compile_cache: str | None = Field(None, description="folder for the compiled stages of compile; "
                                       "unset: a private folder in the temp dir")
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")

@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from palm.checkpoint import default_checkpoint_dir
-from palm.compiled_sampling import step_key
+from palm.compiled_stages import DenoiseStep, stage_key
 from palm.encoder_runtime import missing_onnx_packages
 from palm.hardware import native_int8_dot
 from palm.model.quant import Int8WeightOnlyLinear, quantize_model
@@ -149,15 +149,21 @@ def test_int8_actions_stay_within_the_budget(frozen_vit, dtype, max_tol, mean_to
     assert diff.max() > 0  # it is a different computation (the test could fail)
 
 
-def test_compiled_sampling_matches_eager_at_batch_1_and_above_and_loads_from_its_cache(shipped, tmp_path):
-    """palm-serve --compile-sampling: the DiT's denoising step compiled ahead of time (one graph, the
-    batch dynamic) is within 1e-4 of eager on one fixed episode and on a batch of three; the package it
-    wrote to the cache folder is what a second policy loads, with the same outputs."""
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("compile-cache")
+
+
+def test_compiled_stages_match_eager_at_batch_1_and_above_and_load_from_their_cache(shipped, compile_cache):
+    """palm-serve --compile: the DiT's denoising step and the frame encoder compiled ahead of time (one
+    graph each, the batch dynamic) are within 1e-4 of eager on one fixed episode and on a batch of
+    three; the packages written to the cache folder are what a second policy loads, with the same outputs."""
     fast = PALMPolicy(shipped.model, shipped.text_encoder)
-    fast.compile_sampling(tmp_path)
+    fast.compile_stages(compile_cache)
     assert shipped.model.sampling_dit is None  # the shared model's own sampling stays eager
-    assert fast.model.sampling_dit.from_cache is False
-    assert [p.name for p in tmp_path.iterdir()] == [fast.model.sampling_dit.path.name]  # the package, no temp file
+    stages = [fast.model.sampling_dit, fast.compiled_encode]
+    assert [s.from_cache for s in stages] == [False, False]
+    assert sorted(p.name for p in compile_cache.iterdir()) == sorted(s.path.name for s in stages)  # no temp file
     diff = np.abs(episode(fast) - episode(shipped))
     assert 0 < diff.max() < 1e-4, diff.max()  # above 0: the compiled kernels ran (fused ops round differently)
     rng = np.random.default_rng(3)
@@ -171,33 +177,48 @@ def test_compiled_sampling_matches_eager_at_batch_1_and_above_and_loads_from_its
         return np.stack([r.actions for r in policy.step_batch(eps, images, states)])
 
     eager, compiled = batch_actions(shipped), batch_actions(fast)
+    # the frame encoder gets the newest step's condition as a strided view: read at the example's strides
+    # (no check in the package), rows 1 and 2 were other rows (1.8e-3 off here)
     np.testing.assert_allclose(compiled, eager, atol=1e-4)
     again = PALMPolicy(shipped.model, shipped.text_encoder)
-    again.compile_sampling(tmp_path)
-    assert again.model.sampling_dit.from_cache is True
+    again.compile_stages(compile_cache)
+    assert [again.model.sampling_dit.from_cache, again.compiled_encode.from_cache] == [True, True]
     np.testing.assert_array_equal(batch_actions(again), compiled)
     for dtype in ("fp32", "bf16"):  # a policy built on a compiled policy's model starts eager (bf16 copies the model)
         assert PALMPolicy(fast.model, shipped.text_encoder, dtype=dtype).model.sampling_dit is None
-    with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16"):
-        PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8").compile_sampling(tmp_path)
+    with pytest.raises(ValueError, match="compile: runs with dtype fp32 or bf16"):
+        PALMPolicy(shipped.model, shipped.text_encoder, dtype="int8").compile_stages(compile_cache)
 
 
-def test_compiled_step_key_follows_the_weights_and_the_precision(shipped):
-    """The cached package's name changes with what its code depends on, so a stale one is never loaded."""
-    dit = shipped.model.dit
-    example = shipped._denoise_step_arguments()
+@needs_onnx
+def test_compile_with_the_onnx_encoder_compiles_the_sampling_step_only(shipped, compile_cache, tmp_path):
+    onnx = PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx", encoder_cache=tmp_path)
+    onnx.compile_stages(compile_cache)  # the step's package is the one the test above compiled
+    assert onnx.compiled_encode is None and onnx.model.sampling_dit.from_cache
+    diff = np.abs(episode(onnx) - episode(shipped))
+    assert diff.max() < 1e-4, diff.max()
+
+
+def test_compiled_stage_key_follows_the_weights_and_the_precision(shipped):
+    """A cached package's name changes with what its code depends on, so a stale one is never loaded."""
+    step_args, _ = shipped._stage_arguments()
     cpu = torch.device("cpu")
-    key = step_key(dit, example, "fp32", cpu)
-    assert key == step_key(dit, example, "fp32", cpu)
-    assert key != step_key(dit, example, "bf16", cpu)
+
+    def key(dit, dtype="fp32"):
+        return stage_key("sampling", DenoiseStep(dit, dtype, cpu), step_args, dtype, cpu)
+
+    dit = shipped.model.dit
+    assert key(dit) == key(dit)
+    assert key(dit) != key(dit, "bf16")
     changed = copy.deepcopy(dit)
     with torch.no_grad():
         changed.final.linear.bias[0] += 1e-3
-    assert key != step_key(changed, example, "fp32", cpu)
+    assert key(dit) != key(changed)
     threads = torch.get_num_threads()
+    before = key(dit)
     torch.set_num_threads(threads + 1)
     try:
-        assert key != step_key(dit, example, "fp32", cpu)  # the kernels' thread count is compiled in
+        assert key(dit) != before  # the kernels' thread count is compiled in
     finally:
         torch.set_num_threads(threads)
 
@@ -207,7 +228,7 @@ def test_compile_cache_refuses_a_folder_others_can_write(shipped, tmp_path):
     shared.mkdir()
     shared.chmod(0o777)
     with pytest.raises(ValueError, match=r"^compile_cache: .*shared must be owned by this user and writable by nobody"):
-        PALMPolicy(shipped.model, shipped.text_encoder).compile_sampling(shared)
+        PALMPolicy(shipped.model, shipped.text_encoder).compile_stages(shared)
 
 
 def test_quantize_model_names_the_field_on_a_bad_dtype(shipped):

@@ -172,12 +172,13 @@ def test_noise_scale_flag_reaches_the_served_policy():
         load_config(["--sample-draws", "0"])
 
 
-def test_compile_sampling_flag_reaches_the_served_policy():
-    """--compile-sampling reaches PALMPolicy.compile_sampling (its outputs and compiles:
-    tests/bench/test_fast_paths.py): off by default, and an int8 precision refuses it naming the option."""
+def test_compile_flag_reaches_the_served_policy():
+    """--compile reaches PALMPolicy.compile_stages (its outputs and compiles: tests/bench/test_fast_paths.py):
+    off by default, and an int8 precision refuses it naming the option."""
     from palm_server.cli import load_policy
 
-    assert load_config([]).compile_sampling is False
-    assert load_config(["--compile-sampling"]).compile_sampling is True
-    with pytest.raises(ValueError, match="compile_sampling: runs with dtype fp32 or bf16, got 'int8'"):
-        load_policy(load_config(["--preset", "tiny", "--random-init", "--compile-sampling", "--dtype", "int8"]))
+    assert load_config([]).compile is False
+    assert load_config(["--compile"]).compile is True
+    assert load_config(["--compile-cache", "/tmp/x"]).compile_cache == "/tmp/x"
+    with pytest.raises(ValueError, match="compile: runs with dtype fp32 or bf16, got 'int8'"):
+        load_policy(load_config(["--preset", "tiny", "--random-init", "--compile", "--dtype", "int8"]))

@@ -148,9 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--encoder-runtime", choices=ENCODER_RUNTIMES, default="torch",
                       help="what runs the served frozen ViT: torch, onnx (ONNX Runtime, CPU) or onnx-int8 (the same with "
                            "int8 matmul weights; default: torch)")
-    what.add_argument("--compile-sampling", action="store_true",
-                      help="serve with the DiT's denoising steps compiled (palm-serve --compile-sampling; inproc: "
-                           "the served variant DTYPE-compiled)")
+    what.add_argument("--compile", action="store_true",
+                      help="serve with the DiT's denoising step and the frame encoder compiled ahead of time "
+                           "(palm-serve --compile; inproc: the served variant DTYPE-compiled)")
     what.add_argument("--device", default="cpu", help="torch device for the server and inproc (default: cpu)")
     what.add_argument("--threads", type=int, default=None,
                       help="torch threads for the server and inproc (default: what palm-serve takes: the usable "
@@ -159,7 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="inproc configurations to time, stepped in turn (interleaved), each DTYPE[-uncached]"
                            "[-compiled][-onnx|-onnx-int8], e.g. fp32,fp32-compiled,int8,fp32-onnx,int8-dynamic-onnx-int8 "
                            "(default: the served one); 'uncached' re-encodes all 7 frames every step (the baseline of "
-                           "the cache), 'compiled' runs the DiT's denoising step compiled ahead of time (AOTInductor), 'onnx' runs "
+                           "the cache), 'compiled' runs the DiT's step and the frame encoder compiled ahead of time (AOTInductor), 'onnx' runs "
                            "the frozen ViT in ONNX Runtime, 'onnx-int8' with int8 matmul weights")
     srv = p.add_argument_group("server")
     srv.add_argument("--server", action="append", default=[], metavar="URL",
@@ -211,7 +211,7 @@ def _run_inproc(args, threads: int, with_runs: bool) -> tuple[dict | None, str]:
     import subprocess
 
     cmd = [sys.executable, "-m", "palm.bench_inproc", "--preset", args.preset, "--dtype", args.dtype,
-           "--encoder-runtime", args.encoder_runtime, *(["--compile-sampling"] if args.compile_sampling else []),
+           "--encoder-runtime", args.encoder_runtime, *(["--compile"] if args.compile else []),
            "--device", args.device, "--threads", str(threads), "--steps", str(args.steps), "--warmup", str(args.warmup),
            "--concurrency", ",".join(str(n) for n in args.concurrency)]
     cmd += ["--ckpt", args.ckpt] if args.ckpt else []
@@ -244,7 +244,7 @@ def bench(argv: list[str] | None = None) -> int:
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "host": platform.node(),
         "cpu": report.cpu_name(), "cores": os.cpu_count(), "load_avg_start": list(os.getloadavg()),
         "threads": threads, "device": args.device, "preset": args.preset, "ckpt": args.ckpt, "dtype": args.dtype,
-        "encoder_runtime": args.encoder_runtime, "compile_sampling": args.compile_sampling,
+        "encoder_runtime": args.encoder_runtime, "compile": args.compile,
         "encoding": args.encoding, "steps": args.steps, "warmup": args.warmup, "concurrency": args.concurrency,
         "modes": args.modes, "max_batch": args.max_batch, "max_wait_ms": args.max_wait_ms},
         "runs": [], "echo": {}, "notes": notes}

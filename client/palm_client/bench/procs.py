@@ -32,7 +32,7 @@ def _model_options(args) -> list[str]:
         str(args.max_wait_ms),
         "--log-level",
         "warning",
-        *(["--compile-sampling"] if args.compile_sampling else []),
+        *(["--compile"] if args.compile else []),
         *model,
     ]
 

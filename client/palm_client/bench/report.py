@@ -65,7 +65,7 @@ def targets(result: dict) -> list[dict]:
             out.append(_target(f"{mode} overhead / the {floor} echo floor, 1 episode", "<= 1.2x", mine / base,
                                mine / base <= 1.2, "x", f"{mine:.3f} ms vs {base:.3f} ms"))
     if meta["preset"] == "paper" and meta["device"] == "cpu" and not meta.get("ckpt"):
-        served = variant_name(meta["dtype"], meta.get("encoder_runtime", "torch"), meta.get("compile_sampling", False))
+        served = variant_name(meta["dtype"], meta.get("encoder_runtime", "torch"), meta.get("compile", meta.get("compile_sampling", False)))
         for run in result["runs"]:
             if run["mode"].startswith("inproc") and run["concurrency"] == 1 and "uncached" not in run["mode"]:
                 name = served if run["mode"] == "inproc" else run["mode"].removeprefix("inproc-")

@@ -48,7 +48,7 @@ def parse_variant(name: str) -> tuple[str, bool, str, bool]:
 
 
 def variant_name(dtype: str, encoder_runtime: str = "torch", compiled: bool = False) -> str:
-    """The inproc variant of a served configuration (its dtype, sampling compiled or not, encoder runtime)."""
+    """The inproc variant of a served configuration (its dtype, compiled stages or not, encoder runtime)."""
     return dtype + ("-compiled" if compiled else "") + ("" if encoder_runtime == "torch" else "-" + encoder_runtime)
 
 
