@@ -185,7 +185,7 @@ def serve(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     from palm_server.server import PolicyServer
 
-    if cfg.device == "cpu":  # set before the model loads: a compiled sampling step's kernels are built for this count
+    if cfg.device == "cpu":  # set before the model loads: the compiled stages' kernels are built for this count
         import torch
 
         threads, why = torch_threads(cfg)
