@@ -185,16 +185,18 @@ def serve(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
     from palm_server.server import PolicyServer
 
+    threads = None
     if cfg.device == "cpu":  # set before the model loads: the compiled stages' kernels are built for this count
         import torch
 
         threads, why = torch_threads(cfg)
         torch.set_num_threads(threads)
-        logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
     try:
         policy = load_policy(cfg)
     except Exception as exc:  # noqa: BLE001 - a bad checkpoint is one line, never a traceback
         raise UsageError(None, flag_first(" ".join(str(exc).split())[:500] or type(exc).__name__)) from None
+    if threads is not None:  # logged once the model has loaded: a bad checkpoint stays one line
+        logging.getLogger("palm_server").info("event=threads torch=%d from=%s", threads, why)
     try:
         server = PolicyServer(policy, cfg)
     except (ValueError, OSError) as exc:  # a token file or key that cannot be read
