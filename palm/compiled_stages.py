@@ -15,7 +15,7 @@ The backbone does not (3.0 against 3.1 ms eager at batch 1, slower at batch 8), 
 
 A package is written to a private cache folder (`palm.artifact_cache`), named by a hash of
 everything its code depends on: the stage's weights and the source of its modules, the precision,
-the device (the CPU's vector ISA or the GPU's name), the torch threads (compiled into the
+the device (the CPU's vector ISA and feature flags, or the GPU's name), the torch threads (compiled into the
 kernels) and the torch version. The first start compiles (about a minute per stage on 2 cores);
 every later start with the same key loads the file in a second or two.
 
@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 
 from palm.artifact_cache import default_cache_dir, private_dir, publish, temporary_path
+from palm.hardware import cpu_flags
 
 log = logging.getLogger("palm.compiled_stages")
 
@@ -93,9 +94,13 @@ def inductor_settings(stage: str, device: torch.device) -> dict:
 
 
 def device_signature(device: torch.device) -> str:
+    """What the compiled code is built for: the GPU's name, or the CPU's vector ISA, its feature flags
+    (inductor compiles with -march=native: a package from another CPU model could hold instructions this
+    one lacks) and the torch threads."""
     if device.type == "cuda":
         return f"cuda {torch.cuda.get_device_name(device)} {torch.version.cuda}"
-    return f"{device.type} {torch.backends.cpu.get_cpu_capability()} threads {torch.get_num_threads()}"
+    flags = hashlib.sha256(" ".join(sorted(cpu_flags())).encode()).hexdigest()[:12]
+    return f"{device.type} {torch.backends.cpu.get_cpu_capability()} flags {flags} threads {torch.get_num_threads()}"
 
 
 def _tensors(example) -> list[torch.Tensor]:
