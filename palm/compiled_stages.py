@@ -10,7 +10,9 @@ package (a shared library) that runs with no Python between the ops. Two stages 
   inductor's own C++ GEMM kernels take the small matmuls;
 - "encode", the image encoder and the resampler of each new frame (`FrameEncoder`), without
   max-autotune: torch 2.13's C++ GEMM template gave the conditioned resampler wrong outputs (max
-  difference 4.3 against eager; 3e-6 without it, the same kernels otherwise).
+  difference 4.3 against eager; 3e-6 without it, the same kernels otherwise). Only for the
+  keypoint CNN (5.2 -> 3.1 ms at batch 1): the paper's ViT-B/16 is bound by its matmuls, and
+  compiled it got slower (486 -> 662 ms for two frames, a 448 MB package), so ViTs stay eager.
 The backbone does not (3.0 against 3.1 ms eager at batch 1, slower at batch 8), so it stays eager.
 
 A package is written to a private cache folder (`palm.artifact_cache`), named by a hash of
@@ -80,6 +82,14 @@ class FrameEncoder(_Stage):
     def forward(self, images: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         with self._autocast():
             return self.model.frame_tokens(self.model.vision_features(images), cond)
+
+
+COMPILED_ENCODERS = ("cnn_keypoints",)  # vision.kind values whose frame encoder is compiled (module docstring)
+
+
+def encoder_stage_pays(vision_kind: str, encoder_runtime: str) -> bool:
+    """Whether the frame encoder is compiled: a keypoint CNN run by torch (an ONNX runtime has its own)."""
+    return vision_kind in COMPILED_ENCODERS and encoder_runtime == "torch"
 
 
 def inductor_settings(stage: str, device: torch.device) -> dict:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from palm.checkpoint import load_checkpoint, load_text_encoder, trained_instruction_mode, weights_hash
-from palm.compiled_stages import DenoiseStep, FrameEncoder, compiled_stage
+from palm.compiled_stages import DenoiseStep, FrameEncoder, compiled_stage, encoder_stage_pays
 from palm.config import InstructionMode, PALMConfig, SwitchConfig, preset
 from palm.encoder_runtime import OnnxEncoder, check_encoder_runtime
 from palm.hardware import native_bf16
@@ -293,8 +293,8 @@ class PALMPolicy:
         palm-serve --compile): loaded from `cache_dir` (palm-serve --compile-cache) when an earlier start
         compiled the same stage, else compiled now (about a minute each for the tiny model on 2 cores), so
         no Act waits for a compile. One graph per stage serves every batch size. fp32 and bf16 only (the
-        int8 precisions' quantized layers are not compiled); with an ONNX encoder runtime only the DiT's
-        step is compiled."""
+        int8 precisions' quantized layers are not compiled); the frame encoder only where it pays (the
+        keypoint CNN run by torch: `encoder_stage_pays`), else only the DiT's step."""
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"compile: runs with dtype fp32 or bf16, got {self.dtype!r}")
         # a shallow copy: the same weights, but the compiled DiT is this policy's alone (an fp32 policy
@@ -304,7 +304,7 @@ class PALMPolicy:
         with self.grad_mode():
             self.model.sampling_dit = compiled_stage("sampling", DenoiseStep(self.model.dit, self.dtype, self.device),
                                                      step_args, self.dtype, self.device, cache_dir)
-            if self.onnx_encoder is None:
+            if encoder_stage_pays(self.cfg.vision.kind, self.encoder_runtime):
                 self.compiled_encode = compiled_stage("encode", FrameEncoder(self.model, self.dtype, self.device),
                                                       frame_args, self.dtype, self.device, cache_dir)
         self.warmup(batches=(1,))

@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from palm.checkpoint import default_checkpoint_dir
-from palm.compiled_stages import DenoiseStep, stage_key
+from palm.compiled_stages import DenoiseStep, encoder_stage_pays, stage_key
 from palm.encoder_runtime import missing_onnx_packages
 from palm.hardware import native_int8_dot
 from palm.model.quant import Int8WeightOnlyLinear, quantize_model
@@ -197,6 +197,13 @@ def test_compile_with_the_onnx_encoder_compiles_the_sampling_step_only(shipped, 
     assert onnx.compiled_encode is None and onnx.model.sampling_dit.from_cache
     diff = np.abs(episode(onnx) - episode(shipped))
     assert diff.max() < 1e-4, diff.max()
+
+
+def test_the_frame_encoder_is_compiled_for_the_keypoint_cnn_run_by_torch_only():
+    """Where compiling it was measured to pay (README "Compiled stages"): not a ViT, not an ONNX runtime."""
+    assert encoder_stage_pays("cnn_keypoints", "torch")
+    assert not encoder_stage_pays("cnn_keypoints", "onnx")
+    assert not any(encoder_stage_pays(kind, "torch") for kind in ("mae_vit", "tiny_vit"))
 
 
 def test_compiled_stage_key_follows_the_weights_and_the_precision(shipped):
