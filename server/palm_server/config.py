@@ -33,8 +33,8 @@ class ServerConfig(BaseModel):
                                                        "call); the onnx ones need palm-serving[onnx]")
     encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx / onnx-int8; "
                                       "unset: a private folder in the temp dir")
-    compile: bool = Field(False, description="run the DiT's denoising step and the frame encoder compiled ahead "
-                          "of time (AOTInductor; fp32 and bf16): the tiny Act about 2x faster; the first start "
+    compile: bool = Field(False, description="run the DiT's denoising step and a keypoint CNN's frame encoder "
+                          "compiled ahead of time (AOTInductor; fp32 and bf16): the tiny Act about 2x faster; the first start "
                           "compiles (a minute or two), later ones load the packages from compile_cache; README "
                           "\"Compiled stages\"")
     compile_cache: str | None = Field(None, description="folder for the compiled stages of compile; "
