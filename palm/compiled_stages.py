@@ -11,7 +11,7 @@ package (a shared library) that runs with no Python between the ops. Two stages 
 - "encode", the image encoder and the resampler of each new frame (`FrameEncoder`), without
   max-autotune: torch 2.13's C++ GEMM template gave the conditioned resampler wrong outputs (max
   difference 4.3 against eager; 3e-6 without it, the same kernels otherwise; likely pytorch#149475,
-  a Linear whose input is also its residual, fixed upstream after 2.13). Only for the
+  a Linear whose input is also its residual, which torch 2.13 still has). Only for the
   keypoint CNN (5.2 -> 3.1 ms at batch 1): the paper's ViT-B/16 is bound by its matmuls, and
   compiled it got slower (486 -> 662 ms for two frames, a 448 MB package), so ViTs stay eager.
 The backbone does not (3.0 against 3.1 ms eager at batch 1, slower at batch 8), so it stays eager.
