@@ -21,6 +21,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -295,11 +296,20 @@ def evaluate(cfg: EvalConfig, jobs: list[tuple[int, int]], workers: int = 1, log
         finally:
             runner.close()
     else:
-        # Task-major order keeps each worker on one task's env for a stretch of init states.
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(cfg,)) as pool:
-            for d in pool.imap_unordered(_worker_job, jobs, chunksize=max(1, len(jobs) // (4 * workers))):
-                report(EpisodeOutcome(**d))
+        # Jobs are submitted in task-major order, so each worker stays on one task's env for a stretch of
+        # init states. A process pool from concurrent.futures, not multiprocessing.Pool: Pool.terminate()
+        # after a failed job could hang for good, joining its task thread while that waited on the queue
+        # of workers that had exited (seen in CI in test_workers_that_cannot_start_end_the_evaluation).
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                 initargs=(cfg,)) as pool:
+            futures = [pool.submit(_worker_job, job) for job in jobs]
+            try:
+                for fut in as_completed(futures):
+                    report(EpisodeOutcome(**fut.result()))
+            except BaseException:
+                for fut in futures:  # the jobs not started yet; the running ones end their episodes
+                    fut.cancel()
+                raise
     results.sort(key=lambda o: (o.task_id, o.init_id))
     return results
 
