@@ -8,12 +8,15 @@ write to.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import stat
 import tempfile
 import time
 from pathlib import Path
+
+import torch
 
 log = logging.getLogger("palm.artifact_cache")
 
@@ -31,6 +34,14 @@ def private_dir(path: Path, field: str) -> Path:
     if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
         raise ValueError(f"{field}: {path} must be owned by this user and writable by nobody else")
     return path
+
+
+def hash_weights(h: "hashlib._Hash", module: torch.nn.Module) -> None:
+    """Feed `module`'s weights (each name and its values as fp32) into the hash `h`: the part of a cache
+    key that tells one model's artifact from another's."""
+    for name, tensor in sorted(module.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
 
 
 def temporary_path(path: Path) -> Path:

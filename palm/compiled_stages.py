@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from palm.artifact_cache import default_cache_dir, private_dir, publish, temporary_path
+from palm.artifact_cache import default_cache_dir, hash_weights, private_dir, publish, temporary_path
 from palm.hardware import cpu_flags
 
 log = logging.getLogger("palm.compiled_stages")
@@ -114,10 +114,6 @@ def device_signature(device: torch.device) -> str:
     return f"{device.type} {torch.backends.cpu.get_cpu_capability()} flags {flags} threads {torch.get_num_threads()}"
 
 
-def _tensors(example) -> list[torch.Tensor]:
-    return [t for t in torch.utils._pytree.tree_leaves(example) if isinstance(t, torch.Tensor)]
-
-
 def stage_key(stage: str, module: torch.nn.Module, example: tuple, dtype: str, device: torch.device) -> str:
     """A hash of what the compiled stage depends on (module docstring); the example's shapes past the
     batch and its dtypes too."""
@@ -127,10 +123,8 @@ def stage_key(stage: str, module: torch.nn.Module, example: tuple, dtype: str, d
         h.update(Path(path).read_bytes())
     h.update(f"{FORMAT} {stage} torch {torch.__version__} {dtype} {device_signature(device)}".encode())
     h.update(repr(sorted(inductor_settings(stage, device).items())).encode())
-    for name, tensor in sorted(module.state_dict().items()):
-        h.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}".encode())
-        h.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
-    for t in _tensors(example):
+    hash_weights(h, module)
+    for t in torch.utils._pytree.tree_leaves(example):
         h.update(f"{t.dtype} {tuple(t.shape[1:])}".encode())
     return h.hexdigest()[:24]
 

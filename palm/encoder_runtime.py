@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from palm.artifact_cache import default_cache_dir, private_dir, publish, temporary_path
+from palm.artifact_cache import default_cache_dir, hash_weights, private_dir, publish, temporary_path
 from palm.hardware import native_int8_dot
 from palm.model.cnn_encoder import make_image_encoder
 from palm.model.vision import ViTEncoder
@@ -75,9 +75,7 @@ def encoder_key(encoder: ViTEncoder) -> str:
     h = hashlib.sha256()
     h.update(encoder.cfg.model_dump_json().encode())
     h.update(f"torch {torch.__version__} onnx {onnx.__version__} onnxruntime {onnxruntime.__version__}".encode())
-    for name, tensor in sorted(encoder.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
+    hash_weights(h, encoder)
     return h.hexdigest()[:24]
 
 
