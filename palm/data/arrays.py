@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
@@ -30,6 +29,7 @@ import numpy as np
 from palm.config import InstructionMode
 from palm.data.format import EpisodeDataset
 from palm.data.sampler import LagProgress, WindowSampler
+from palm_client.workers import WorkerPool
 
 TARGETS = ("global_mask", "local_heatmap", "dynamic_mask", "spatial_points", "spatial_valid", "future_frame")
 TARGET_DTYPES = {
@@ -98,6 +98,11 @@ def _fill_episodes(root: str, directory: str, sampler_kwargs: dict, episodes: li
     for v in stores.values():
         v.flush()
     sampler.ds.close()
+
+
+def _fill_part(part: tuple) -> None:
+    """`_fill_episodes` on one worker's arguments."""
+    _fill_episodes(*part)
 
 
 class TrainingArrays:
@@ -196,8 +201,8 @@ class TrainingArrays:
         if len(args) == 1:
             _fill_episodes(*args[0])
         else:
-            with mp.get_context("spawn").Pool(len(args)) as pool:
-                pool.starmap(_fill_episodes, args)
+            with WorkerPool(len(args)) as pool:
+                list(pool.map(_fill_part, args))
         for k in TARGETS:
             os.replace(self.dir / f"{k}.partial.npy", self.dir / f"{k}.npy")
         inv = sorted(texts, key=texts.get)

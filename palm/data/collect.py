@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -30,6 +29,7 @@ from palm.data.annotators import LabelParams, labels_from_annotations
 from palm.data.format import INDEX_FILE, Episode, write_episode, write_index
 from palm.data.labels import MISS_PROGRESS, PROGRESS_ANCHORS, project_points, stage_progress, subtask_anchors
 from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
+from palm_client.workers import WorkerPool
 
 MISS_KEYFRAMES = ("miss_start", "miss_close", "miss_lift", "retry")
 MAX_CONTACTS = 8
@@ -282,14 +282,14 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     steps = 0
     t0 = time.perf_counter()
     bar = tqdm(total=episodes, unit="ep", desc="palm-collect", disable=not progress_bar, file=sys.stderr)
-    pool = mp.get_context("spawn").Pool(workers, _init_worker, (job,)) if workers > 1 else None
+    pool = WorkerPool(workers, initializer=_init_worker, initargs=(job,)) if workers > 1 else None
     if pool is None:
         _init_worker(job)
     finished = False
     try:
         todo, next_slot = list(range(episodes)), episodes
         for _ in range(max_rounds):
-            results = pool.imap_unordered(_run_slot, todo) if pool is not None else map(_run_slot, todo)
+            results = pool.map(_run_slot, todo, ordered=False) if pool is not None else map(_run_slot, todo)
             again = 0
             for slot, entry, n, _dt in results:
                 steps += n
@@ -308,8 +308,9 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     finally:
         bar.close()
         if pool is not None:
-            pool.close() if finished else pool.terminate()  # an error or Ctrl-C stops the workers now
-            pool.join()
+            if not finished:
+                pool.stop()  # an error or Ctrl-C stops the workers now
+            pool.close()
         elif _ENV is not None:
             _ENV.close()
     elapsed = time.perf_counter() - t0

@@ -35,7 +35,6 @@ subtask's episode_done ends the episode.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -47,6 +46,7 @@ from palm.sim.perturb import SPEC_HELP, Perturbation, parse_perturbations
 from palm_client.contract import IMAGE_SIZE
 from palm_client.security import add_connection_args, connect_from_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli, sigterm_as_interrupt
+from palm_client.workers import WorkerPool
 
 PROG = "palm-eval"
 EPILOG = """\
@@ -267,12 +267,12 @@ def evaluate(args: argparse.Namespace) -> dict:
         tasks = [(cond, specs_, args.seed + i) for cond, specs_ in conditions.items() for i in range(args.episodes)]
         logs: dict[str, list] = {cond: [] for cond in conditions}
         t0 = time.perf_counter()
-        pool = mp.get_context("spawn").Pool(args.workers, _init_worker, (job,)) if args.workers > 1 else None
+        pool = WorkerPool(args.workers, initializer=_init_worker, initargs=(job,)) if args.workers > 1 else None
         if pool is None:
             _init_worker(job)
         finished = False
         try:
-            results = pool.imap(_run_task, tasks) if pool is not None else map(_run_task, tasks)
+            results = pool.map(_run_task, tasks) if pool is not None else map(_run_task, tasks)
             for lg in results:
                 logs[lg.condition].append(lg)
                 if not args.quiet:
@@ -284,8 +284,9 @@ def evaluate(args: argparse.Namespace) -> dict:
             finished = True
         finally:
             if pool is not None:
-                pool.close() if finished else pool.terminate()  # an error or Ctrl-C stops the workers now
-                pool.join()
+                if not finished:
+                    pool.stop()  # an error or Ctrl-C stops the workers now
+                pool.close()
             else:
                 _close_worker()
         meta = {

@@ -92,9 +92,9 @@ def test_cli_parsing_and_report_layout(capsys):
 
 def test_workers_that_cannot_start_end_the_evaluation():
     """A worker whose start fails (here: no server) ends the run with the reason instead of being
-    respawned forever by multiprocessing (runs without LIBERO: the client connects first)."""
+    respawned forever (palm_client.workers; runs without LIBERO: the client connects first)."""
     from palm_client.serve_process import free_port
 
     cfg = libero_harness.EvalConfig(server=f"grpc://127.0.0.1:{free_port()}", connect_wait_s=0.0)
-    with pytest.raises(RuntimeError, match="worker could not start.*UNAVAILABLE"):
+    with pytest.raises(RuntimeError, match="worker process could not start.*UNAVAILABLE"):
         libero_harness.evaluate(cfg, [(0, 0), (0, 1)], workers=2, log=lambda s: None)

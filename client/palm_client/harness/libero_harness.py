@@ -17,11 +17,9 @@ import argparse
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -31,6 +29,7 @@ from palm_client import ChunkExecutor
 from palm_client.harness.libero_mapping import LIBERO_CAMERAS, NOOP_ACTION, LiberoMapping, upright
 from palm_client.security import ClientSecurity, add_connection_args, connect_from_args, security_from_args
 from palm_client.usage import ArgumentParser, UsageError, at_least, run_cli
+from palm_client.workers import WorkerPool
 
 SUITE = "libero_10"
 MAX_STEPS = 520  # LIBERO-LONG's episode budget (the longest demonstration plus margin)
@@ -258,22 +257,14 @@ class EpisodeRunner:
 
 
 _RUNNER: EpisodeRunner | None = None
-_INIT_ERROR: BaseException | None = None
 
 
 def _worker_init(cfg: EvalConfig) -> None:
-    # An initializer that raises makes multiprocessing respawn the worker forever: keep the error
-    # and raise it from the first job instead, which ends the evaluation.
-    global _RUNNER, _INIT_ERROR
-    try:
-        _RUNNER = EpisodeRunner(cfg)
-    except BaseException as e:  # noqa: BLE001 - re-raised in _worker_job
-        _INIT_ERROR = e
+    global _RUNNER
+    _RUNNER = EpisodeRunner(cfg)
 
 
 def _worker_job(job: tuple[int, int]) -> dict:
-    if _INIT_ERROR is not None:
-        raise RuntimeError(f"palm-libero worker could not start: {_INIT_ERROR!r}")
     assert _RUNNER is not None
     return asdict(_RUNNER.run(*job))
 
@@ -296,20 +287,10 @@ def evaluate(cfg: EvalConfig, jobs: list[tuple[int, int]], workers: int = 1, log
         finally:
             runner.close()
     else:
-        # Jobs are submitted in task-major order, so each worker stays on one task's env for a stretch of
-        # init states. A process pool from concurrent.futures, not multiprocessing.Pool: Pool.terminate()
-        # after a failed job could hang for good, joining its task thread while that waited on the queue
-        # of workers that had exited (seen in CI in test_workers_that_cannot_start_end_the_evaluation).
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                                 initargs=(cfg,)) as pool:
-            futures = [pool.submit(_worker_job, job) for job in jobs]
-            try:
-                for fut in as_completed(futures):
-                    report(EpisodeOutcome(**fut.result()))
-            except BaseException:
-                for fut in futures:  # the jobs not started yet; the running ones end their episodes
-                    fut.cancel()
-                raise
+        # Jobs are queued in task-major order, so each worker stays on one task's env for a stretch of init states.
+        with WorkerPool(workers, initializer=_worker_init, initargs=(cfg,)) as pool:
+            for d in pool.map(_worker_job, jobs, ordered=False):
+                report(EpisodeOutcome(**d))
     results.sort(key=lambda o: (o.task_id, o.init_id))
     return results
 
