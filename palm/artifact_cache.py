@@ -4,6 +4,11 @@ DiT step): a per-user folder, files named by a hash of what they depend on, writ
 A cached file is loaded and run (an ONNX graph; a compiled shared library), so the folder must be
 this user's alone: `private_dir` creates it 0700 and refuses one that another user owns or can
 write to.
+
+Each folder is bounded: when a new artifact is published, the least recently used ones of its kind
+(the same suffix; a load marks its file used, `cache_hit`) are removed until the folder holds at
+most `PALM_CACHE_MAX_GB` (environment, default 4; 0: no bound), never the new one; so are the
+temporaries of writers that no longer run (a compile killed half way).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import re
 import stat
 import tempfile
 import time
@@ -20,6 +26,10 @@ import torch
 
 log = logging.getLogger("palm.artifact_cache")
 
+MAX_GB_ENV = "PALM_CACHE_MAX_GB"
+DEFAULT_MAX_GB = 4.0
+_TEMPORARY = re.compile(r"\.tmp(\d+)\.[^.]+$")  # temporary_path's names: <stem>.tmp<pid><suffix>
+
 
 def default_cache_dir(kind: str) -> Path:
     """The default folder of one kind of artifact ("encoder", "compile"): private, in the temp dir."""
@@ -28,7 +38,8 @@ def default_cache_dir(kind: str) -> Path:
 
 def private_dir(path: Path, field: str) -> Path:
     """`path`, created 0700; refused (naming `field`) when another user owns it or can write to it:
-    a planted file would be loaded as ours."""
+    a planted file would be loaded as ours. Checks PALM_CACHE_MAX_GB too, before the work it bounds."""
+    max_cache_bytes()
     path.mkdir(mode=0o700, parents=True, exist_ok=True)
     st = path.stat()
     if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
@@ -50,8 +61,69 @@ def temporary_path(path: Path) -> Path:
 
 
 def publish(tmp: Path, path: Path, event: str, t0: float) -> Path:
-    """Move the finished `tmp` to `path` in one step (a reader never sees half a file) and log it."""
+    """Move the finished `tmp` to `path` in one step (a reader never sees half a file), log it and bound
+    the folder (`prune`)."""
     os.replace(tmp, path)
     mb = path.stat().st_size / 1e6
     log.info("event=%s file=%s mb=%.1f seconds=%.1f", event, path, mb, time.perf_counter() - t0)
+    prune(path.parent, path.suffix, keep=path, max_bytes=max_cache_bytes())
     return path
+
+
+def cache_hit(path: Path) -> bool:
+    """Whether `path` is in the cache, marking it used (its mtime: `prune` removes the least recently used
+    first). Checked as it is touched, so a file pruned by another process counts as a miss."""
+    try:
+        os.utime(path)
+    except FileNotFoundError:
+        return False
+    return path.is_file()
+
+
+def max_cache_bytes() -> int | None:
+    """The most a cache folder keeps, from PALM_CACHE_MAX_GB (GB, default 4); None: no bound (0)."""
+    raw = os.environ.get(MAX_GB_ENV, "").strip()
+    try:
+        gb = float(raw) if raw else DEFAULT_MAX_GB
+    except ValueError:
+        gb = -1.0
+    if not gb >= 0 or gb == float("inf"):
+        raise ValueError(f"{MAX_GB_ENV}: expected a size in GB, 0 or more (0: no bound), got {raw[:40]!r}")
+    return int(gb * 1e9) if gb > 0 else None
+
+
+def prune(directory: Path, suffix: str, keep: Path, max_bytes: int | None) -> list[Path]:
+    """Remove the temporaries of dead writers and, while the `suffix` files of `directory` hold more than
+    `max_bytes` (None: no bound), the least recently used of them, never `keep`. Other files are left
+    alone. Returns what was removed."""
+    artifacts, removed = [], []
+    for path in directory.iterdir():
+        if path.suffix != suffix or path.is_symlink() or not path.is_file():
+            continue
+        writer = _TEMPORARY.search(path.name)
+        if writer is None:
+            st = path.stat()
+            artifacts.append((st.st_mtime, st.st_size, path))
+        elif not _running(int(writer.group(1))):
+            removed.append(path)
+    total = sum(size for _, size, _ in artifacts)
+    for _, size, path in sorted(artifacts):
+        if max_bytes is None or total <= max_bytes:
+            break
+        if path != keep:
+            removed.append(path)
+            total -= size
+    for path in removed:
+        path.unlink(missing_ok=True)
+        log.info("event=cache_pruned file=%s", path)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        pass
+    return True

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from palm.artifact_cache import default_cache_dir, hash_weights, private_dir, publish, temporary_path
+from palm.artifact_cache import cache_hit, default_cache_dir, hash_weights, private_dir, publish, temporary_path
 from palm.hardware import cpu_flags
 
 log = logging.getLogger("palm.compiled_stages")
@@ -170,7 +170,7 @@ def compiled_stage(
         raise ValueError(f"stage: expected one of {list(STAGES)}, got {str(stage)[:40]!r}")
     directory = private_dir(Path(cache_dir) if cache_dir else default_cache_dir("compile"), "compile_cache")
     path = directory / f"{stage}-{stage_key(stage, module, example, dtype, device)}.pt2"
-    if path.is_file():
+    if cache_hit(path):
         log.info("event=compiled_stage_cached stage=%s file=%s", stage, path)
         return CompiledStage(path, from_cache=True)
     t0 = time.perf_counter()

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from palm.artifact_cache import default_cache_dir, hash_weights, private_dir, publish, temporary_path
+from palm.artifact_cache import cache_hit, default_cache_dir, hash_weights, private_dir, publish, temporary_path
 from palm.hardware import native_int8_dot
 from palm.model.cnn_encoder import make_image_encoder
 from palm.model.vision import ViTEncoder
@@ -157,8 +157,8 @@ class OnnxEncoder:
         reduce_range = not native_int8_dot()
         suffix = "-int8r7.onnx" if reduce_range else "-int8.onnx"  # 7-bit weights where the CPU lacks VNNI
         self.path = fp32_path.with_name(fp32_path.stem + suffix) if runtime == "onnx-int8" else fp32_path
-        if not self.path.is_file():
-            if not fp32_path.is_file():
+        if not cache_hit(self.path):
+            if not cache_hit(fp32_path):
                 export_onnx(encoder, fp32_path)
             if runtime == "onnx-int8":
                 quantize_onnx(fp32_path, self.path, reduce_range)

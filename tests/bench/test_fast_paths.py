@@ -193,8 +193,12 @@ def test_compiled_stages_match_eager_at_batch_1_and_above_and_load_from_their_ca
 @needs_onnx
 def test_compile_with_the_onnx_encoder_compiles_the_sampling_step_only(shipped, compile_cache, tmp_path):
     onnx = PALMPolicy(shipped.model, shipped.text_encoder, encoder_runtime="onnx", encoder_cache=tmp_path)
-    onnx.compile_stages(compile_cache)  # the step's package is the one the test above compiled
-    assert onnx.compiled_encode is None and onnx.model.sampling_dit.from_cache
+    before = {p.name for p in compile_cache.iterdir()}  # run after the test above: its step's package
+    onnx.compile_stages(compile_cache)
+    assert onnx.compiled_encode is None
+    step = onnx.model.sampling_dit.path.name
+    assert onnx.model.sampling_dit.from_cache == (step in before)
+    assert {p.name for p in compile_cache.iterdir()} - before <= {step}  # no encoder package
     diff = np.abs(episode(onnx) - episode(shipped))
     assert diff.max() < 1e-4, diff.max()
 

@@ -1,0 +1,69 @@
+"""palm.artifact_cache's bound: real files in a temp folder, ages set through their mtimes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from palm.artifact_cache import cache_hit, max_cache_bytes, private_dir, prune, publish, temporary_path
+
+
+def _file(folder, name, size, age_s=0.0):
+    path = folder / name
+    path.write_bytes(b"x" * size)
+    t = path.stat().st_mtime - age_s
+    os.utime(path, (t, t))
+    return path
+
+
+def test_prune_removes_the_least_recently_used_until_the_folder_fits(tmp_path):
+    old, mid, new = (_file(tmp_path, f"{n}.pt2", 100, age) for n, age in (("old", 300), ("mid", 200), ("new", 100)))
+    other = _file(tmp_path, "notes.txt", 10_000, 400)  # not this kind: never counted or removed
+    assert prune(tmp_path, ".pt2", keep=new, max_bytes=250) == [old]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mid.pt2", "new.pt2", "notes.txt"]
+    assert prune(tmp_path, ".pt2", keep=new, max_bytes=None) == []  # no bound
+    assert prune(tmp_path, ".pt2", keep=mid, max_bytes=0) == [new]  # the one kept stays even alone over the bound
+    assert mid.exists() and other.exists()
+
+
+def test_a_load_marks_its_file_used(tmp_path):
+    a = _file(tmp_path, "a.onnx", 100, 300)
+    b = _file(tmp_path, "b.onnx", 100, 200)
+    assert cache_hit(a) and not cache_hit(tmp_path / "gone.onnx")
+    c = _file(tmp_path, "c.onnx", 100)
+    assert prune(tmp_path, ".onnx", keep=c, max_bytes=250) == [b]  # a was used after b
+
+
+def test_temporaries_of_dead_writers_go_and_a_running_writers_stay(tmp_path):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    orphan = _file(tmp_path, f"sampling-k.tmp{int(dead.stdout)}.pt2", 100)
+    writing = temporary_path(tmp_path / "encode-k.pt2")  # this process's own
+    writing.write_bytes(b"x" * 100)
+    assert prune(tmp_path, ".pt2", keep=tmp_path / "none.pt2", max_bytes=None) == [orphan]
+    assert writing.exists()
+
+
+def test_publish_bounds_the_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("PALM_CACHE_MAX_GB", "0.00000025")  # 250 bytes
+    old = _file(tmp_path, "old.pt2", 200, 100)
+    tmp = temporary_path(tmp_path / "new.pt2")
+    tmp.write_bytes(b"y" * 100)
+    path = publish(tmp, tmp_path / "new.pt2", "test", 0.0)
+    assert path.read_bytes() == b"y" * 100 and not old.exists() and not tmp.exists()
+
+
+@pytest.mark.parametrize("raw", ["lots", "-1", "nan", "inf"])
+def test_a_bad_bound_names_the_variable(tmp_path, monkeypatch, raw):
+    monkeypatch.setenv("PALM_CACHE_MAX_GB", raw)
+    with pytest.raises(ValueError, match="PALM_CACHE_MAX_GB: expected a size in GB, 0 or more"):
+        private_dir(tmp_path / "cache", "compile_cache")  # before any work the bound would apply to
+
+
+def test_the_bound_defaults_to_4_gb_and_0_means_none(monkeypatch):
+    monkeypatch.delenv("PALM_CACHE_MAX_GB", raising=False)
+    assert max_cache_bytes() == 4_000_000_000
+    monkeypatch.setenv("PALM_CACHE_MAX_GB", "0")
+    assert max_cache_bytes() is None
