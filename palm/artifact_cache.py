@@ -5,6 +5,10 @@ A cached file is loaded and run (an ONNX graph; a compiled shared library), so t
 this user's alone: `private_dir` creates it 0700 and refuses one that another user owns or can
 write to.
 
+`load_or_build` loads an artifact, or builds it first under the folder's lock, so replicas that
+start together on one machine build it once (the others wait, then load it); a cached file that
+cannot be loaded (truncated, or from another build of torch) is removed and built again.
+
 Each folder is bounded: when a new artifact is published, the least recently used ones of its kind
 (the same suffix; a load marks its file used, `cache_hit`) are removed until the folder holds at
 most `PALM_CACHE_MAX_GB` (environment, default 4; 0: no bound), never the new one; so are the
@@ -13,6 +17,7 @@ temporaries of writers that no longer run (a compile killed half way).
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import logging
 import os
@@ -20,14 +25,21 @@ import re
 import stat
 import tempfile
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 
+from palm_client.errors import clipped
+
+T = TypeVar("T")
 log = logging.getLogger("palm.artifact_cache")
 
 MAX_GB_ENV = "PALM_CACHE_MAX_GB"
 DEFAULT_MAX_GB = 4.0
+LOCK_FILE = ".build.lock"
 _TEMPORARY = re.compile(r"\.tmp(\d+)\.[^.]+$")  # temporary_path's names: <stem>.tmp<pid><suffix>
 
 
@@ -127,3 +139,40 @@ def _running(pid: int) -> bool:
     except PermissionError:  # another user's process
         pass
     return True
+
+
+def load_or_build(path: Path, build: Callable[[], None], load: Callable[[Path], T]) -> tuple[T, bool]:
+    """(`load(path)`, whether it came from the cache): the cached file, else `build()` (which publishes
+    `path`) first, under the folder's lock; a cached file that `load` refuses is removed and built again."""
+    if cache_hit(path):
+        try:
+            return load(path), True
+        except Exception as exc:  # noqa: BLE001 - any unreadable file is rebuilt
+            log_unreadable(path, exc)
+            path.unlink(missing_ok=True)
+    with build_lock(path.parent):
+        from_cache = cache_hit(path)  # built by another process while this one waited
+        if not from_cache:
+            build()
+    return load(path), from_cache
+
+
+@contextmanager
+def build_lock(directory: Path) -> Iterator[None]:
+    """Held while an artifact is built in `directory` (an advisory lock on its LOCK_FILE): a second
+    process waits, and says so in the log."""
+    fd = os.open(directory / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("event=cache_wait folder=%s reason=another process is building an artifact there", directory)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def log_unreadable(path: Path, exc: BaseException) -> None:
+    """Say that a cached `path` could not be read (and so is built again)."""
+    log.warning("event=cache_unreadable file=%s error=%s", path, clipped(f"{type(exc).__name__}: {exc}", 300))

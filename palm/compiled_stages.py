@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 
-from palm.artifact_cache import cache_hit, default_cache_dir, hash_weights, private_dir, publish, temporary_path
+from palm.artifact_cache import default_cache_dir, hash_weights, load_or_build, private_dir, publish, temporary_path
 from palm.hardware import cpu_flags
 
 log = logging.getLogger("palm.compiled_stages")
@@ -140,7 +140,7 @@ def export_stage(module: torch.nn.Module, example: tuple) -> torch.export.Export
 class CompiledStage:
     """A loaded package: called with the example's arguments, any batch size, any strides."""
 
-    def __init__(self, path: Path, from_cache: bool):
+    def __init__(self, path: Path, from_cache: bool = False):
         self.path = path
         self.from_cache = from_cache  # False: compiled by this process
         self._run = torch._inductor.aoti_load_package(str(path))
@@ -170,14 +170,21 @@ def compiled_stage(
         raise ValueError(f"stage: expected one of {list(STAGES)}, got {str(stage)[:40]!r}")
     directory = private_dir(Path(cache_dir) if cache_dir else default_cache_dir("compile"), "compile_cache")
     path = directory / f"{stage}-{stage_key(stage, module, example, dtype, device)}.pt2"
-    if cache_hit(path):
+
+    def build() -> None:
+        t0 = time.perf_counter()
+        tmp = temporary_path(path)
+        try:
+            program = export_stage(module.eval(), example)
+            torch._inductor.aoti_compile_and_package(
+                program, package_path=str(tmp), inductor_configs=inductor_settings(stage, device)
+            )
+            publish(tmp, path, f"compiled_stage stage={stage} dtype={dtype} device={device.type}", t0)
+        finally:
+            tmp.unlink(missing_ok=True)  # a compile that failed leaves nothing behind
+
+    loaded, from_cache = load_or_build(path, build, CompiledStage)
+    loaded.from_cache = from_cache
+    if from_cache:
         log.info("event=compiled_stage_cached stage=%s file=%s", stage, path)
-        return CompiledStage(path, from_cache=True)
-    t0 = time.perf_counter()
-    program = export_stage(module.eval(), example)
-    tmp = temporary_path(path)
-    torch._inductor.aoti_compile_and_package(
-        program, package_path=str(tmp), inductor_configs=inductor_settings(stage, device)
-    )
-    publish(tmp, path, f"compiled_stage stage={stage} dtype={dtype} device={device.type}", t0)
-    return CompiledStage(path, from_cache=False)
+    return loaded

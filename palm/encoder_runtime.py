@@ -33,7 +33,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from palm.artifact_cache import cache_hit, default_cache_dir, hash_weights, private_dir, publish, temporary_path
+from palm.artifact_cache import (
+    cache_hit,
+    default_cache_dir,
+    hash_weights,
+    load_or_build,
+    log_unreadable,
+    private_dir,
+    publish,
+    temporary_path,
+)
 from palm.hardware import native_int8_dot
 from palm.model.cnn_encoder import make_image_encoder
 from palm.model.vision import ViTEncoder
@@ -157,17 +166,29 @@ class OnnxEncoder:
         reduce_range = not native_int8_dot()
         suffix = "-int8r7.onnx" if reduce_range else "-int8.onnx"  # 7-bit weights where the CPU lacks VNNI
         self.path = fp32_path.with_name(fp32_path.stem + suffix) if runtime == "onnx-int8" else fp32_path
-        if not cache_hit(self.path):
-            if not cache_hit(fp32_path):
-                export_onnx(encoder, fp32_path)
-            if runtime == "onnx-int8":
-                quantize_onnx(fp32_path, self.path, reduce_range)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3  # errors only
-        self.session = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+
+        def build() -> None:  # under the cache folder's lock
+            if runtime == "onnx":
+                export_onnx(encoder, self.path)
+                return
+            if not cache_hit(fp32_path):  # onnx-int8 quantizes the fp32 export, itself cached
+                export_onnx(encoder, fp32_path)
+            try:
+                quantize_onnx(fp32_path, self.path, reduce_range)
+            except Exception as exc:  # noqa: BLE001 - an unreadable fp32 export: exported again, once
+                log_unreadable(fp32_path, exc)
+                export_onnx(encoder, fp32_path)
+                quantize_onnx(fp32_path, self.path, reduce_range)
+
+        def load(path: Path):
+            return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+        self.session, self.from_cache = load_or_build(self.path, build, load)
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 (b, C, H, W, 3) -> frozen ViT tokens (b, C, 1 + P, Dv), as `PALM.vision_features`."""

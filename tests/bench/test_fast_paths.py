@@ -21,8 +21,9 @@ import numpy as np
 import pytest
 import torch
 
+from palm.artifact_cache import LOCK_FILE
 from palm.checkpoint import default_checkpoint_dir
-from palm.compiled_stages import DenoiseStep, encoder_stage_pays, stage_key
+from palm.compiled_stages import DenoiseStep, _Stage, compiled_stage, encoder_stage_pays, stage_key
 from palm.encoder_runtime import missing_onnx_packages
 from palm.hardware import native_int8_dot
 from palm.model.quant import Int8WeightOnlyLinear, quantize_model
@@ -98,6 +99,13 @@ def test_onnx_int8_encoder_stays_within_its_budget(frozen_vit, tmp_path):
     int8_suffix = "-int8.onnx" if native_int8_dot() else "-int8r7.onnx"
     assert sorted(f.name.endswith(int8_suffix) for f in tmp_path.glob("vit-*.onnx")) == [False, True]
     assert fast.onnx_encoder.path.name.endswith(int8_suffix)
+    # both cached files cut short (a disk that filled up, a copy that stopped): exported and quantized again
+    for f in tmp_path.glob("vit-*.onnx"):
+        f.write_bytes(f.read_bytes()[:1000])
+    again = PALMPolicy(frozen_vit.model, frozen_vit.text_encoder, encoder_runtime="onnx-int8", encoder_cache=tmp_path)
+    assert not again.onnx_encoder.from_cache
+    with torch.inference_mode():
+        assert torch.equal(again.vision_features(images), int8)
 
 
 def test_onnx_encoder_refused_when_its_packages_are_missing(shipped, monkeypatch):
@@ -163,7 +171,8 @@ def test_compiled_stages_match_eager_at_batch_1_and_above_and_load_from_their_ca
     assert shipped.model.sampling_dit is None  # the shared model's own sampling stays eager
     stages = [fast.model.sampling_dit, fast.compiled_encode]
     assert [s.from_cache for s in stages] == [False, False]
-    assert sorted(p.name for p in compile_cache.iterdir()) == sorted(s.path.name for s in stages)  # no temp file
+    names = sorted(p.name for p in compile_cache.iterdir())
+    assert names == sorted([LOCK_FILE] + [s.path.name for s in stages])  # no temp file
     diff = np.abs(episode(fast) - episode(shipped))
     assert 0 < diff.max() < 1e-4, diff.max()  # above 0: the compiled kernels ran (fused ops round differently)
     rng = np.random.default_rng(3)
@@ -289,3 +298,29 @@ def test_palm_bench_variants_are_checked_before_any_work(capsys):
         main(["--modes", "inproc", "--inproc-variants", "fp32,int4-onnx"])
     assert stop.value.code == 2
     assert "DTYPE[-uncached][-compiled][-onnx|-onnx-int8]" in capsys.readouterr().err
+
+
+class _TinyStage(_Stage):
+    """A stage small enough to compile in seconds, for the cache's behaviour."""
+
+    def __init__(self):
+        super().__init__("fp32", torch.device("cpu"))
+        self.fc = torch.nn.Linear(8, 8)
+
+    def forward(self, images: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.fc(cond).relu() + images.float().mean()
+
+
+def test_a_compiled_package_that_cannot_be_loaded_is_compiled_again(tmp_path):
+    torch.manual_seed(0)
+    stage, cpu = _TinyStage(), torch.device("cpu")
+    example = (torch.zeros(2, 3, dtype=torch.uint8), torch.randn(2, 8))
+    with torch.no_grad():
+        first = compiled_stage("encode", stage, example, "fp32", cpu, tmp_path)
+        first.path.write_bytes(first.path.read_bytes()[:2000])  # cut short
+        again = compiled_stage("encode", stage, example, "fp32", cpu, tmp_path)
+        assert again.path == first.path and not again.from_cache
+        images, cond = torch.full((3, 3), 6, dtype=torch.uint8), torch.randn(3, 8)
+        assert torch.allclose(again(images, cond), stage(images, cond), atol=1e-6)
+        assert compiled_stage("encode", stage, example, "fp32", cpu, tmp_path).from_cache
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([LOCK_FILE, first.path.name])  # no temp file

@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
-from palm.artifact_cache import cache_hit, max_cache_bytes, private_dir, prune, publish, temporary_path
+from palm.artifact_cache import (
+    cache_hit,
+    load_or_build,
+    max_cache_bytes,
+    private_dir,
+    prune,
+    publish,
+    temporary_path,
+)
 
 
 def _file(folder, name, size, age_s=0.0):
@@ -67,3 +78,52 @@ def test_the_bound_defaults_to_4_gb_and_0_means_none(monkeypatch):
     assert max_cache_bytes() == 4_000_000_000
     monkeypatch.setenv("PALM_CACHE_MAX_GB", "0")
     assert max_cache_bytes() is None
+
+
+def _builder(path, log, delay_s=0.0):
+    def build():
+        log.append("build")
+        time.sleep(delay_s)
+        tmp = temporary_path(path)
+        tmp.write_text("artifact")
+        publish(tmp, path, "test", 0.0)
+
+    return build
+
+
+def _load(path):
+    text = path.read_text()
+    if text != "artifact":
+        raise ValueError(f"unreadable: {text!r}")
+    return text
+
+
+def test_load_or_build_builds_once_then_loads(tmp_path):
+    path, log = tmp_path / "a.pt2", []
+    assert load_or_build(path, _builder(path, log), _load) == ("artifact", False)
+    assert load_or_build(path, _builder(path, log), _load) == ("artifact", True)
+    assert log == ["build"]
+
+
+def test_an_unreadable_cached_file_is_removed_and_built_again(tmp_path, caplog):
+    path, log = tmp_path / "a.pt2", []
+    path.write_text("trunc")  # a file cut short
+    with caplog.at_level(logging.WARNING, logger="palm.artifact_cache"):
+        assert load_or_build(path, _builder(path, log), _load) == ("artifact", False)
+    assert log == ["build"] and "event=cache_unreadable" in caplog.text and "unreadable: 'trunc'" in caplog.text
+
+
+def test_starts_sharing_a_folder_build_once_and_the_others_wait_and_load(tmp_path, caplog):
+    path, log, results = tmp_path / "a.pt2", [], []
+    with caplog.at_level(logging.INFO, logger="palm.artifact_cache"):
+        threads = [
+            threading.Thread(target=lambda: results.append(load_or_build(path, _builder(path, log, 0.5), _load)))
+            for _ in range(3)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=30)
+    assert log == ["build"]  # each thread's own lock file handle: flock excludes them as it would processes
+    assert sorted(results) == [("artifact", False), ("artifact", True), ("artifact", True)]
+    assert "event=cache_wait" in caplog.text
