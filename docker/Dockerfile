@@ -4,12 +4,15 @@
 FROM python:3.11-slim
 
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# 1: g++ too (about 200 MB), which palm-serve --compile needs at its first start to build the compiled stages
+ARG WITH_COMPILER=0
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MUJOCO_GL=egl PYOPENGL_PLATFORM=egl HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 
 # OpenCV and MuJoCo's offscreen renderer need these shared libraries
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libgl1 libegl1 libglib2.0-0 \
+    && if [ "${WITH_COMPILER}" = 1 ]; then apt-get install -y --no-install-recommends g++; fi \
     && rm -rf /var/lib/apt/lists/*
 
 # torch first, from the CPU wheel index, so the project's install finds it satisfied

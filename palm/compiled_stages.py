@@ -137,6 +137,22 @@ def export_stage(module: torch.nn.Module, example: tuple) -> torch.export.Export
     return torch.export.export(module, example, dynamic_shapes=shapes)
 
 
+def require_cpp_compiler() -> None:
+    """Refuse to compile, naming the option, where inductor finds no C++ compiler (g++ on PATH, or $CXX):
+    the packages are C++ built at the first start (later starts only load them)."""
+    from torch._inductor.cpp_builder import get_cpp_compiler
+    from torch._inductor.exc import InvalidCxxCompiler
+
+    try:
+        get_cpp_compiler()
+    except InvalidCxxCompiler:
+        raise ValueError(
+            "compile: needs a C++ compiler to build the compiled stages and found none (g++ on PATH, or $CXX): "
+            "install one (Debian/Ubuntu: apt-get install g++; the Docker images: --build-arg WITH_COMPILER=1) "
+            "or serve without --compile"
+        ) from None
+
+
 class CompiledStage:
     """A loaded package: called with the example's arguments, any batch size, any strides."""
 
@@ -172,6 +188,7 @@ def compiled_stage(
     path = directory / f"{stage}-{stage_key(stage, module, example, dtype, device)}.pt2"
 
     def build() -> None:
+        require_cpp_compiler()
         t0 = time.perf_counter()
         tmp = temporary_path(path)
         try:

@@ -324,3 +324,18 @@ def test_a_compiled_package_that_cannot_be_loaded_is_compiled_again(tmp_path):
         assert torch.allclose(again(images, cond), stage(images, cond), atol=1e-6)
         assert compiled_stage("encode", stage, example, "fp32", cpu, tmp_path).from_cache
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([LOCK_FILE, first.path.name])  # no temp file
+
+
+def test_compile_without_a_cpp_compiler_is_refused_naming_the_option(tmp_path, monkeypatch):
+    from torch._inductor.cpp_builder import cpp_compiler_search
+
+    monkeypatch.setenv("PATH", str(tmp_path))  # no g++ there
+    monkeypatch.delenv("TORCH_INDUCTOR_INSTALL_GXX", raising=False)
+    cpp_compiler_search.cache_clear()
+    try:
+        example = (torch.zeros(2, 3, dtype=torch.uint8), torch.randn(2, 8))
+        with pytest.raises(ValueError, match=r"^compile: needs a C\+\+ compiler .* or serve without --compile$"):
+            compiled_stage("encode", _TinyStage(), example, "fp32", torch.device("cpu"), tmp_path / "cache")
+    finally:
+        cpp_compiler_search.cache_clear()  # the next compile searches the real PATH again
+    assert not any(p.suffix == ".pt2" for p in (tmp_path / "cache").iterdir())
