@@ -1,6 +1,10 @@
 """Private on-disk caches of artifacts built from a model at start-up (the ONNX encoder, the compiled
 DiT step): a per-user folder, files named by a hash of what they depend on, written atomically.
 
+The default folder is `$XDG_CACHE_HOME/palm/<kind>` (else `~/.cache/palm/<kind>`), which outlives a
+reboot (many systems mount /tmp in memory: the cache there was gone after each one); where the home
+folder cannot be written (a read-only container), the temp dir's `palm-<kind>-cache-<uid>`.
+
 A cached file is loaded and run (an ONNX graph; a compiled shared library), so the folder must be
 this user's alone: `private_dir` creates it 0700 and refuses one that another user owns or can
 write to.
@@ -44,8 +48,26 @@ _TEMPORARY = re.compile(r"\.tmp(\d+)\.[^.]+$")  # temporary_path's names: <stem>
 
 
 def default_cache_dir(kind: str) -> Path:
-    """The default folder of one kind of artifact ("encoder", "compile"): private, in the temp dir."""
+    """The default folder of one kind of artifact ("encoder", "compile"): in the user's cache folder, else
+    (not writable) in the temp dir (module docstring)."""
+    base = Path(os.environ.get("XDG_CACHE_HOME", ""))
+    if not base.is_absolute():  # unset, or relative: ignored, as the XDG spec says
+        try:
+            base = Path.home() / ".cache"
+        except RuntimeError:  # no home folder known
+            base = None
+    if base is not None and base.is_absolute() and _writable(base):
+        return base / "palm" / kind
     return Path(tempfile.gettempdir()) / f"palm-{kind}-cache-{os.getuid()}"
+
+
+def _writable(path: Path) -> bool:
+    """Whether `path`, or the nearest folder above it that exists, lets this user create files."""
+    while not path.exists():
+        if path.parent == path:
+            return False
+        path = path.parent
+    return path.is_dir() and os.access(path, os.W_OK | os.X_OK)
 
 
 def private_dir(path: Path, field: str) -> Path:

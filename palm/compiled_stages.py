@@ -178,10 +178,10 @@ def _contiguous(x):
 def compiled_stage(
     stage: str, module: _Stage, example: tuple, dtype: str, device: torch.device, cache_dir: str | Path | None = None
 ) -> CompiledStage:
-    """`module` (one of STAGES) compiled for `dtype` on `device`: loaded from `cache_dir` (default: a
-    private folder in the temp dir) when it holds this key's package, else compiled there first.
-    `example`: the arguments as the step passes them (their dtypes and every size but the batch are
-    fixed in the package). Call it under the grad mode the step runs in."""
+    """`module` (one of STAGES) compiled for `dtype` on `device`: loaded from `cache_dir` (default: the user's
+    ~/.cache/palm/compile, `palm.artifact_cache.default_cache_dir`) when it holds this key's package, else
+    compiled there first. `example`: the arguments as the step passes them (their dtypes and every size but
+    the batch are fixed in the package). Call it under the grad mode the step runs in."""
     if stage not in STAGES:
         raise ValueError(f"stage: expected one of {list(STAGES)}, got {str(stage)[:40]!r}")
     directory = private_dir(Path(cache_dir) if cache_dir else default_cache_dir("compile"), "compile_cache")

@@ -32,14 +32,14 @@ class ServerConfig(BaseModel):
                                                        "same with int8 matmul weights, activations quantized per "
                                                        "call); the onnx ones need palm-serving[onnx]")
     encoder_cache: str | None = Field(None, description="folder for the exported encoder of encoder_runtime onnx / onnx-int8; "
-                                      "unset: a private folder in the temp dir; at most PALM_CACHE_MAX_GB (default 4), "
+                                      "unset: ~/.cache/palm/encoder (README); at most PALM_CACHE_MAX_GB (default 4), "
                                       "the least recently used removed first")
     compile: bool = Field(False, description="run the DiT's denoising step and a keypoint CNN's frame encoder "
                           "compiled ahead of time (AOTInductor; fp32 and bf16): the tiny Act about 2x faster; the first start "
                           "compiles (a minute or two), later ones load the packages from compile_cache; README "
                           "\"Compiled stages\"")
     compile_cache: str | None = Field(None, description="folder for the compiled stages of compile; "
-                                      "unset: a private folder in the temp dir; at most PALM_CACHE_MAX_GB (default 4), "
+                                      "unset: ~/.cache/palm/compile (README); at most PALM_CACHE_MAX_GB (default 4), "
                                       "the least recently used removed first")
     vision_weights: str | None = Field(None, description="the official MAE file on this machine, for a checkpoint "
                                        "that records one (a checkpoint's own files must lie inside it)")

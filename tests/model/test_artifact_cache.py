@@ -1,4 +1,5 @@
-"""palm.artifact_cache's bound: real files in a temp folder, ages set through their mtimes."""
+"""palm.artifact_cache: its folder, bound, lock and rebuilds, on real files in a temp folder (ages set through
+their mtimes)."""
 
 from __future__ import annotations
 
@@ -6,13 +7,16 @@ import logging
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
 from palm.artifact_cache import (
     cache_hit,
+    default_cache_dir,
     load_or_build,
     max_cache_bytes,
     private_dir,
@@ -127,3 +131,16 @@ def test_starts_sharing_a_folder_build_once_and_the_others_wait_and_load(tmp_pat
     assert log == ["build"]  # each thread's own lock file handle: flock excludes them as it would processes
     assert sorted(results) == [("artifact", False), ("artifact", True), ("artifact", True)]
     assert "event=cache_wait" in caplog.text
+
+
+def test_the_default_folder_is_the_users_cache_and_the_temp_dir_without_one(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))  # not there yet: created on first use
+    assert default_cache_dir("compile") == tmp_path / "xdg" / "palm" / "compile"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/cache")  # not absolute: ignored, as the XDG spec says
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_cache_dir("encoder") == tmp_path / "home" / ".cache" / "palm" / "encoder"
+    blocked = tmp_path / "not-a-folder"
+    blocked.write_text("")
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(blocked))  # nothing can be created under it
+    assert default_cache_dir("compile") == Path(tempfile.gettempdir()) / f"palm-compile-cache-{os.getuid()}"
