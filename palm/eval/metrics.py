@@ -76,6 +76,7 @@ class EpisodeLog:
     events: list[dict[str, Any]] = field(default_factory=list)  # perturbations
     wall_s: float = 0.0
     target_xy: np.ndarray | None = None  # (T, 2) xy of the simulator's current subtask's fruit at t
+    pred_stage: np.ndarray | None = None  # (T,) int: the model's stage (its active subtask) at t; -1 without one
 
     @property
     def num_steps(self) -> int:
@@ -286,6 +287,29 @@ def true_progress(log: EpisodeLog) -> np.ndarray:
     _, prog = stage_progress(ends[-1] + 1, ends, anchors)
     out[: ends[-1] + 1] = prog
     return out
+
+
+def stage_agreement(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
+    """How often the model's stage head names the simulator's current subtask, over the steps that have a
+    model stage: the fraction that agree, that lie behind (an earlier subtask) or ahead, and the agreement
+    within each subtask (by the simulator's index)."""
+    pred, true = [], []
+    for lg in logs:
+        if lg.pred_stage is not None:
+            ok = np.asarray(lg.pred_stage) >= 0
+            pred.append(np.asarray(lg.pred_stage)[ok])
+            true.append(np.asarray(lg.subtask)[ok])
+    pred, true = (np.concatenate(pred), np.concatenate(true)) if pred else (np.zeros(0, int), np.zeros(0, int))
+    if not pred.size:
+        return {"steps": 0}
+    by_subtask = [float((pred[true == k] == k).mean()) for k in range(int(true.max()) + 1) if (true == k).any()]
+    return {
+        "steps": int(pred.size),
+        "agree": float((pred == true).mean()),
+        "behind": float((pred < true).mean()),
+        "ahead": float((pred > true).mean()),
+        "by_subtask": by_subtask,
+    }
 
 
 def progress_error(logs: Sequence[EpisodeLog]) -> dict[str, float | None]:

@@ -19,6 +19,7 @@ from palm.eval.metrics import (
     grasp_attempts,
     grasp_summary,
     progress_error,
+    stage_agreement,
     true_progress,
 )
 from palm.sim.record import subtask_axis
@@ -34,6 +35,7 @@ def summarize(logs_by_condition: Mapping[str, Sequence[EpisodeLog]], meta: Mappi
             **chain_table([lg.completed for lg in logs], K),
             "failure_rates": failure_rates(logs),
             "progress": progress_error(logs),
+            "stage": stage_agreement(logs),
             "grasps": grasp_summary(logs),
             "steps_per_s": float(sum(lg.num_steps for lg in logs) / max(sum(lg.wall_s for lg in logs), 1e-9)),
             "episodes_detail": [
@@ -84,6 +86,15 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | "
             f"{'-' if mae is None else f'{mae:.3f}'} |"
         )
+    stage_lines = [
+        f"- {cond}: agrees on {100 * st['agree']:.0f}% of {st['steps']} steps (behind {100 * st['behind']:.0f}%, "
+        f"ahead {100 * st['ahead']:.0f}%); per subtask " + ", ".join(f"{100 * a:.0f}%" for a in st["by_subtask"])
+        for cond, c in conds.items()
+        if (st := c.get("stage") or {}).get("steps")
+    ]
+    if stage_lines:
+        lines += ["", "The model's stage head against the simulator's current subtask, per control step:", ""]
+        lines += stage_lines
     grasp_table = any(c.get("grasps", {}).get("closes") for c in conds.values())
     if grasp_table:
         lines += [

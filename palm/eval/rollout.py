@@ -115,7 +115,7 @@ def run_episode(
     else:
         episode, executor = _open_episode(client, variant, seed, opts, 0)
     opened = 0  # the subtask the server episode was opened for, under the simulator's switch
-    tcp, grip, held, sub, pred, srv, target = [], [], [], [], [], [], []
+    tcp, grip, held, sub, pred, srv, target, stages = [], [], [], [], [], [], [], []
     events: list[dict[str, Any]] = []
     server_done: int | None = None
     try:
@@ -133,17 +133,20 @@ def run_episode(
             held.append(_held_fruit(env))
             sub.append(env.subtask_index)
             progress = subtask_pred = None
+            stage = -1
             if executor is None:
                 action = expert.act()
             else:
                 action = executor.step(obs["images"], obs["state"])
                 r = executor.last
+                stage = int(r.stage)
                 progress, subtask_pred = executor.progress, opened + int(r.subtask_index)
                 last_subtask = opened == len(variant.subtasks) - 1
                 if r.episode_done and server_done is None and (opts.switch == "server" or last_subtask):
                     server_done = t
             pred.append(np.nan if progress is None else progress)
             srv.append(-1 if subtask_pred is None else subtask_pred)
+            stages.append(stage)
             if recorder is not None:
                 recorder.add(
                     obs.get("images"),
@@ -188,4 +191,5 @@ def run_episode(
         events=events,
         wall_s=time.perf_counter() - t0,
         target_xy=np.array(target, dtype=np.float32).reshape(-1, 2),
+        pred_stage=np.array(stages, dtype=np.int64),
     )

@@ -62,6 +62,9 @@ def test_two_episodes_against_a_live_server(live_server, tmp_path):
     assert res["policy_name"].startswith("palm") or "tiny" in res["policy_name"]
     assert all(1 <= e["steps"] <= 15 for e in c["episodes_detail"])
     assert (out / "progress_none_seed0.png").is_file() and (out / "progress_none_seed1.png").is_file()
+    # every step after an answer has the model's stage (random weights: any of its max_stages)
+    assert c["stage"]["steps"] == sum(e["steps"] for e in c["episodes_detail"])
+    assert "The model's stage head against the simulator's current subtask" in (out / "results.md").read_text()
 
 
 def test_no_progress_ablation_against_a_live_server(live_server, tmp_path):

@@ -168,3 +168,13 @@ def test_grasp_attempts_measure_each_close_in_a_pick():
     s = M.grasp_summary([log, make_log(T=T)])
     assert s["closes"] == 2 and s["per_episode"] == 1.0 and s["median_cm"] == 3.0 and s["near"] == 0.5 and s["held"] == 0.5
     assert M.grasp_summary([make_log()])["median_cm"] is None
+
+
+def test_stage_agreement_counts_agree_behind_and_ahead_per_step():
+    log = make_log(T=8, subtask=[0, 0, 0, 0, 1, 1, 1, 1])
+    log.pred_stage = np.array([-1, 0, 0, 1, 0, 1, 1, 2])  # step 0: before the first answer (no stage)
+    st = M.stage_agreement([log, make_log(T=3)])  # the second log has no model (expert): not counted
+    assert st["steps"] == 7
+    assert st["agree"] == pytest.approx(4 / 7) and st["behind"] == pytest.approx(1 / 7) and st["ahead"] == pytest.approx(2 / 7)
+    assert st["by_subtask"] == pytest.approx([2 / 3, 2 / 4])
+    assert M.stage_agreement([make_log(T=3)]) == {"steps": 0}
