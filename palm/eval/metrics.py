@@ -49,6 +49,7 @@ JITTER_SPAN = 0.03
 STILL_MOVE = 0.002
 STILL_STEPS = 30
 AHEAD_STEPS = 10
+SETTLED_STEPS = 10  # a step this far from every switch of the simulator's subtask is "settled" (stage_agreement)
 
 
 @dataclass
@@ -291,25 +292,36 @@ def true_progress(log: EpisodeLog) -> np.ndarray:
 
 def stage_agreement(logs: Sequence[EpisodeLog]) -> dict[str, Any]:
     """How often the model's stage head names the simulator's current subtask, over the steps that have a
-    model stage: the fraction that agree, that lie behind (an earlier subtask) or ahead, and the agreement
-    within each subtask (by the simulator's index)."""
-    pred, true = [], []
+    model stage: the fraction that agree, that lie behind (an earlier subtask) or ahead, the agreement
+    within each subtask (by the simulator's index), and the same three on the settled steps, those at least
+    SETTLED_STEPS from every switch of the simulator's subtask (off a boundary, where the stage labels of
+    training and the simulator's detectors may place a switch some steps apart)."""
+    pred, true, settled = [], [], []
     for lg in logs:
-        if lg.pred_stage is not None:
-            ok = np.asarray(lg.pred_stage) >= 0
-            pred.append(np.asarray(lg.pred_stage)[ok])
-            true.append(np.asarray(lg.subtask)[ok])
-    pred, true = (np.concatenate(pred), np.concatenate(true)) if pred else (np.zeros(0, int), np.zeros(0, int))
-    if not pred.size:
+        if lg.pred_stage is None:
+            continue
+        sub = np.asarray(lg.subtask)
+        switches = np.flatnonzero(np.diff(sub)) + 1  # steps whose subtask differs from the one before
+        far = np.ones(len(sub), bool)
+        if switches.size:  # (T, switches) distances -> (T,)
+            far = np.abs(np.arange(len(sub))[:, None] - switches[None, :]).min(1) >= SETTLED_STEPS
+        ok = np.asarray(lg.pred_stage) >= 0
+        pred.append(np.asarray(lg.pred_stage)[ok])
+        true.append(sub[ok])
+        settled.append(far[ok])
+    if not pred or not sum(p.size for p in pred):
         return {"steps": 0}
+    pred, true, settled = np.concatenate(pred), np.concatenate(true), np.concatenate(settled)
+
+    def shares(mask: np.ndarray) -> dict[str, float]:
+        p, q = pred[mask], true[mask]
+        return {"agree": float((p == q).mean()), "behind": float((p < q).mean()), "ahead": float((p > q).mean())}
+
     by_subtask = [float((pred[true == k] == k).mean()) for k in range(int(true.max()) + 1) if (true == k).any()]
-    return {
-        "steps": int(pred.size),
-        "agree": float((pred == true).mean()),
-        "behind": float((pred < true).mean()),
-        "ahead": float((pred > true).mean()),
-        "by_subtask": by_subtask,
-    }
+    out: dict[str, Any] = {"steps": int(pred.size), **shares(np.ones(pred.size, bool)), "by_subtask": by_subtask}
+    if settled.any():
+        out["settled"] = {"steps": int(settled.sum()), **shares(settled)}
+    return out
 
 
 def progress_error(logs: Sequence[EpisodeLog]) -> dict[str, float | None]:

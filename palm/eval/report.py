@@ -13,6 +13,7 @@ from palm.data.format import json_default
 from palm.eval.metrics import (
     GRASP_HOLD_STEPS,
     GRASP_NEAR_CM,
+    SETTLED_STEPS,
     EpisodeLog,
     failure_modes,
     failure_rates,
@@ -86,12 +87,7 @@ def markdown(summary: Mapping[str, Any]) -> str:
             f"{100 * f['premature_stop']:.0f}% | {100 * f['switch_ahead']:.0f}% | "
             f"{'-' if mae is None else f'{mae:.3f}'} |"
         )
-    stage_lines = [
-        f"- {cond}: agrees on {100 * st['agree']:.0f}% of {st['steps']} steps (behind {100 * st['behind']:.0f}%, "
-        f"ahead {100 * st['ahead']:.0f}%); per subtask " + ", ".join(f"{100 * a:.0f}%" for a in st["by_subtask"])
-        for cond, c in conds.items()
-        if (st := c.get("stage") or {}).get("steps")
-    ]
+    stage_lines = [_stage_line(cond, c["stage"]) for cond, c in conds.items() if (c.get("stage") or {}).get("steps")]
     if stage_lines:
         lines += ["", "The model's stage head against the simulator's current subtask, per control step:", ""]
         lines += stage_lines
@@ -139,6 +135,20 @@ def markdown(summary: Mapping[str, Any]) -> str:
         command = [Path(summary["command"][0]).name, *summary["command"][1:]]  # palm-eval, not its install path
         lines += ["", f"Made by `{' '.join(command)}`{wall}."]
     return "\n".join(lines) + "\n"
+
+
+def _stage_line(cond: str, st: Mapping[str, Any]) -> str:
+    line = (
+        f"- {cond}: agrees on {100 * st['agree']:.0f}% of {st['steps']} steps (behind {100 * st['behind']:.0f}%, "
+        f"ahead {100 * st['ahead']:.0f}%); per subtask " + ", ".join(f"{100 * a:.0f}%" for a in st["by_subtask"])
+    )
+    if st.get("settled"):
+        se = st["settled"]
+        line += (
+            f"; on the {se['steps']} steps at least {SETTLED_STEPS} from a switch {100 * se['agree']:.0f}% "
+            f"(behind {100 * se['behind']:.0f}%, ahead {100 * se['ahead']:.0f}%)"
+        )
+    return line
 
 
 def _skipped_perturbations(conds: Mapping[str, Any], shown: int = 8) -> list[str]:

@@ -178,3 +178,9 @@ def test_stage_agreement_counts_agree_behind_and_ahead_per_step():
     assert st["agree"] == pytest.approx(4 / 7) and st["behind"] == pytest.approx(1 / 7) and st["ahead"] == pytest.approx(2 / 7)
     assert st["by_subtask"] == pytest.approx([2 / 3, 2 / 4])
     assert M.stage_agreement([make_log(T=3)]) == {"steps": 0}
+    # settled: at least SETTLED_STEPS from the simulator's switch (here at step 12 of 40)
+    long = make_log(T=40, subtask=[0] * 12 + [1] * 28)
+    long.pred_stage = np.array([0] * 12 + [0] * 5 + [1] * 20 + [0] * 3)  # lags 5 steps, falls back at the end
+    settled = M.stage_agreement([long])["settled"]
+    assert settled["steps"] == 3 + 18  # steps 0-2 and 22-39
+    assert settled["behind"] == pytest.approx(3 / 21) and settled["agree"] == pytest.approx(18 / 21)
