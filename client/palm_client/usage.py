@@ -26,6 +26,7 @@ from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from palm_client import errors
+from palm_client.workers import WorkerStartError
 
 USAGE_EXIT = 2  # the exit status of a usage error (argparse's)
 
@@ -160,6 +161,9 @@ def run_cli(prog: str, main: Callable[[list[str] | None], Any], argv: list[str] 
         return USAGE_EXIT
     except errors.PolicyError as exc:  # the server went away or refused: one line, not a traceback
         print(f"{prog}: policy server: {type(exc).__name__}: {str(exc)[:500]}", file=sys.stderr)
+        return USAGE_EXIT
+    except WorkerStartError as exc:  # its message names the worker's own error
+        print(f"{prog}: {str(exc)[:500]}", file=sys.stderr)
         return USAGE_EXIT
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

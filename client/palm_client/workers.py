@@ -10,7 +10,7 @@ could hang for good, joining its task thread while that waited on the queue of w
 (seen in CI, palm-libero's test_workers_that_cannot_start_end_the_evaluation). Here an error in a job, in
 a worker's initializer, or in the caller's loop (Ctrl-C included) cancels the jobs not started and ends the
 running workers at once, then raises. A worker whose initializer raises keeps the error and fails each of
-its jobs with it (a RuntimeError naming it): an initializer error would otherwise break the pool with a
+its jobs with it (a WorkerStartError naming it): an initializer error would otherwise break the pool with a
 BrokenProcessPool that does not say why (and multiprocessing.Pool respawned such a worker forever).
 """
 
@@ -65,6 +65,10 @@ class WorkerPool:
                 process.terminate()
 
 
+class WorkerStartError(RuntimeError):
+    """A worker's initializer raised (the message names its error): the CLIs print it as one line."""
+
+
 _START_ERROR: str | None = None  # in a worker: why its initializer failed
 
 
@@ -79,5 +83,5 @@ def _start_worker(initializer: Callable[..., None] | None, initargs: tuple) -> N
 
 def _run_job(fn: Callable[[Any], Any], item: Any) -> Any:
     if _START_ERROR is not None:
-        raise RuntimeError(f"a worker process could not start: {_START_ERROR}")
+        raise WorkerStartError(f"a worker process could not start: {_START_ERROR}")
     return fn(item)

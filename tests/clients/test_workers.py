@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from palm_client.usage import run_cli
 from palm_client.workers import WorkerPool
 
 
@@ -28,6 +29,16 @@ def test_a_worker_that_cannot_start_names_why():
     with pytest.raises(RuntimeError, match="worker process could not start: FileNotFoundError.*palm-workers-test"):
         with WorkerPool(2, initializer=os.chdir, initargs=(missing,)) as pool:
             list(pool.map(math.factorial, [1, 2, 3]))
+
+
+def test_a_cli_prints_a_worker_that_cannot_start_as_one_line(capsys):
+    def main(argv):
+        with WorkerPool(2, initializer=os.chdir, initargs=("/nonexistent/palm-workers-cli",)) as pool:
+            list(pool.map(math.factorial, [1, 2]))
+
+    assert run_cli("palm-eval", main, []) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("palm-eval: a worker process could not start: FileNotFoundError") and err.count("\n") == 1
 
 
 def test_an_error_in_the_caller_ends_running_jobs_without_waiting_for_them():
