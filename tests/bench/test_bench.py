@@ -253,6 +253,7 @@ def test_openpi_mode_without_venv_is_skipped_with_a_note(run_bench, monkeypatch)
         "--preset", "tiny", "--modes", "openpi", "--steps", "2", "--warmup", "1", "--threads", "1", "--no-echo"
     )
     assert res["runs"] == [] and any("openpi: skipped" in n for n in res["notes"])
+    assert "server_urls" not in res["meta"]  # no palm-serve started for a mode that cannot run
 
 
 def test_percentiles_are_numpy_percentiles():

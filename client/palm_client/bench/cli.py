@@ -256,6 +256,11 @@ def bench(argv: list[str] | None = None) -> int:
         raise UsageError("--server", f"expected grpc://, zmq:// or ws:// URLs, got {args.server}")
     if args.replicas < 1:
         raise UsageError("--replicas", f"expected 1 or more, got {args.replicas}")
+    openpi_py = find_openpi_python(args.openpi_python) if "openpi" in args.modes else None
+    if "openpi" in args.modes and not openpi_py:  # known before any server starts: none starts for it alone
+        notes.append("openpi: skipped, no openpi venv (run scripts/setup_openpi_env.sh or pass --openpi-python)")
+    result["meta"]["openpi_python"] = openpi_py
+    served_modes = set(args.modes) - ({"openpi"} if not openpi_py else set())
     children = []
     try:
         inproc, flops_by = None, {}
@@ -279,7 +284,7 @@ def bench(argv: list[str] | None = None) -> int:
                     result["meta"]["gpu"] = inproc["gpu"]
             flops_by = {"served": served}
             result["runs"] += inproc["runs"]  # every inproc run first, in its own process
-        if not args.server and set(args.modes) & {"grpc", "zmq", "openpi", "pool", "front", *SPIN_MODES}:
+        if not args.server and served_modes & {"grpc", "zmq", "openpi", "pool", "front", *SPIN_MODES}:
             report.progress(f"starting {args.replicas} palm-serve ({args.preset if not args.ckpt else args.ckpt}, "
                             f"{args.dtype}, {threads} threads)")
             urls.update(start_replicas(args, threads, result, children))
@@ -294,10 +299,6 @@ def bench(argv: list[str] | None = None) -> int:
         sizes = _advertised(urls, inproc, security)
         result["meta"]["cameras"] = sizes
         cams, size = list(sizes), next(iter(sizes.values()))
-        openpi_py = find_openpi_python(args.openpi_python) if "openpi" in args.modes else None
-        if "openpi" in args.modes and not openpi_py:
-            notes.append("openpi: skipped, no openpi venv (run scripts/setup_openpi_env.sh or pass --openpi-python)")
-        result["meta"]["openpi_python"] = openpi_py
         for n in args.concurrency:
             for mode in args.modes:
                 flops = flops_by.get("served", {})
