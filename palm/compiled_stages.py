@@ -156,9 +156,9 @@ def require_cpp_compiler() -> None:
 class CompiledStage:
     """A loaded package: called with the example's arguments, any batch size, any strides."""
 
-    def __init__(self, path: Path, from_cache: bool = False):
+    def __init__(self, path: Path):
         self.path = path
-        self.from_cache = from_cache  # False: compiled by this process
+        self.from_cache = False  # set by compiled_stage: True when an earlier start compiled it
         self._run = torch._inductor.aoti_load_package(str(path))
 
     def __call__(self, *args):

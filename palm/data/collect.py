@@ -19,6 +19,7 @@ import json
 import os
 import sys
 import time
+from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -285,33 +286,28 @@ def collect(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, var
     pool = WorkerPool(workers, initializer=_init_worker, initargs=(job,)) if workers > 1 else None
     if pool is None:
         _init_worker(job)
-    finished = False
     try:
-        todo, next_slot = list(range(episodes)), episodes
-        for _ in range(max_rounds):
-            results = pool.map(_run_slot, todo, ordered=False) if pool is not None else map(_run_slot, todo)
-            again = 0
-            for slot, entry, n, _dt in results:
-                steps += n
-                if entry is None:
-                    failed.append(seed + slot)
-                    again += 1
-                else:
-                    entries.append(entry)
-                    bar.update(1)
-                el = time.perf_counter() - t0
-                bar.set_postfix(steps_s=f"{steps / el:.1f}", failed=len(failed))
-            if not again:
-                break
-            todo, next_slot = list(range(next_slot, next_slot + again)), next_slot + again
-        finished = True
+        with pool or nullcontext():  # the pool's exit: an error or Ctrl-C ends its workers at once
+            todo, next_slot = list(range(episodes)), episodes
+            for _ in range(max_rounds):
+                results = pool.map(_run_slot, todo, ordered=False) if pool is not None else map(_run_slot, todo)
+                again = 0
+                for slot, entry, n, _dt in results:
+                    steps += n
+                    if entry is None:
+                        failed.append(seed + slot)
+                        again += 1
+                    else:
+                        entries.append(entry)
+                        bar.update(1)
+                    el = time.perf_counter() - t0
+                    bar.set_postfix(steps_s=f"{steps / el:.1f}", failed=len(failed))
+                if not again:
+                    break
+                todo, next_slot = list(range(next_slot, next_slot + again)), next_slot + again
     finally:
         bar.close()
-        if pool is not None:
-            if not finished:
-                pool.stop()  # an error or Ctrl-C stops the workers now
-            pool.close()
-        elif _ENV is not None:
+        if pool is None and _ENV is not None:
             _ENV.close()
     elapsed = time.perf_counter() - t0
     size_mb = sum(p.stat().st_size for p in (out / "episodes").glob("*.h5")) / 2**20

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 from palm.eval.report import markdown, write_report
@@ -270,24 +271,19 @@ def evaluate(args: argparse.Namespace) -> dict:
         pool = WorkerPool(args.workers, initializer=_init_worker, initargs=(job,)) if args.workers > 1 else None
         if pool is None:
             _init_worker(job)
-        finished = False
         try:
-            results = pool.map(_run_task, tasks) if pool is not None else map(_run_task, tasks)
-            for lg in results:
-                logs[lg.condition].append(lg)
-                if not args.quiet:
-                    print(
-                        f"[{lg.condition}] seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
-                        f"{lg.num_steps} steps, {lg.num_steps / max(lg.wall_s, 1e-9):.1f} steps/s",
-                        flush=True,
-                    )
-            finished = True
+            with pool or nullcontext():  # the pool's exit: an error or Ctrl-C ends its workers at once
+                results = pool.map(_run_task, tasks) if pool is not None else map(_run_task, tasks)
+                for lg in results:
+                    logs[lg.condition].append(lg)
+                    if not args.quiet:
+                        print(
+                            f"[{lg.condition}] seed {lg.seed}: {lg.completed}/{len(lg.subtask_kinds)} in a row, "
+                            f"{lg.num_steps} steps, {lg.num_steps / max(lg.wall_s, 1e-9):.1f} steps/s",
+                            flush=True,
+                        )
         finally:
-            if pool is not None:
-                if not finished:
-                    pool.stop()  # an error or Ctrl-C stops the workers now
-                pool.close()
-            else:
+            if pool is None:
                 _close_worker()
         meta = {
             "policy_name": name,
